@@ -205,18 +205,10 @@ class Factor(abc.ABC):
 
 
 @dataclasses.dataclass(frozen=True)
-class Prior(Factor):
-    """Prior on one variable: ``r = X (-) z = Log(z^-1 X)`` (``x - z`` on R^n).
-
-    Slots ``(group,)``; measurement ``z (B, *group.param_shape)``. Used for the
-    T_WB(0) priors, the T_BS and t_BM calibration priors and anchors.
-    """
+class _MeasuredOnGroup(Factor):
+    """A factor whose measurement is an element of ``group`` and whose residual is in its tangent."""
 
     group: Group
-
-    @property
-    def variable_groups(self) -> tuple[Group, ...]:
-        return (self.group,)
 
     @property
     def residual_dim(self) -> int:
@@ -225,6 +217,19 @@ class Prior(Factor):
     @property
     def measurement_shape(self) -> tuple[int, ...]:
         return tuple(self.group.param_shape)
+
+
+@dataclasses.dataclass(frozen=True)
+class Prior(_MeasuredOnGroup):
+    """Prior on one variable: ``r = X (-) z = Log(z^-1 X)`` (``x - z`` on R^n).
+
+    Slots ``(group,)``; measurement ``z (B, *group.param_shape)``. Used for the
+    T_WB(0) priors, the T_BS and t_BM calibration priors and anchors.
+    """
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return (self.group,)
 
     def _evaluate(self, values, measurement, jacobians):
         (X,) = values
@@ -233,26 +238,16 @@ class Prior(Factor):
 
 
 @dataclasses.dataclass(frozen=True)
-class Between(Factor):
+class Between(_MeasuredOnGroup):
     """Relative motion (the paper's odometry factor l_o).
 
     Slots ``(T_WB(t-1), T_WB(t))``; measurement ``z = T_{B(t-1) B(t)}``
     ``(B, *group.param_shape)``; ``r = Log(z^-1 T_WB(t-1)^-1 T_WB(t))``.
     """
 
-    group: Group
-
     @property
     def variable_groups(self) -> tuple[Group, ...]:
         return (self.group, self.group)
-
-    @property
-    def residual_dim(self) -> int:
-        return self.group.tangent_dim
-
-    @property
-    def measurement_shape(self) -> tuple[int, ...]:
-        return tuple(self.group.param_shape)
 
     def _evaluate(self, values, measurement, jacobians):
         G = self.group
