@@ -1,8 +1,21 @@
-"""Shared test settings: where the read-only project data lives."""
+"""Shared test settings: where the read-only project data lives, and the engine backends."""
 
 from pathlib import Path
+
+import pytest
+
+from swarmcal import kernels
 
 #: ``shared/`` beside the checkout (as CI lays it out), else the development machine's copy.
 SHARED = next((p for p in (Path(__file__).resolve().parents[2] / "shared", Path("/work/shared")) if p.is_dir()),
               Path(__file__).resolve().parents[2] / "shared")
 MRCLAM = SHARED / "data" / "mrclam"
+
+
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request, monkeypatch):
+    """Run a test on each GBP backend: ``GBPConfig(backend="auto")`` resolves to the one given."""
+    if request.param == "numba" and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed (pip install 'swarmcal[fast]')")
+    monkeypatch.setattr(kernels, "AVAILABLE", request.param == "numba")
+    return request.param

@@ -6,6 +6,8 @@ import pytest
 from swarmcal.gbp import FactorGraph, GBPConfig, Regulariser, robust_weight, spd_inverse
 from swarmcal.lie import Rn
 
+pytestmark = pytest.mark.usefixtures("backend")  # every test on both backends
+
 
 class LinearFactor:
     """r = sum_i A_i x_i - b with ``A_i (m, d_i)`` and ``b (m,)`` packed in the measurement."""

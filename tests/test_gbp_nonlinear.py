@@ -7,6 +7,8 @@ from swarmcal.baselines import levenberg_marquardt
 from swarmcal.robots import SolverConfig, Team
 from swarmcal.sim import SimConfig, simulate
 
+pytestmark = pytest.mark.usefixtures("backend")  # every test on both backends
+
 
 def whole_graph(ds, cfg):
     team = Team(ds, cfg)

@@ -272,24 +272,52 @@ def cmd_keys(a: argparse.Namespace) -> int:
 
 
 # -- MR.CLAM -------------------------------------------------------------------------------
+def _planar_config(a: argparse.Namespace):
+    """The :class:`~swarmcal.planar.PlanarConfig` of ``swarmcal mrclam``'s options (checked)."""
+    from swarmcal.planar import PlanarConfig
+
+    checks = (("window", a.window >= 0, "at least 0"), ("subsample", a.subsample > 0, "positive"),
+              ("iters-per-step", a.iters_per_step >= 1, "at least 1"),
+              ("duration", a.duration is None or a.duration > 0, "positive"),
+              ("range-sigma", a.range_sigma is None or a.range_sigma > 0, "positive"),
+              ("bearing-sigma-deg", a.bearing_sigma_deg is None or a.bearing_sigma_deg > 0, "positive"),
+              ("dropout", 0 <= a.dropout < 1, "in [0, 1)"), ("comm-failure", 0 <= a.comm_failure <= 1, "in [0, 1]"),
+              ("comm-range", a.comm_range > 0, "positive"))
+    for name, ok, what in checks:
+        if not ok:
+            raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
+    return PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
+                        calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
+                        landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
+                        range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg,
+                        dropout_internal=a.dropout, dropout_external=a.dropout, comm_failure=a.comm_failure,
+                        comm_range=a.comm_range)
+
+
 def cmd_mrclam(a: argparse.Namespace) -> int:
     from swarmcal.mrclam import read_mrclam
-    from swarmcal.planar import PlanarConfig, solve_mrclam, write_mrclam_estimate
+    from swarmcal.planar import solve_mrclam, write_mrclam_estimate
 
+    cfg = _planar_config(a)
     log = read_mrclam(Path(a.directory), allow_missing_robots=True)
     for w in log.warnings:
         print(f"swarmcal: note: {w}", file=sys.stderr)
-    cfg = PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
-                       calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
-                       landmarks=a.landmarks, iters_per_step=a.iters_per_step)
-    result = solve_mrclam(log, cfg, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet))
-    paths = write_mrclam_estimate(result, Path(a.out))
+    steps = None if a.duration is None else int(math.floor(a.duration / a.subsample + 1e-9)) + 1
+    try:
+        result = solve_mrclam(log, cfg, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet),
+                              steps=steps)
+    except ValueError as exc:  # e.g. --start-prior groundtruth on a log without it
+        raise CliError(str(exc)) from exc
+    paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, lagged=a.lagged)
     stats = result.stats
     print(f"{log.name}: {stats.get('steps', '?')} steps in {stats['wall_time_s']:.1f} s -> {a.out}")
     if result.metrics:
         m = result.metrics
+        key = "lagged_ate_m" if a.lagged else "ate_m"
         per_robot = ", ".join(f"Robot{k} {v:.3f}" for k, v in zip(result.robots, m["ate_m_per_robot"]))
-        print(f"RMSE ATE {m['ate_m']:.4f} m (per robot: {per_robot})")
+        print(f"RMSE ATE {m[key]:.4f} m ({'fixed-lag' if a.lagged else 'filter'} output; "
+              f"{'filter' if a.lagged else 'fixed-lag'} {m['ate_m' if a.lagged else 'lagged_ate_m']:.4f} m)")
+        print(f"filter RMSE ATE per robot: {per_robot}")
     else:
         print("no ground truth: unscored")
     for p in paths:
@@ -380,23 +408,54 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "localhost and 127.0.0.1 are always included)")
     s.set_defaults(func=cmd_keys)
 
+    from swarmcal.planar import PlanarConfig
+
+    d = PlanarConfig()
     s = sub.add_parser("mrclam", help="localise and auto-calibrate a UTIAS MR.CLAM log (2D, sliding window)",
                        description="reads the original MR.CLAM layout (.dat or .dat.gz) and runs sliding-window "
                                    "GBP; writes EST/RobotK.tum, EST/calibration.csv, metrics and a plot")
     s.add_argument("directory", help="an MRCLAM_DatasetN folder")
     s.add_argument("--out", required=True, help="estimate folder")
-    s.add_argument("--no-calib", action="store_true", help="hold the calibration at the (noisy) guess")
-    s.add_argument("--calib-noise", action="store_true", help="perturb the calibration guess by 0.05 m / 10 deg (seeded)")
-    s.add_argument("--window", type=int, default=30, help="sliding window in steps (0 = the whole graph)")
-    s.add_argument("--subsample", type=float, default=1.0, help="solver step, s")
-    s.add_argument("--iters-per-step", type=int, default=10, help="GBP iterations per step")
-    s.add_argument("--noise", choices=["fitted", "paper"], default="fitted",
-                   help="range-bearing noise: estimated from the data (default) or the paper's 0.08 m / 2 deg")
-    s.add_argument("--robust", choices=["huber", "dcs", "none"], default="huber")
-    s.add_argument("--landmarks", choices=["anchors", "unknown"], default="anchors",
-                   help="landmarks at their surveyed positions (default) or estimated")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--duration", type=float, metavar="S",
+                   help="solve only the first S seconds of the log (default: all of it)")
+    s.add_argument("--lagged", action="store_true",
+                   help="write each step's fixed-lag estimate (when it left the window) instead of the filter "
+                        "estimate (right after its own iterations)")
+    s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
+    s.add_argument("--seed", type=int, default=d.seed,
+                   help="seed of the calibration noise, the dropout and the noise fit's hold-out")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = s.add_argument_group("model")
+    g.add_argument("--no-calib", action="store_true", help="hold the calibration at the (noisy) guess")
+    g.add_argument("--calib-noise", action="store_true",
+                   help="perturb the calibration guess by 0.05 m / 10 deg (seeded), the paper's uncalibrated mode")
+    g.add_argument("--noise", choices=["fitted", "paper"], default=d.noise,
+                   help="range-bearing sigmas: fitted to the data by a pilot solve (default) or the paper's "
+                        "0.08 m / 2 deg")
+    g.add_argument("--range-sigma", type=float, metavar="M",
+                   help="replace the paper's range sigma (m): the model with --noise paper, the pilot's with fitted")
+    g.add_argument("--bearing-sigma-deg", type=float, metavar="DEG",
+                   help="replace the paper's bearing sigma (deg), as --range-sigma")
+    g.add_argument("--robust", choices=["huber", "dcs", "none"], default=d.robust,
+                   help="robust kernel on the range-bearing factors (default %(default)s)")
+    g.add_argument("--landmarks", choices=["anchors", "unknown"], default=d.landmarks,
+                   help="landmarks as anchors at their surveyed positions (default) or as unknown variables")
+    g.add_argument("--start-prior", choices=["auto", "groundtruth", "landmarks"], default=d.start,
+                   help="first-pose prior: at the ground truth where the log has it (auto, default), or fitted "
+                        "to the first landmark detections")
+    g = s.add_argument_group("solver")
+    g.add_argument("--window", type=int, default=d.window, metavar="W",
+                   help="sliding window in steps (default %(default)s; 0 = the whole graph)")
+    g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
+                   help="solver step, s (default %(default)s)")
+    g.add_argument("--iters-per-step", type=int, default=d.iters_per_step, metavar="K",
+                   help="GBP iterations per step (default %(default)s)")
+    g.add_argument("--dropout", type=float, default=d.dropout_internal, metavar="P",
+                   help="fraction of messages not updated in an iteration (default %(default)s)")
+    g.add_argument("--comm-failure", type=float, default=d.comm_failure, metavar="P",
+                   help="probability that an inter-robot message is lost (default %(default)s)")
+    g.add_argument("--comm-range", type=float, default=d.comm_range, metavar="M",
+                   help="communication radius, m (default: unlimited)")
     s.set_defaults(func=cmd_mrclam)
 
     s = sub.add_parser("evaluate", help="RMSE ATE/ARE of an estimate against the dataset's ground truth")

@@ -40,9 +40,11 @@ from typing import Callable, Literal
 import numpy as np
 import scipy.sparse as sp
 
+from swarmcal import kernels
 from swarmcal.lie import Group
 
 RobustKernel = Literal["none", "dcs", "huber"]
+Backend = Literal["auto", "numba", "numpy"]
 
 #: Information given to the messages of a variable held fixed (``fixed=True``).
 FIXED_INFORMATION = 1e8
@@ -432,6 +434,9 @@ class GBPConfig:
     ``dropout_internal`` / ``dropout_external``: fraction of messages on edges inside one
     robot / between robots that are not updated in an iteration (the stale message
     stands). ``damping``: ``new <- (1 - damping) new + damping old`` for factor messages.
+    ``backend``: ``"numba"`` runs the hot path in the compiled kernels of
+    :mod:`swarmcal.kernels` (the ``fast`` extra), ``"numpy"`` in batched numpy; ``"auto"``
+    takes numba when it is installed. Both give the same results to rounding.
     """
 
     regulariser: Regulariser = field(default_factory=Regulariser)
@@ -442,6 +447,7 @@ class GBPConfig:
     huber_k: float = 1.345
     jitter: float = 1e-9
     seed: int = 0
+    backend: Backend = "auto"
 
 
 class FactorGraph:
@@ -457,6 +463,14 @@ class FactorGraph:
         self.nonfinite = 0
         self._scatter: dict[tuple[str, str, int], tuple[int, int, sp.csr_matrix]] = {}
         self._ws = _Scratch()
+        backend = self.config.backend
+        if backend not in ("auto", "numba", "numpy"):
+            raise ValueError(f"unknown backend {backend!r}; expected 'auto', 'numba' or 'numpy'")
+        if backend == "numba" and not kernels.AVAILABLE:
+            raise ImportError("the numba backend needs numba: pip install 'swarmcal[fast]' "
+                              "(or use backend='numpy')")
+        #: the hot path runs in the compiled kernels
+        self.compiled = backend == "numba" or (backend == "auto" and kernels.AVAILABLE)
 
     # -- building --------------------------------------------------------------------
     def add_store(self, name: str, group: Group) -> VariableStore:
@@ -505,6 +519,7 @@ class FactorGraph:
         in chunks of rows small enough for the intermediates to stay in cache."""
         cfg, ws = self.config, self._ws
         upd = [self._updated(batch, i, "f2v", mask) for i in range(len(batch.edges))]
+        delivered = np.array(upd) if self.compiled else None
         for lo in range(0, batch.n, CHUNK):
             rows = slice(lo, min(lo + CHUNK, batch.n))
             JR = batch._linearise_into(ws, rows)
@@ -516,6 +531,9 @@ class FactorGraph:
             batch.energy[rows] = energy
             batch.weight[rows] = weight
             if not any(u[rows].any() for u in upd):
+                continue
+            if self.compiled:
+                self._compiled_messages(batch, JR, rows, delivered, weight)
                 continue
             if batch.robust != "none":  # sqrt(w) [J | r]: the robust weight is folded into the whitening
                 JR *= np.sqrt(weight)[:, None, None]
@@ -535,6 +553,27 @@ class FactorGraph:
                     if not u.all():
                         msg = _gather(msg, at - lo, ws("msg_at", (len(at),) + msg.shape[1:]))
                 self._store_f2v(e, at, *self._message(batch.lam[at], msg))
+
+    def _compiled_messages(self, batch: FactorBatch, JR: np.ndarray, rows: slice, delivered: np.ndarray,
+                           weight: np.ndarray) -> None:
+        """The factor-to-variable messages of factors ``rows`` by :func:`kernels.factor_messages`
+        (``delivered (S, n)``: the edges whose message is replaced)."""
+        ws, n = self._ws, len(JR)
+        steps = []
+        for i, e in enumerate(batch.edges):
+            step = ws(f"step{i}", (n, e.store.dim))
+            step[...] = 0.0
+            at = rows.start + np.flatnonzero(delivered[i, rows])
+            if len(at):
+                stale, d = self._moves(e, at)
+                step[at[stale] - rows.start] = d
+            steps.append(step)
+        scale = np.sqrt(weight) if batch.robust != "none" else np.ones(n)
+        self.nonfinite += kernels.factor_messages(
+            JR, rows.start, batch.offsets, scale, batch.lam, delivered,
+            tuple(e.v2f_eta for e in batch.edges), tuple(e.v2f_lam for e in batch.edges), tuple(steps),
+            tuple(e.f2v_eta for e in batch.edges), tuple(e.f2v_lam for e in batch.edges),
+            self.config.jitter, self.config.damping)
 
     def _take(self, a: np.ndarray, at, name: str) -> np.ndarray:
         """``a[at]`` for a slice (a view) or indices (into scratch ``name``)."""
@@ -632,15 +671,19 @@ class FactorGraph:
         np.add(JR[..., D], SY[..., m], out=JZ[..., di])
         return _quad(S, JZ, di, ws("rs_Q", (n, di, di + 1)), ws)
 
+    def _moves(self, e: Edge, at) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(k,)`` in edges ``at`` whose variable moved since it sent its point, and the
+        moves ``d (k, dim)`` with ``x_v = x_f (+) d``."""
+        x_f = self._take(e.v2f_x, at, "x_f")
+        x_v = _gather(e.store.values, e.var[at], self._ws("x_v", x_f.shape))
+        stale = np.flatnonzero(np.any(np.not_equal(x_v, x_f).reshape(len(x_f), -1), axis=1))
+        return stale, e.store.group.minus(x_v[stale], x_f[stale])
+
     def _store_f2v(self, e: Edge, at, msg_eta: np.ndarray, msg_lam: np.ndarray) -> None:
         """Re-express the new messages to edges ``at`` at the variables' current points and store them."""
-        cfg, st = self.config, e.store
-        x_f = self._take(e.v2f_x, at, "x_f")
-        n = len(x_f)
-        x_v = _gather(st.values, e.var[at], self._ws("x_v", x_f.shape))
-        stale = np.flatnonzero(np.any(np.not_equal(x_v, x_f).reshape(n, -1), axis=1))
-        if len(stale):  # the variable moved since it sent its point: x_v = x_f (+) d
-            d = st.group.minus(x_v[stale], x_f[stale])
+        cfg = self.config
+        stale, d = self._moves(e, at)
+        if len(stale):
             msg_eta[stale] -= (msg_lam[stale] @ d[..., None])[..., 0]
         if cfg.damping > 0.0:
             msg_eta *= 1 - cfg.damping
@@ -675,6 +718,18 @@ class FactorGraph:
         np.copyto(lam, store.prior_lam[:n])
         edges = [(batch, slot, e) for batch in self.batches.values() for slot, e in enumerate(batch.edges)
                  if e.store is store and batch.n]
+        if self.compiled:
+            for batch, _, e in edges:
+                kernels.accumulate(eta, lam, e.var, e.f2v_eta, e.f2v_lam, batch.n)
+            step, informed = ws("var_delta", (n, d)), np.empty(n, dtype=bool)
+            self.nonfinite += kernels.newton_steps(eta, lam, store.fixed, store.remote, self.config.jitter,
+                                                   step, informed)
+            idx = np.flatnonzero(informed)
+            if len(idx):
+                store.shift(idx, step[idx])
+                for batch, _, e in edges:
+                    kernels.reexpress(e.var, e.f2v_eta, e.f2v_lam, step, batch.n)
+            return
         for batch, slot, e in edges:
             A = self._scatter_matrix(batch, slot)
             eta += A @ e.f2v_eta[: batch.n]
@@ -719,6 +774,11 @@ class FactorGraph:
         for i, e in enumerate(batch.edges):
             upd = self._updated(batch, i, "v2f", mask)
             st, var = e.store, e.var[:n]
+            if self.compiled:
+                kernels.outgoing(e.var, upd, st.belief_eta, st.belief_lam, st.values.reshape(len(st.values), -1),
+                                 st.fixed, st.remote, e.f2v_eta, e.f2v_lam, e.v2f_eta, e.v2f_lam,
+                                 e.v2f_x.reshape(len(e.v2f_x), -1), FIXED_INFORMATION, n)
+                continue
             _outgoing(st, var, e.f2v_eta[:n], e.f2v_lam[:n], e.v2f_eta[:n], e.v2f_lam[:n], upd, ws)
             x = _gather(st.values, var, ws("v2f_x", e.v2f_x[:n].shape))
             np.copyto(e.v2f_x[:n], x, where=upd.reshape((n,) + (1,) * (x.ndim - 1)))

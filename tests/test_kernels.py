@@ -1,0 +1,52 @@
+"""The compiled backend (numba) against the numpy backend, message for message."""
+
+import numpy as np
+import pytest
+
+from swarmcal import kernels
+from swarmcal.gbp import FactorGraph, GBPConfig
+from swarmcal.robots import SolverConfig, Team
+from swarmcal.sim import SimConfig, simulate
+
+pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+
+
+def run(ds, cfg: SolverConfig, backend: str, monkeypatch) -> Team:
+    """The incremental solve, 4 iterations per step, on ``backend``."""
+    monkeypatch.setattr(kernels, "AVAILABLE", backend == "numba")
+    team = Team(ds, cfg)
+    assert team.graph.compiled == (backend == "numba")
+    for t in range(ds.steps + 1):
+        team.add_step(t)
+        team.iterate(4)
+    return team
+
+
+@pytest.mark.parametrize("cfg", [
+    SolverConfig(),  # the paper's settings: DCS, 30 % dropout, bounded regulariser
+    SolverConfig(robust="huber", damping=0.3, regulariser="paper", comm_failure=0.5),
+    SolverConfig(robust="none", regulariser="off", dropout_internal=0.0, dropout_external=0.0,
+                 comm_range=12.0),
+], ids=["paper", "huber-damping-failures", "plain-range"])
+def test_numba_backend_equals_numpy_backend(cfg, monkeypatch):
+    ds = simulate(SimConfig(robots=4, steps=6, seed=2))
+    a, b = run(ds, cfg, "numpy", monkeypatch), run(ds, cfg, "numba", monkeypatch)
+    for name, sa in a.graph.stores.items():
+        sb = b.graph.stores[name]
+        assert sa.n == sb.n
+        np.testing.assert_allclose(sb.values[: sb.n], sa.values[: sa.n], atol=1e-9, rtol=0)
+        np.testing.assert_allclose(sb.belief_lam[: sb.n], sa.belief_lam[: sa.n], rtol=1e-7, atol=1e-6)
+    for name, ba in a.graph.batches.items():
+        for ea, eb in zip(ba.edges, b.graph.batches[name].edges):
+            np.testing.assert_allclose(eb.f2v_lam[: ba.n], ea.f2v_lam[: ba.n], rtol=1e-7, atol=1e-6)
+            np.testing.assert_allclose(eb.v2f_x[: ba.n], ea.v2f_x[: ba.n], atol=1e-9, rtol=0)
+    assert a.graph.nonfinite == b.graph.nonfinite == 0
+
+
+def test_backend_choice_is_checked(monkeypatch):
+    with pytest.raises(ValueError, match="unknown backend"):
+        FactorGraph(GBPConfig(backend="cuda"))
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    with pytest.raises(ImportError, match=r"pip install 'swarmcal\[fast\]'"):
+        FactorGraph(GBPConfig(backend="numba"))
+    assert not FactorGraph(GBPConfig()).compiled  # auto falls back to numpy

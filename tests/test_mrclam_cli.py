@@ -1,0 +1,45 @@
+"""``swarmcal mrclam`` on a 20 s slice of dataset 6: the options reach the solve and its output."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from swarmcal.cli import main
+
+from conftest import MRCLAM
+
+DATASET6 = MRCLAM / "MRCLAM_Dataset6"
+pytestmark = pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")
+
+FLAGS = ["--duration", "20", "--window", "5", "--iters-per-step", "3", "--noise", "paper", "--range-sigma", "0.2",
+         "--bearing-sigma-deg", "3", "--robust", "dcs", "--dropout", "0.1", "--no-calib", "--no-plot", "--quiet"]
+
+
+def test_mrclam_options_take_effect(tmp_path, capsys):
+    filt, lag = tmp_path / "filter", tmp_path / "lagged"
+    assert main(["mrclam", str(DATASET6), "--out", str(filt), *FLAGS]) == 0
+    assert main(["mrclam", str(DATASET6), "--out", str(lag), "--lagged", *FLAGS]) == 0
+    assert "fixed-lag output" in capsys.readouterr().out
+    docs = [json.loads((d / "metrics.json").read_text()) for d in (filt, lag)]
+    for doc in docs:
+        s = doc["settings"]
+        assert (s["window"], s["iters_per_step"], s["noise"], s["robust"]) == (5, 3, "paper", "dcs")
+        assert s["dropout_internal"] == s["dropout_external"] == 0.1 and s["calibrate"] is False
+        np.testing.assert_allclose(doc["range_bearing_sigma"], [[0.2, math.radians(3.0)]] * 5)
+        assert doc["stats"]["steps"] == 21 and doc["stats"]["iterations"] == 21 * 3
+    assert [d["trajectory"] for d in docs] == ["filter", "fixed-lag"]
+    rows = [np.loadtxt(d / "Robot1.tum") for d in (filt, lag)]
+    assert rows[0].shape == rows[1].shape == (21, 8)
+    assert not np.allclose(rows[0][:, 1:3], rows[1][:, 1:3], atol=1e-6)
+    assert not (filt / "trajectories.png").exists()
+
+
+@pytest.mark.parametrize("args", [["--iters-per-step", "0"], ["--dropout", "1"], ["--duration", "-1"],
+                                  ["--range-sigma", "0"]])
+def test_mrclam_bad_options_are_clear_errors(tmp_path, capsys, args):
+    assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "e"), *args]) == 2
+    assert f"{args[0]} must be" in capsys.readouterr().err
