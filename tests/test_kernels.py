@@ -26,8 +26,8 @@ def run(ds, cfg: SolverConfig, backend: str, monkeypatch) -> Team:
     SolverConfig(),  # the paper's settings: DCS, 30 % dropout, bounded regulariser
     SolverConfig(robust="huber", damping=0.3, regulariser="paper", comm_failure=0.5),
     SolverConfig(robust="none", regulariser="off", dropout_internal=0.0, dropout_external=0.0,
-                 comm_range=12.0),
-], ids=["paper", "huber-damping-failures", "plain-range"])
+                 comm_range=12.0, calibrate=False),
+], ids=["paper", "huber-damping-failures", "plain-range-fixed-calibration"])
 def test_numba_backend_equals_numpy_backend(cfg, monkeypatch):
     ds = simulate(SimConfig(robots=4, steps=6, seed=2))
     a, b = run(ds, cfg, "numpy", monkeypatch), run(ds, cfg, "numba", monkeypatch)

@@ -31,6 +31,9 @@ else:
     def _jit(f):
         return f
 
+#: factor rows processed together, one per SIMD lane (two AVX2 registers of doubles)
+LANES = 8
+
 
 @_jit
 def _cholesky(P, n, L):
@@ -49,54 +52,87 @@ def _cholesky(P, n, L):
 
 
 @_jit
-def _quad(P, n, A, q, p, L, X, out):
-    """``out[:p, :q] = A[:n, :p]^T P^-1 A[:n, :q]`` for SPD ``P[:n, :n]`` (``L``, ``X``: work arrays)."""
-    _cholesky(P, n, L)
-    for c in range(q):
+def _lane_quad(P, n, A, q, p, L, R, X, out):
+    """``out[:p, :q] = A[:n, :p]^T P^-1 A[:n, :q]`` on every lane (last axis) for SPD ``P[:n, :n]``
+    (lower triangle read; ``L``, ``R`` (reciprocal diagonal), ``X``: work arrays)."""
+    for j in range(n):  # Cholesky P = L L^T
+        for l in range(LANES):
+            L[j, j, l] = P[j, j, l]
+        for k in range(j):
+            for l in range(LANES):
+                L[j, j, l] -= L[j, k, l] * L[j, k, l]
+        for l in range(LANES):
+            L[j, j, l] = np.sqrt(L[j, j, l])
+            R[j, l] = 1.0 / L[j, j, l]
+        for i in range(j + 1, n):
+            for l in range(LANES):
+                L[i, j, l] = P[i, j, l]
+            for k in range(j):
+                for l in range(LANES):
+                    L[i, j, l] -= L[i, k, l] * L[j, k, l]
+            for l in range(LANES):
+                L[i, j, l] *= R[j, l]
+    for c in range(q):  # X = L^-1 A
         for i in range(n):
-            s = A[i, c]
+            for l in range(LANES):
+                X[i, c, l] = A[i, c, l]
             for k in range(i):
-                s -= L[i, k] * X[k, c]
-            X[i, c] = s / L[i, i]
-    for a in range(p):
+                for l in range(LANES):
+                    X[i, c, l] -= L[i, k, l] * X[k, c, l]
+            for l in range(LANES):
+                X[i, c, l] *= R[i, l]
+    for a in range(p):  # out = X[:, :p]^T X
         for b in range(q):
-            s = 0.0
+            for l in range(LANES):
+                out[a, b, l] = 0.0
             for r in range(n):
-                s += X[r, a] * X[r, b]
-            out[a, b] = s
+                for l in range(LANES):
+                    out[a, b, l] += X[r, a, l] * X[r, b, l]
 
 
 @_jit
-def _emit(msg, d, lam, step, old_eta, old_lam, e, damping, eta):
-    """Finish a message ``[Lambda | -eta] = msg[:d, :d + 1]`` (regulariser ``lam`` on the diagonal,
-    re-expressed by the variable's move ``step (d,)``, damped towards ``old_eta/old_lam[e]``) and
-    store it there; returns False (storing nothing) if it is not finite."""
+def _lane_products(Jw, m, ca, da, cb, db, out):
+    """``out[:da, :db] = Jw[:m, ca + a]^T Jw[:m, cb[b]]`` on every lane (``cb (db,)``: columns)."""
+    for a in range(da):
+        for b in range(db):
+            for l in range(LANES):
+                out[a, b, l] = 0.0
+            for r in range(m):
+                for l in range(LANES):
+                    out[a, b, l] += Jw[r, ca + a, l] * Jw[r, cb[b], l]
+
+
+@_jit
+def _emit(msg, l, d, lam, step, old_eta, old_lam, e, damping, eta):
+    """Finish lane ``l``'s message ``[Lambda | -eta] = msg[:d, :d + 1, l]`` (regulariser ``lam`` on the
+    diagonal, re-expressed by the variable's move ``step (d,)``, damped towards ``old_eta/old_lam[e]``)
+    and store it there; returns False (storing nothing) if it is not finite."""
     for a in range(d):
-        msg[a, a] += lam
+        msg[a, a, l] += lam
     moved = False
     for b in range(d):
         moved = moved or step[b] != 0.0
     for a in range(d):
-        s = -msg[a, d]
+        s = -msg[a, d, l]
         if moved:
             for b in range(d):
-                s -= msg[a, b] * step[b]
+                s -= msg[a, b, l] * step[b]
         eta[a] = s
     if damping > 0.0:
         for a in range(d):
             eta[a] = eta[a] * (1.0 - damping) + damping * old_eta[e, a]
             for b in range(d):
-                msg[a, b] = msg[a, b] * (1.0 - damping) + damping * old_lam[e, a, b]
+                msg[a, b, l] = msg[a, b, l] * (1.0 - damping) + damping * old_lam[e, a, b]
     for a in range(d):
         if not np.isfinite(eta[a]):
             return False
         for b in range(d):
-            if not np.isfinite(msg[a, b]):
+            if not np.isfinite(msg[a, b, l]):
                 return False
     for a in range(d):
         old_eta[e, a] = eta[a]
         for b in range(d):
-            old_lam[e, a, b] = msg[a, b]
+            old_lam[e, a, b] = msg[a, b, l]
     return True
 
 
@@ -109,7 +145,8 @@ def factor_messages(JR, lo, offsets, scale, lam, upd, v2f_eta, v2f_lam, step, f2
     ``scale (n,)`` (the square root of the robust weight). Indexed by batch row: ``lam``
     (regulariser), ``upd (S, rows)`` (delivered), per slot ``v2f_eta/v2f_lam`` (incoming) and
     ``f2v_eta/f2v_lam`` (written). ``step[k] (n, d_k)``: the move of slot ``k``'s variable since
-    it sent its point (zero if none). Returns the number of non-finite messages discarded.
+    it sent its point (zero if none). Rows are processed ``LANES`` at a time, one per SIMD lane.
+    Returns the number of non-finite messages discarded.
     """
     n, m = JR.shape[0], JR.shape[1]
     S = len(offsets) - 1
@@ -117,108 +154,124 @@ def factor_messages(JR, lo, offsets, scale, lam, upd, v2f_eta, v2f_lam, step, f2
     w = m + 1
     for k in range(S):
         w = max(w, offsets[k + 1] - offsets[k] + 1)
-    bad = 0
-    Jw = np.empty((m, D + 1))
-    colsq = np.empty(D)
-    A = np.empty((w, w))
-    B = np.empty((w, w))
-    L = np.empty((w, w))
-    X = np.empty((w, w))
-    msg = np.empty((w, w))
-    Q = np.empty((w, w))
+    Jw = np.empty((m, D + 1, LANES))
+    A = np.empty((w, w, LANES))
+    B = np.empty((w, w, LANES))
+    L = np.empty((w, w, LANES))
+    R = np.empty((w, LANES))
+    X = np.empty((w, w, LANES))
+    msg = np.empty((w, w, LANES))
+    Q = np.empty((w, w, LANES))
+    GY = np.empty((S, m, m + 1, LANES))
+    colsq = np.empty((D, LANES))
+    lam_l = np.empty(LANES)
+    nugget = np.empty(LANES)
+    rows = np.empty(LANES, dtype=np.int64)
+    cols = np.empty(w, dtype=np.int64)
     eta = np.empty(w)
-    GY = np.empty((S, m, m + 1))
-    for f in range(n):
-        e = lo + f
+    bad = 0
+    for g in range(0, n, LANES):
         wanted = False
-        for k in range(S):
-            wanted = wanted or upd[k, e]
+        for l in range(LANES):
+            rows[l] = min(g + l, n - 1)  # lanes past the end repeat the last row and store nothing
+            for k in range(S):
+                wanted = wanted or (g + l < n and upd[k, lo + rows[l]])
         if not wanted:
             continue
-        s = scale[f]
-        for r in range(m):
-            for c in range(D + 1):
-                Jw[r, c] = JR[f, r, c] * s
-        total = 0.0
-        for c in range(D):
-            acc = 0.0
+        for l in range(LANES):
+            f = rows[l]
             for r in range(m):
-                acc += Jw[r, c] * Jw[r, c]
-            colsq[c] = acc
-            total += acc
-        for k in range(S):
-            for a in range(offsets[k + 1] - offsets[k]):
-                total += v2f_lam[k][e, a, a]
-        lam_e = lam[e]
-        nugget = jitter * jitter * (total / D + lam_e) + 1e-300
+                for c in range(D + 1):
+                    Jw[r, c, l] = JR[f, r, c] * scale[f]
+            lam_l[l] = lam[lo + f]
+            total = 0.0
+            for k in range(S):
+                for a in range(offsets[k + 1] - offsets[k]):
+                    total += v2f_lam[k][lo + f, a, a]
+            nugget[l] = total
+        for c in range(D):
+            for l in range(LANES):
+                colsq[c, l] = 0.0
+            for r in range(m):
+                for l in range(LANES):
+                    colsq[c, l] += Jw[r, c, l] * Jw[r, c, l]
+            for l in range(LANES):
+                nugget[l] += colsq[c, l]
+        for l in range(LANES):
+            nugget[l] = jitter * jitter * (nugget[l] / D + lam_l[l]) + 1e-300
         if S <= 2:  # information form: one inverse of the other slot's joint block
             for i in range(S):
-                if not upd[i, e]:
-                    continue
                 oi, di = offsets[i], offsets[i + 1] - offsets[i]
-                for a in range(di):  # msg = J_i^T [J_i | r]
-                    for b in range(di + 1):
-                        cb = oi + b if b < di else D
-                        acc = 0.0
-                        for r in range(m):
-                            acc += Jw[r, oi + a] * Jw[r, cb]
-                        msg[a, b] = acc
+                for b in range(di + 1):
+                    cols[b] = oi + b if b < di else D
+                _lane_products(Jw, m, oi, di, cols, di + 1, msg)  # msg = J_i^T [J_i | r]
                 if S == 2:
                     j = 1 - i
                     oj, dj = offsets[j], offsets[j + 1] - offsets[j]
-                    for a in range(dj):  # A = J_j^T J_j + Lambda_j + lam I, jittered
-                        for b in range(dj):
-                            acc = v2f_lam[j][e, a, b]
-                            for r in range(m):
-                                acc += Jw[r, oj + a] * Jw[r, oj + b]
-                            A[a, b] = acc
-                        A[a, a] += lam_e
-                        A[a, a] += jitter * A[a, a] + nugget
-                    for a in range(dj):  # B = J_j^T [J_i | r] - [0 | eta_j]
-                        for b in range(di + 1):
-                            cb = oi + b if b < di else D
-                            acc = 0.0
-                            for r in range(m):
-                                acc += Jw[r, oj + a] * Jw[r, cb]
-                            B[a, b] = acc
-                        B[a, di] -= v2f_eta[j][e, a]
-                    _quad(A, dj, B, di + 1, di, L, X, Q)
+                    _lane_products(Jw, m, oj, dj, cols, di + 1, B)  # B = J_j^T [J_i | r] - [0 | eta_j]
+                    for b in range(dj):
+                        cols[b] = oj + b
+                    _lane_products(Jw, m, oj, dj, cols, dj, A)  # A = J_j^T J_j + Lambda_j + lam I
+                    for l in range(LANES):
+                        e = lo + rows[l]
+                        for a in range(dj):
+                            for b in range(dj):
+                                A[a, b, l] += v2f_lam[j][e, a, b]
+                            A[a, a, l] += lam_l[l]
+                            A[a, a, l] += jitter * A[a, a, l] + nugget[l]
+                            B[a, di, l] -= v2f_eta[j][e, a]
+                    _lane_quad(A, dj, B, di + 1, di, L, R, X, Q)
                     for a in range(di):
                         for b in range(di + 1):
-                            msg[a, b] -= Q[a, b]
-                if not _emit(msg, di, lam_e, step[i][f], f2v_eta[i], f2v_lam[i], e, damping, eta):
-                    bad += 1
+                            for l in range(LANES):
+                                msg[a, b, l] -= Q[a, b, l]
+                for l in range(LANES):
+                    e = lo + rows[l]
+                    if g + l < n and upd[i, e]:
+                        if not _emit(msg, l, di, lam_l[l], step[i][rows[l]], f2v_eta[i], f2v_lam[i], e,
+                                     damping, eta):
+                            bad += 1
         else:  # residual space: G_k | y_k = J_k C_k [J_k^T | eta_k] per slot, then S_i per target
             for k in range(S):
                 ok, dk = offsets[k], offsets[k + 1] - offsets[k]
+                for l in range(LANES):
+                    e = lo + rows[l]
+                    for a in range(dk):
+                        for b in range(dk):
+                            A[a, b, l] = v2f_lam[k][e, a, b]
+                        A[a, a, l] += lam_l[l]
+                        A[a, a, l] += jitter * (colsq[ok + a, l] + A[a, a, l]) + nugget[l]
+                        B[a, m, l] = v2f_eta[k][e, a]
                 for a in range(dk):
-                    for b in range(dk):
-                        A[a, b] = v2f_lam[k][e, a, b]
-                    A[a, a] += lam_e
-                    A[a, a] += jitter * (colsq[ok + a] + A[a, a]) + nugget
                     for r in range(m):
-                        B[a, r] = Jw[r, ok + a]
-                    B[a, m] = v2f_eta[k][e, a]
-                _quad(A, dk, B, m + 1, m, L, X, GY[k])
+                        for l in range(LANES):
+                            B[a, r, l] = Jw[r, ok + a, l]
+                _lane_quad(A, dk, B, m + 1, m, L, R, X, GY[k])
             for i in range(S):
-                if not upd[i, e]:
-                    continue
                 oi, di = offsets[i], offsets[i + 1] - offsets[i]
                 for a in range(m):  # A = [sum G_k | sum y_k] over the other slots, + I
                     for b in range(m + 1):
-                        acc = 0.0
+                        for l in range(LANES):
+                            A[a, b, l] = 0.0
                         for k in range(S):
                             if k != i:
-                                acc += GY[k, a, b]
-                        A[a, b] = acc
-                    A[a, a] += 1.0
+                                for l in range(LANES):
+                                    A[a, b, l] += GY[k, a, b, l]
+                    for l in range(LANES):
+                        A[a, a, l] += 1.0
                 for a in range(m):  # B = [J_i | r + sum y_k]
                     for b in range(di):
-                        B[a, b] = Jw[a, oi + b]
-                    B[a, di] = Jw[a, D] + A[a, m]
-                _quad(A, m, B, di + 1, di, L, X, msg)
-                if not _emit(msg, di, lam_e, step[i][f], f2v_eta[i], f2v_lam[i], e, damping, eta):
-                    bad += 1
+                        for l in range(LANES):
+                            B[a, b, l] = Jw[a, oi + b, l]
+                    for l in range(LANES):
+                        B[a, di, l] = Jw[a, D, l] + A[a, m, l]
+                _lane_quad(A, m, B, di + 1, di, L, R, X, msg)
+                for l in range(LANES):
+                    e = lo + rows[l]
+                    if g + l < n and upd[i, e]:
+                        if not _emit(msg, l, di, lam_l[l], step[i][rows[l]], f2v_eta[i], f2v_lam[i], e,
+                                     damping, eta):
+                            bad += 1
     return bad
 
 
