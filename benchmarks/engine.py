@@ -48,11 +48,13 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=["auto", "numba", "numpy"], default="auto",
+                   help="GBP backend (auto: numba when installed)")
     a = p.parse_args()
 
     t0 = time.perf_counter()
     ds = simulate(SimConfig(robots=a.robots, steps=a.steps, seed=a.seed))
-    team = Team(ds, SolverConfig())
+    team = Team(ds, SolverConfig(backend=a.backend))
     for t in range(ds.steps + 1):
         team.add_step(t)
     build_s = time.perf_counter() - t0
@@ -69,7 +71,8 @@ def main() -> None:
     print(f"build {build_s:.2f} s; {n_factors} factors, {n_vars} variables")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({
-        "robots": a.robots, "steps": a.steps, "iteration_ms": round(1e3 * per_iter, 3),
+        "robots": a.robots, "steps": a.steps, "backend": "numba" if g.compiled else "numpy",
+        "iteration_ms": round(1e3 * per_iter, 3),
         "factors": n_factors, "variables": n_vars,
         "factor_updates_per_s": round(n_factors / per_iter),
         "peak_rss_mb": round(peak, 1),

@@ -50,3 +50,14 @@ def test_backend_choice_is_checked(monkeypatch):
     with pytest.raises(ImportError, match=r"pip install 'swarmcal\[fast\]'"):
         FactorGraph(GBPConfig(backend="numba"))
     assert not FactorGraph(GBPConfig()).compiled  # auto falls back to numpy
+
+
+def test_cli_names_the_missing_extra(monkeypatch, tmp_path, capsys):
+    from swarmcal.cli import main
+
+    ds = str(tmp_path / "ds")
+    assert main(["simulate", "--robots", "2", "--steps", "2", "--out", ds]) == 0
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    assert main(["solve", ds, "--out", str(tmp_path / "est"), "--backend", "numba", "--quiet"]) == 2
+    assert "pip install 'swarmcal[fast]'" in capsys.readouterr().err
+    assert main(["solve", ds, "--out", str(tmp_path / "est"), "--backend", "numpy", "--quiet"]) == 0

@@ -88,6 +88,9 @@ def _add_solver_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
     g.add_argument("--damping", type=float, default=d.damping, help="factor message damping (0..1)")
     g.add_argument("--batch", type=int, metavar="K", default=None,
                    help="batch mode: the whole graph from the start, K iterations")
+    g.add_argument("--backend", choices=["auto", "numba", "numpy"], default=d.backend,
+                   help="GBP engine: compiled (numba, the 'fast' extra) or numpy; auto takes numba when "
+                        "installed (default %(default)s)")
     if seed:
         g.add_argument("--seed", type=int, default=0, help="random seed of dropout and comm failures")
 
@@ -104,7 +107,8 @@ def _solver_config(a: argparse.Namespace):
     return SolverConfig(iters_per_step=a.iters_per_step, calibrate=not a.no_calib, robust=a.robust,
                         dropout_internal=a.dropout, dropout_external=a.dropout, comm_failure=a.comm_failure,
                         comm_range=a.comm_range, regulariser=a.regulariser, damping=a.damping,
-                        batch=a.batch is not None, batch_iterations=a.batch or 0, seed=a.seed)
+                        batch=a.batch is not None, batch_iterations=a.batch or 0, seed=a.seed,
+                        backend=a.backend)
 
 
 def _solve_to(ds, out: Path, a: argparse.Namespace) -> dict:
@@ -238,7 +242,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     extra = ["--team", a.team, "--rate", str(a.rate), "--settle", str(a.settle), "--period", str(a.period),
              "--drop", str(a.drop), "--iters-per-step", str(a.iters_per_step), "--dropout", str(a.dropout),
              "--robust", a.robust, "--regulariser", a.regulariser, "--comm-range", str(a.comm_range),
-             "--seed", str(a.seed)] + (["--no-calib"] if a.no_calib else [])
+             "--seed", str(a.seed), "--backend", a.backend] + (["--no-calib"] if a.no_calib else [])
     ds = read_dataset(Path(a.dataset))
     try:
         est, stats = launch_swarm(Path(a.dataset), out, extra, timeout=a.timeout,

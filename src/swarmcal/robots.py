@@ -24,7 +24,7 @@ import numpy as np
 
 from swarmcal import factors
 from swarmcal.evaluation import evaluate
-from swarmcal.gbp import FactorBatch, FactorGraph, GBPConfig, Regulariser, RobustKernel
+from swarmcal.gbp import Backend, FactorBatch, FactorGraph, GBPConfig, Regulariser, RobustKernel
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3, Rn
 
@@ -51,12 +51,13 @@ class SolverConfig:
     batch: bool = False
     batch_iterations: int = 300
     seed: int = 0
+    backend: Backend = "auto"
 
     def gbp_config(self) -> GBPConfig:
         reg = {"bounded": Regulariser(), "paper": Regulariser.paper(), "off": Regulariser.off()}[self.regulariser]
         return GBPConfig(regulariser=reg, dropout_internal=self.dropout_internal,
                          dropout_external=self.dropout_external, damping=self.damping,
-                         dcs_phi=self.dcs_phi, huber_k=self.huber_k, seed=self.seed)
+                         dcs_phi=self.dcs_phi, huber_k=self.huber_k, seed=self.seed, backend=self.backend)
 
 
 @dataclass
