@@ -19,3 +19,16 @@ def backend(request, monkeypatch):
         pytest.skip("numba is not installed (pip install 'swarmcal[fast]')")
     monkeypatch.setattr(kernels, "AVAILABLE", request.param == "numba")
     return request.param
+
+
+def pytest_sessionstart(session):
+    """Compile (or load from numba's cache) every kernel before any test starts robot processes,
+    so that no subprocess spends its time budget compiling."""
+    if kernels.AVAILABLE:
+        from swarmcal.robots import SolverConfig, Team
+        from swarmcal.sim import SimConfig, simulate
+
+        team = Team(simulate(SimConfig(robots=2, steps=1, seed=0)), SolverConfig())
+        for t in (0, 1):  # every factor type: priors, calibration, range-bearing, odometry
+            team.add_step(t)
+        team.iterate(1)
