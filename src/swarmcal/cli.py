@@ -385,7 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--listen", action="append", metavar="ENDPOINT", help="own endpoint, e.g. tcp/0.0.0.0:7447")
     s.add_argument("--start-delay", type=float, default=0.0, help="seconds to wait before starting the replay")
     s.add_argument("--partition", help="inject: comma-separated peer ids whose messages are ignored ...")
-    s.add_argument("--partition-seconds", type=float, default=0.0, help="... for this many seconds (then it heals)")
+    s.add_argument("--partition-seconds", type=float, default=0.0,
+                   help="... for this many seconds from the first one dropped (then it heals)")
     _add_deploy_args(s)
     _add_solver_args(s)
     s.set_defaults(func=cmd_robot)

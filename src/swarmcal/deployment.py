@@ -459,6 +459,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     time.sleep(cfg.start_delay)
     start = time.monotonic()
     node.blocked = set(cfg.partition)
+    cut_at = None  # the partition lasts partition_seconds from the first message it drops
     replay_end = start + (ds.steps + 1) / cfg.steps_per_second
     t_next = 0
     round_times = []
@@ -470,10 +471,12 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                 t_next += 1
             if t_next > ds.steps and now >= replay_end + cfg.settle_seconds:
                 break
-            if node.blocked and now >= start + cfg.partition_seconds:
+            if node.blocked and cut_at is not None and now >= cut_at + cfg.partition_seconds:
                 node.blocked = set()  # the partition heals
             r0 = time.perf_counter()
             for sender, payload in link.receive():
+                if cut_at is None and sender in node.blocked:
+                    cut_at = time.monotonic()
                 node.receive(sender, payload)
             if node.steps_added:
                 node.iterate()
