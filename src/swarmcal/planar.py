@@ -82,6 +82,15 @@ variables of step ``k - W`` (``T_WB``, ``T_WS``, ``t_WM`` of every robot) are ma
 kept neighbours' unary priors). ``window=None`` keeps the whole graph. Outputs: ``poses``,
 the estimate of each step right after its own iterations (the filter output), and
 ``poses_lagged``, its estimate when it leaves the window (fixed-lag smoother, lag ``W``).
+
+Each step gets ``iters_per_step`` iterations, then more until converged: until an iteration
+moves no pose ``T_WB`` by ``converge_tol`` (0.03) of its standard deviation or more, at most
+``max_iters_per_step`` in all. A fixed count leaves the window unconverged exactly when it
+matters: after a robot has driven blind and sees landmarks again, the whole window must
+move by tens of cm, the Huber-weighted factors pull it there over many iterations, and
+the oldest steps leave the window, their messages folded into the priors, before they
+arrive (dataset 6: 10 iterations a step left the oldest pose 1.3 cm median, up to 30 cm,
+from the window's own fixed point). Most steps stop within 30 iterations.
 """
 
 from __future__ import annotations
@@ -136,8 +145,9 @@ class PlanarConfig:
     """Settings of the MR.CLAM solve (defaults: paper schedule, fitted noise, Huber, W = 30).
 
     * ``subsample`` (s) step period; ``window`` steps kept (None: the whole graph);
-      ``iters_per_step`` GBP iterations after each step (10: 20 and 30 gave the same ATE on
-      dataset 6 within the seed spread, at 2-3x the time);
+      ``iters_per_step`` GBP iterations after each step at least, then more until converged
+      (``converge_tol``), ``max_iters_per_step`` in all (module docstring, "Sliding window");
+      ``max_iters_per_step <= iters_per_step`` is the fixed schedule;
     * ``noise`` "fitted" | "paper" (module docstring), ``range_sigma`` / ``bearing_sigma_deg``
       overriding the paper's range-bearing sigmas, ``fit_seconds`` / ``fit_holdout`` /
       ``fit_correlation`` the fit's pilot length, held-out fraction and correlation inflation;
@@ -155,6 +165,8 @@ class PlanarConfig:
     subsample: float = 1.0
     window: int | None = 30
     iters_per_step: int = 10
+    max_iters_per_step: int = 100
+    converge_tol: float = 0.03
     noise: NoiseMode = "fitted"
     robust: RobustKernel = "huber"
     calibrate: bool = True
@@ -729,9 +741,22 @@ class PlanarTeam:
             setattr(self, attr, np.where(table >= 0, m[np.maximum(table, 0)], -1))
         self.oldest = k + 1
 
-    def iterate(self, n: int) -> None:
+    def iterate(self, n: int, most: int = 0, tol: float = 0.0) -> int:
+        """``n`` GBP iterations, then more, up to ``most`` in all, until an iteration moves no
+        ``T_WB`` by ``tol`` or more of its belief's standard deviations (``sqrt(d^T Lambda d)``,
+        ``d (3,)`` the step in the tangent at the old value). Returns the iterations run."""
         for _ in range(n):
             self.graph.iterate(self.comm)
+        st = self.graph.stores["T_WB"]
+        done = n
+        while done < most:
+            before = st.values[: st.n].copy()
+            self.graph.iterate(self.comm)
+            done += 1
+            d = SE2.minus(st.values[: st.n], before)
+            if np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d).max(initial=0.0) < tol * tol:
+                break
+        return done
 
     def calibration(self) -> tuple[np.ndarray, np.ndarray]:
         s = self.graph.stores
@@ -836,7 +861,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
     wrap = progress or (lambda it, total, desc: it)
     poses = np.full((N, K, 3), np.nan)
     lagged = np.full((N, K, 3), np.nan)
-    step_time, rss = np.zeros(K), np.zeros(K)
+    step_time, rss, iters = np.zeros(K), np.zeros(K), np.zeros(K, dtype=np.int64)
     start = time.perf_counter()
     for k in wrap(range(K), K, f"{problem.name}"):
         t0 = time.perf_counter()
@@ -844,7 +869,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
             lagged[:, k - W] = team.pose(k - W)
             team.marginalise_step(k - W)
         team.add_step(k)
-        team.iterate(config.iters_per_step)
+        iters[k] = team.iterate(config.iters_per_step, config.max_iters_per_step, config.converge_tol)
         poses[:, k] = team.pose(k)
         step_time[k] = time.perf_counter() - t0
         rss[k] = _rss_mib()
@@ -863,6 +888,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         "solver": "gbp", "window": W, "steps": K, "iterations": int(team.graph.iterations),
         "wall_time_s": wall, "step_time_s_mean": float(step_time.mean()),
         "step_time_s_max": float(step_time.max()), "step_time_s": step_time, "rss_mib": rss,
+        "iterations_per_step": iters, "iterations_per_step_mean": float(iters.mean()),
+        "iterations_per_step_max": int(iters.max()),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "variables_final": int(sum(s.n for s in team.graph.stores.values())),
         "factors_final": int(sum(b.n for b in team.graph.batches.values())),
@@ -1039,7 +1066,7 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
         lines.append(",".join([str(k)] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i])]))
     path.write_text("\n".join(lines) + "\n")
     paths.append(path)
-    stats = {k: v for k, v in result.stats.items() if k not in ("step_time_s", "rss_mib")}
+    stats = {k: v for k, v in result.stats.items() if k not in ("step_time_s", "rss_mib", "iterations_per_step")}
     if "rss_mib" in result.stats:
         rss = np.asarray(result.stats["rss_mib"])
         stats["rss_mib_first_last"] = [float(rss[0]), float(rss[-1])] if len(rss) else []
