@@ -15,19 +15,21 @@ from conftest import MRCLAM
 DATASET6 = MRCLAM / "MRCLAM_Dataset6"
 pytestmark = pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")
 
-FLAGS = ["--duration", "20", "--window", "5", "--iters-per-step", "3", "--noise", "paper", "--range-sigma", "0.2",
-         "--bearing-sigma-deg", "3", "--robust", "dcs", "--dropout", "0.1", "--no-calib", "--no-plot", "--quiet"]
+FLAGS = ["--duration", "20", "--window", "5", "--iters-per-step", "3", "--max-iters-per-step", "3", "--noise", "paper",
+         "--range-sigma", "0.2", "--bearing-sigma-deg", "3", "--robust", "dcs", "--dropout", "0.1", "--no-calib",
+         "--no-plot", "--quiet"]
 
 
 def test_mrclam_options_take_effect(tmp_path, capsys):
     filt, lag = tmp_path / "filter", tmp_path / "lagged"
     assert main(["mrclam", str(DATASET6), "--out", str(filt), *FLAGS]) == 0
     assert main(["mrclam", str(DATASET6), "--out", str(lag), "--lagged", *FLAGS]) == 0
-    assert "fixed-lag output" in capsys.readouterr().out
+    assert "written: fixed-lag" in capsys.readouterr().out
     docs = [json.loads((d / "metrics.json").read_text()) for d in (filt, lag)]
     for doc in docs:
         s = doc["settings"]
         assert (s["window"], s["iters_per_step"], s["noise"], s["robust"]) == (5, 3, "paper", "dcs")
+        assert s["max_iters_per_step"] == 3
         assert s["dropout_internal"] == s["dropout_external"] == 0.1 and s["calibrate"] is False
         np.testing.assert_allclose(doc["range_bearing_sigma"], [[0.2, math.radians(3.0)]] * 5)
         assert doc["stats"]["steps"] == 21 and doc["stats"]["iterations"] == 21 * 3
@@ -39,7 +41,7 @@ def test_mrclam_options_take_effect(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args", [["--iters-per-step", "0"], ["--dropout", "1"], ["--duration", "-1"],
-                                  ["--range-sigma", "0"]])
+                                  ["--range-sigma", "0"], ["--converge-tol", "-1"]])
 def test_mrclam_bad_options_are_clear_errors(tmp_path, capsys, args):
     assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "e"), *args]) == 2
     assert f"{args[0]} must be" in capsys.readouterr().err

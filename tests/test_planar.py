@@ -278,6 +278,23 @@ def test_sliding_window_is_bounded_and_accurate():
     assert np.abs(res.T_BS).max() < 0.02 and np.abs(res.t_BM).max() < 0.02
 
 
+def test_iterations_continue_until_converged():
+    """``iterate(n, most, tol)``: ``n`` at least, ``most`` at most, stopping at the first iteration that moves
+    no pose by ``tol`` standard deviations; the solve records the count of every step."""
+    log = synthetic_log(duration=10.0)
+    cfg = _fast(window=4, iters_per_step=2, max_iters_per_step=60, converge_tol=1e-3)
+    team = PlanarTeam(prepare(log, cfg), cfg, NoiseModel.paper(3))
+    for k in range(5):
+        team.add_step(k)
+    assert team.iterate(2) == 2
+    assert team.iterate(2, 7, 0.0) == 7
+    assert team.iterate(2, 60, 1e9) == 3
+    res = solve_mrclam(log, cfg)
+    n = res.stats["iterations_per_step"]
+    assert n.sum() == res.stats["iterations"] and n.min() >= 2 and n.max() <= 60
+    assert n.max() > 2 and n.min() < 60
+
+
 def test_write_estimate(tmp_path):
     log = synthetic_log(duration=8.0)
     res = solve_mrclam(log, _fast(window=4, noise="fitted", fit_seconds=4.0))

@@ -8,6 +8,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,9 @@ from swarmcal.mrclam import MrclamError
 from swarmcal.io import DatasetError, read_dataset, read_estimate, write_dataset, write_estimate
 from swarmcal.progress import progress
 from swarmcal.sim import SimConfig, simulate
+
+if TYPE_CHECKING:
+    from swarmcal.planar import PlanarConfig
 
 
 class CliError(Exception):
@@ -276,12 +280,13 @@ def cmd_keys(a: argparse.Namespace) -> int:
 
 
 # -- MR.CLAM -------------------------------------------------------------------------------
-def _planar_config(a: argparse.Namespace):
+def _planar_config(a: argparse.Namespace) -> PlanarConfig:
     """The :class:`~swarmcal.planar.PlanarConfig` of ``swarmcal mrclam``'s options (checked)."""
     from swarmcal.planar import PlanarConfig
 
     checks = (("window", a.window >= 0, "at least 0"), ("subsample", a.subsample > 0, "positive"),
               ("iters-per-step", a.iters_per_step >= 1, "at least 1"),
+              ("converge-tol", a.converge_tol >= 0, "at least 0"),
               ("duration", a.duration is None or a.duration > 0, "positive"),
               ("range-sigma", a.range_sigma is None or a.range_sigma > 0, "positive"),
               ("bearing-sigma-deg", a.bearing_sigma_deg is None or a.bearing_sigma_deg > 0, "positive"),
@@ -293,6 +298,7 @@ def _planar_config(a: argparse.Namespace):
     return PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
                         calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
                         landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
+                        max_iters_per_step=a.max_iters_per_step, converge_tol=a.converge_tol,
                         range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg,
                         dropout_internal=a.dropout, dropout_external=a.dropout, comm_failure=a.comm_failure,
                         comm_range=a.comm_range)
@@ -317,11 +323,9 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
     print(f"{log.name}: {stats.get('steps', '?')} steps in {stats['wall_time_s']:.1f} s -> {a.out}")
     if result.metrics:
         m = result.metrics
-        key = "lagged_ate_m" if a.lagged else "ate_m"
         per_robot = ", ".join(f"Robot{k} {v:.3f}" for k, v in zip(result.robots, m["ate_m_per_robot"]))
-        print(f"RMSE ATE {m[key]:.4f} m ({'fixed-lag' if a.lagged else 'filter'} output; "
-              f"{'filter' if a.lagged else 'fixed-lag'} {m['ate_m' if a.lagged else 'lagged_ate_m']:.4f} m)")
-        print(f"filter RMSE ATE per robot: {per_robot}")
+        print(f"RMSE ATE: filter {m['ate_m']:.4f} m (per robot: {per_robot}), fixed-lag {m['lagged_ate_m']:.4f} m; "
+              f"written: {'fixed-lag' if a.lagged else 'filter'}")
     else:
         print("no ground truth: unscored")
     for p in paths:
@@ -454,7 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
                    help="solver step, s (default %(default)s)")
     g.add_argument("--iters-per-step", type=int, default=d.iters_per_step, metavar="K",
-                   help="GBP iterations per step (default %(default)s)")
+                   help="GBP iterations after each step, at least (default %(default)s)")
+    g.add_argument("--max-iters-per-step", type=int, default=d.max_iters_per_step, metavar="K",
+                   help="... then more until converged, at most this many in all (default %(default)s; "
+                        "at most --iters-per-step: a fixed count)")
+    g.add_argument("--converge-tol", type=float, default=d.converge_tol, metavar="X",
+                   help="converged: no pose moved by X of its standard deviation or more in an iteration "
+                        "(default %(default)s)")
     g.add_argument("--dropout", type=float, default=d.dropout_internal, metavar="P",
                    help="fraction of messages not updated in an iteration (default %(default)s)")
     g.add_argument("--comm-failure", type=float, default=d.comm_failure, metavar="P",

@@ -85,12 +85,14 @@ the estimate of each step right after its own iterations (the filter output), an
 
 Each step gets ``iters_per_step`` iterations, then more until converged: until an iteration
 moves no pose ``T_WB`` by ``converge_tol`` (0.03) of its standard deviation or more, at most
-``max_iters_per_step`` in all. A fixed count leaves the window unconverged exactly when it
-matters: after a robot has driven blind and sees landmarks again, the whole window must
-move by tens of cm, the Huber-weighted factors pull it there over many iterations, and
-the oldest steps leave the window, their messages folded into the priors, before they
-arrive (dataset 6: 10 iterations a step left the oldest pose 1.3 cm median, up to 30 cm,
-from the window's own fixed point). Most steps stop within 30 iterations.
+``max_iters_per_step`` in all. A fixed count leaves the window short of its fixed point
+where it matters most: when a robot that has seen few landmarks for a while sees them
+again, the whole window must move by tens of cm, which takes many iterations, and its
+oldest steps leave the window (their messages folded into the priors) before they get
+there. On dataset 6 (seed 0) 10 iterations a step left the oldest pose 1.3 cm (median),
+up to 30 cm, from the fixed point of its window, and the fixed-lag ATE 3% above iterating
+to convergence; the convergence test takes 30 iterations a step on average there
+(median 26, 1% of the steps at the cap of 100).
 """
 
 from __future__ import annotations
@@ -727,8 +729,9 @@ class PlanarTeam:
         gt = self.p.groundtruth[:, k, :2]
         return np.where(np.isfinite(gt), gt, est)
 
-    def marginalise_step(self, k: int) -> None:
-        """Marginalise the variables of step ``k`` (every robot) and remap the index tables."""
+    def marginalise_step(self, k: int) -> dict[str, np.ndarray]:
+        """Marginalise the variables of step ``k`` (every robot) and remap the index tables; returns
+        :meth:`FactorGraph.marginalise`'s remaps (per store, old index -> new, -1 removed)."""
         remap = self.graph.marginalise({"T_WB": self.wb[:, k].copy(), "T_WS": self.ws[:, k].copy(),
                                         "t_WM": self.wm[:, k].copy()})
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
@@ -740,6 +743,7 @@ class PlanarTeam:
             table = getattr(self, attr)
             setattr(self, attr, np.where(table >= 0, m[np.maximum(table, 0)], -1))
         self.oldest = k + 1
+        return remap
 
     def iterate(self, n: int, most: int = 0, tol: float = 0.0) -> int:
         """``n`` GBP iterations, then more, up to ``most`` in all, until an iteration moves no
