@@ -323,9 +323,10 @@ needs_data = pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not
 def test_dataset6_slice_end_to_end():
     """The first 60 s of dataset 6 with the default (fitted) noise, pilot on the same 60 s.
 
-    Measured (seeds 0-2): filter ATE 0.119-0.125 m, fixed-lag 0.089-0.093 m, dead reckoning
-    0.342 m, batch LM on the same factors 0.091-0.100 m (fixed-lag / LM = 0.92-0.98). The
-    bounds leave ~20% margin: filter below 0.45 x dead reckoning, fixed-lag within 15% of LM.
+    Measured (seeds 0-2, iterating each step to convergence): filter ATE 0.117-0.123 m,
+    fixed-lag 0.094-0.105 m, dead reckoning 0.342 m, batch LM on the same factors 0.092-0.106 m
+    (fixed-lag / LM = 1.00-1.02). The bounds leave a margin: filter below 0.45 x dead
+    reckoning, fixed-lag below 0.35 x dead reckoning and within 15% of LM.
     """
     log = read_mrclam(DATASET6)
     cfg = PlanarConfig(fit_seconds=60.0)
