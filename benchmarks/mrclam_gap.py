@@ -166,21 +166,20 @@ def main() -> None:
     cfg = PlanarConfig(calibrate=not a.no_calib, seed=a.seed, noise=a.noise, window=a.window)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
-    gt = problem.groundtruth
     ate = {}
-    for name, solve in (("gbp-fixed", lambda: solve_problem(problem, replace(cfg, max_iters_per_step=0), noise)),
-                        ("gbp", lambda: solve_problem(problem, cfg, noise))):
+
+    def report(name: str, lagged: float, start: float, **extra) -> None:
+        ate[name] = lagged
+        print(json.dumps({"solve": name, "lagged_ate_m": round(lagged, 4),
+                          "wall_s": round(time.perf_counter() - start, 1), **extra}), flush=True)
+
+    for name, c in (("gbp-fixed", replace(cfg, max_iters_per_step=0)), ("gbp", cfg)):
         t = time.perf_counter()
-        res = solve()
-        ate[name] = res.metrics["lagged_ate_m"]
-        print(json.dumps({"solve": name, "lagged_ate_m": round(ate[name], 4), "wall_s": round(time.perf_counter() - t, 1),
-                          "iterations_per_step": round(res.stats["iterations_per_step_mean"], 1)}), flush=True)
-        if name == "gbp":
-            gbp = res
+        gbp = solve_problem(problem, c, noise)
+        report(name, gbp.metrics["lagged_ate_m"], t,
+               iterations_per_step=round(gbp.stats["iterations_per_step_mean"], 1))
     t = time.perf_counter()
-    ate["exact-fixed-lag"] = trajectory_errors(exact_fixed_lag(problem, cfg, noise), gt)["ate_m"]
-    print(json.dumps({"solve": "exact-fixed-lag", "lagged_ate_m": round(ate["exact-fixed-lag"], 4),
-                      "wall_s": round(time.perf_counter() - t, 1)}), flush=True)
+    report("exact-fixed-lag", trajectory_errors(exact_fixed_lag(problem, cfg, noise), problem.groundtruth)["ate_m"], t)
     lm = batch_reference(log, cfg, initial=gbp, noise=noise, max_iterations=300)
     ate["batch"] = lm.metrics["ate_m"]
     print(json.dumps({"solve": "batch", "ate_m": round(ate["batch"], 4), "wall_s": round(lm.stats["wall_time_s"], 1),
