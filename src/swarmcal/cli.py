@@ -195,7 +195,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         raise CliError(f"--seeds must be at least 1, got {a.seeds}")
     opts = experiments.Options(out=Path(a.out), seeds=a.seeds, jobs=a.jobs, quick=a.quick, robots=a.robots,
                                steps=a.steps, show_progress=not a.quiet,
-                               data=[Path(d) for d in a.data] if a.data else None)
+                               data=[Path(d) for d in a.data] if a.data else None, reference=a.reference)
     try:
         experiments.run(a.name, opts)
     except ValueError as exc:
@@ -376,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--robots", type=int, help="override the number of robots")
     s.add_argument("--steps", type=int, help="override the number of motions")
     s.add_argument("--data", nargs="+", metavar="DIR", help="mrclam: MRCLAM_DatasetN folders")
+    s.add_argument("--reference", action="store_true",
+                   help="mrclam: also solve every run by centralised batch LM and report the fixed-lag / batch ratio")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_experiment)
 

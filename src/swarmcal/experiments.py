@@ -38,6 +38,7 @@ class Options:
     steps: int | None = None
     show_progress: bool = True
     data: list[Path] | None = None
+    reference: bool = False
 
 
 # -- running a grid ------------------------------------------------------------------------
@@ -330,7 +331,7 @@ def mrclam(opts: Options) -> list[dict]:
     for noise in ("paper", "fitted"):
         cfg = PlanarConfig(noise=noise, window=10 if opts.quick else 30)
         runs = table2([str(d) for d in opts.data], seeds=seeds, config=cfg, jobs=opts.jobs, steps=steps,
-                      progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))
+                      reference=opts.reference, progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))
         rows += [dict(r, noise_model=noise) for r in table2_summary(runs)]
     rows = [{k: (float("nan") if v == "unscored" else v) for k, v in r.items() if not isinstance(v, (list, dict))}
             for r in rows]  # datasets without ground truth print as nan
@@ -338,7 +339,8 @@ def mrclam(opts: Options) -> list[dict]:
     keys = ("noise_model", "dataset", "noise", "auto_calib")
     for r in rows:
         r["dataset"] = Path(str(r["dataset"])).name
-    _print_table(rows, keys, tuple(m for m in ("ate_m", "are_deg", "T_BS_ate_m", "t_BM_ate_m") if m in rows[0]))
+    _print_table(rows, keys, tuple(m for m in ("ate_m", "lagged_ate_m", "are_deg", "T_BS_ate_m", "t_BM_ate_m",
+                                               "batch_ate_m", "lagged_over_batch") if m in rows[0]))
     return rows
 
 

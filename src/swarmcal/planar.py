@@ -1135,6 +1135,10 @@ def _table2_task(job: dict) -> dict:
                    T_BS_ate_m=m["T_BS_ate_m"], T_BS_are_deg=m["T_BS_are_deg"], t_BM_ate_m=m["t_BM_ate_m"])
         for k, a in zip(res.robots, m["ate_m_per_robot"]):
             row[f"ate_m_robot{k}"] = a
+        if job.get("reference"):
+            lm = batch_reference(log, cfg, steps=job.get("steps"), initial=res, max_iterations=300)
+            row.update(batch_ate_m=lm.metrics["ate_m"], batch_wall_time_s=lm.stats["wall_time_s"],
+                       lagged_over_batch=m["lagged_ate_m"] / lm.metrics["ate_m"])
     else:
         row["ate_m"] = "unscored"
     return row
@@ -1142,7 +1146,7 @@ def _table2_task(job: dict) -> dict:
 
 def table2(dataset_dirs: list[str | os.PathLike], seeds: int = 10, config: PlanarConfig | None = None,
            jobs: int = 1, noise_off_seeds: int | None = None, steps: int | None = None,
-           progress: Callable | None = None) -> list[dict]:
+           progress: Callable | None = None, reference: bool = False) -> list[dict]:
     """The paper's Table II protocol: (calibration noise off/on) x (auto-calibration off/on).
 
     Every combination runs on every dataset in ``dataset_dirs`` (read with
@@ -1151,7 +1155,9 @@ def table2(dataset_dirs: list[str | os.PathLike], seeds: int = 10, config: Plana
     ``seeds``). Datasets without ground truth run and report ``ate_m = "unscored"``.
     ``config`` is the base configuration (default :class:`PlanarConfig`; the paper's noise is
     ``noise="paper"``). Returns one row per run (see :func:`table2_summary` for the means);
-    ``jobs`` > 1 runs them in processes.
+    ``jobs`` > 1 runs them in processes. ``reference``: also solve each scored run's factors by
+    centralised batch LM (:func:`batch_reference`, from the run's result) and report
+    ``batch_ate_m`` and ``lagged_over_batch`` (fixed-lag ATE over the batch solve's).
     """
     base = config or PlanarConfig()
     work = []
@@ -1161,7 +1167,7 @@ def table2(dataset_dirs: list[str | os.PathLike], seeds: int = 10, config: Plana
             for calibrate in (False, True):
                 for seed in range(n):
                     cfg = replace(base, calib_noise=noisy, calibrate=calibrate, seed=seed)
-                    work.append({"dataset": str(d), "config": asdict(cfg), "steps": steps})
+                    work.append({"dataset": str(d), "config": asdict(cfg), "steps": steps, "reference": reference})
     wrap = progress or (lambda it, total, desc: it)
     if jobs <= 1:
         return [_table2_task(j) for j in wrap(work, len(work), "table2")]
@@ -1180,7 +1186,10 @@ def table2_summary(rows: list[dict]) -> list[dict]:
         row = {"dataset": d, "noise": noise, "auto_calib": cal, "seeds": len(rs)}
         scored = [r for r in rs if r.get("scored")]
         if scored:
-            for m in ("ate_m", "are_deg", "lagged_ate_m", "T_BS_ate_m", "T_BS_are_deg", "t_BM_ate_m"):
+            for m in ("ate_m", "are_deg", "lagged_ate_m", "T_BS_ate_m", "T_BS_are_deg", "t_BM_ate_m",
+                      "batch_ate_m", "lagged_over_batch"):
+                if m not in scored[0]:
+                    continue
                 v = np.array([r[m] for r in scored], dtype=float)
                 row[m], row[m + "_std"] = float(v.mean()), float(v.std())
         else:
