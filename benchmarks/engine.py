@@ -5,18 +5,22 @@
 Builds the whole team graph of a simulated dataset (every step added), runs warm-up
 iterations, then times ``--iterations`` iterations. Prints a breakdown by factor batch
 and store, then one JSON line with ``iteration_ms``, ``factors``, ``variables``,
-``factor_updates_per_s`` and ``peak_rss_mb``.
+``factor_updates_per_s`` and ``peak_rss_mb``. ``--parts`` also times the parts of an
+iteration (linearisation, message kernels, moves, ...; the minimum over ``--iterations``
+more iterations of each).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import time
 from collections import defaultdict
 
-from swarmcal.gbp import FactorGraph
+from swarmcal import kernels
+from swarmcal.gbp import FactorBatch, FactorGraph, VariableStore
 from swarmcal.robots import SolverConfig, Team
 from swarmcal.sim import SimConfig, simulate
 
@@ -42,6 +46,62 @@ def profile_iteration(graph: FactorGraph, mask) -> dict[str, float]:
     return t
 
 
+#: the parts of an iteration timed by ``--parts``: (owner, attribute) of the function, as named
+PARTS = {
+    "factor updates": (FactorGraph, "_factor_update"),
+    "  linearisation": (FactorBatch, "_linearise_into"),
+    "  message kernels": (kernels, "factor_messages"),
+    "  moves (re-expression)": (kernels, "moves"),
+    "variable updates": (FactorGraph, "_variable_update"),
+    "  shifts": (VariableStore, "shift"),
+    "variable-to-factor messages": (FactorGraph, "_send_v2f"),
+}
+REST = "  rest (dropout draws, energies, robust weights, regulariser)"
+
+
+@contextlib.contextmanager
+def timing_parts(spent: dict[str, float]):
+    """Wrap the functions of ``PARTS`` (those that exist) so that calls add their wall time to ``spent[name]``."""
+    originals = {name: (owner, attr, getattr(owner, attr)) for name, (owner, attr) in PARTS.items()
+                 if hasattr(owner, attr)}
+
+    def timed(name, f):
+        def wrapper(*args, **kwargs):
+            s = time.perf_counter()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                spent[name] += time.perf_counter() - s
+        return wrapper
+
+    for name, (owner, attr, f) in originals.items():
+        setattr(owner, attr, timed(name, f))
+    try:
+        yield
+    finally:
+        for owner, attr, f in originals.values():
+            setattr(owner, attr, f)
+
+
+def part_times(team: Team, iterations: int) -> dict[str, float]:
+    """Minimum seconds per iteration of the whole and of each part of ``PARTS`` over ``iterations``, with
+    the rest of the factor updates (``REST``) after their timed parts."""
+    best: dict[str, float] = defaultdict(lambda: float("inf"))
+    for _ in range(iterations):
+        spent: dict[str, float] = defaultdict(float)
+        with timing_parts(spent):
+            s = time.perf_counter()
+            team.iterate(1)
+            spent["iteration"] = time.perf_counter() - s
+        for name in ("iteration", *PARTS):
+            best[name] = min(best[name], spent[name])
+    names = list(best)
+    best[REST] = best["factor updates"] - sum(best[n] for n in names[names.index("factor updates") + 1:
+                                                                        names.index("variable updates")])
+    names.insert(names.index("variable updates"), REST)
+    return {name: best[name] for name in names}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", type=int, default=64)
@@ -50,6 +110,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", choices=["auto", "numba", "numpy"], default="auto",
                    help="GBP backend (auto: numba when installed)")
+    p.add_argument("--parts", action="store_true", help="also time the parts of an iteration")
     a = p.parse_args()
 
     t0 = time.perf_counter()
@@ -69,6 +130,9 @@ def main() -> None:
     for name, sec in sorted(breakdown.items(), key=lambda kv: -kv[1]):
         print(f"{name:40s} {1e3 * sec:8.2f} ms")
     print(f"build {build_s:.2f} s; {n_factors} factors, {n_vars} variables")
+    if a.parts:
+        for name, sec in part_times(team, a.iterations).items():
+            print(f"part {name:62s} {1e3 * sec:8.2f} ms")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({
         "robots": a.robots, "steps": a.steps, "backend": "numba" if g.compiled else "numpy",

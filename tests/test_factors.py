@@ -10,6 +10,7 @@ import pytest
 
 from swarmcal.factors import (
     Between,
+    CalibratedBetween,
     Factor,
     MarkerCalibration,
     Prior,
@@ -91,6 +92,18 @@ def _between(G) -> Case:
     return build
 
 
+def _calibrated_between(G) -> Case:
+    def build(rng, scale):
+        Xa, Xb, c = _states(G, rng), _states(G, rng), 0.3 * rng.standard_normal((B, 2))
+        factor = CalibratedBetween(G, 2)
+        grad = rng.standard_normal((B, G.tangent_dim, 2))
+        z0 = G.compose(G.plus(G.compose(G.inverse(Xa), Xb), _noise(G, rng, scale)),
+                       G.exp(-(grad @ c[..., None])[..., 0]))
+        return factor, (Xa, Xb, c), factor.pack(z0, grad)
+
+    return build
+
+
 def _sensor_calibration(G) -> Case:
     def build(rng, scale):
         T_WB, T_BS = _states(G, rng), _states(G, rng)
@@ -135,6 +148,7 @@ def _four_variable(dim: int) -> Case:
 CASES: dict[str, Case] = {
     **{f"prior_{G!r}": _prior(G) for G in (SE3, SE2, SO3, SO2, Rn(3), Rn(2))},
     **{f"between_{G!r}": _between(G) for G in (SE3, SE2)},
+    **{f"calibrated_between_{G!r}": _calibrated_between(G) for G in (SE3, SE2)},
     **{f"sensor_calibration_{G!r}": _sensor_calibration(G) for G in (SE3, SE2)},
     **{f"marker_calibration_{d}d": _marker_calibration(d) for d in (3, 2)},
     **{f"range_bearing_{d}d": _range_bearing(d) for d in (3, 2)},

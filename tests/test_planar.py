@@ -13,7 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from swarmcal.lie import wrap_angle
+from swarmcal.lie import SE2, wrap_angle
 from swarmcal.mrclam import GroundTruth, Landmarks, Measurements, MrclamLog, Odometry, RobotLog, read_mrclam
 from swarmcal.planar import (
     CALIBRATION_NOISE,
@@ -29,6 +29,7 @@ from swarmcal.planar import (
     fit_pose_2d,
     landmark_start,
     motion_between,
+    odometry_gradient,
     PlanarProblem,
     prepare,
     shift_to_step,
@@ -173,7 +174,7 @@ def _residual_problem(errors: np.ndarray) -> tuple[PlanarProblem, object]:
                      is_robot=np.zeros(K, dtype=bool), target=np.zeros(K, dtype=np.int64), z=z, z_raw=z,
                      delta_target=np.zeros((K, 3)))
     problem = PlanarProblem(name="r", robots=[1], times=np.arange(K, dtype=float), odometry=np.zeros((1, K - 1, 3)),
-                            groundtruth=np.zeros((1, K, 3)), landmark_subjects=np.array([6]),
+                            odometry_gradient=np.zeros((1, K - 1, 3, 2)), commands=[], groundtruth=np.zeros((1, K, 3)), landmark_subjects=np.array([6]),
                             landmark_positions=np.array([[3.0, 0.0]]), landmark_std=np.full((1, 2), 1e-4),
                             T_BS0=np.zeros((1, 3)), t_BM0=np.zeros((1, 2)), start=np.zeros((1, 3)),
                             start_sigma=np.ones((1, 2)), start_source=["groundtruth"], detections=det, skipped={})
@@ -276,6 +277,41 @@ def test_sliding_window_is_bounded_and_accurate():
     assert res.metrics["ate_m"] < 0.02 and res.metrics["lagged_ate_m"] < 0.02
     assert np.isfinite(res.poses).all() and np.isfinite(res.poses_lagged).all()
     assert np.abs(res.T_BS).max() < 0.02 and np.abs(res.t_BM).max() < 0.02
+
+
+def _biased_commands(log: MrclamLog, delay: float, turn_scale: float) -> MrclamLog:
+    """``log`` with commands stamped ``delay`` s early that command ``1 / turn_scale`` of the true turning."""
+    robots = {k: replace(r, odometry=Odometry(t=r.odometry.t - delay, v=r.odometry.v, w=r.odometry.w / turn_scale))
+              for k, r in log.robots.items()}
+    return replace(log, robots=robots)
+
+
+def test_odometry_gradient_matches_the_integrated_motion():
+    """``z(c) ~= z0 Exp(G c)`` to first order for the command delay and turn-rate scale."""
+    odom = synthetic_log(duration=12.0).robots[1].odometry
+    times = odom.t[0] + 0.5 + np.arange(10.0)
+    G = odometry_gradient(odom, times)
+    z0 = SE2.from_xytheta(motion_between(odom, times[:-1], times[1:]))
+    for c in ([0.02, 0.0], [0.0, 0.01]):
+        moved = Odometry(t=odom.t + c[0], v=odom.v, w=odom.w * math.exp(c[1]))
+        z = SE2.from_xytheta(motion_between(moved, times[:-1], times[1:]))
+        np.testing.assert_allclose(SE2.minus(z, z0), G @ np.array(c), atol=2e-4)
+
+
+def test_odometry_calibration_recovers_delay_and_turn_scale():
+    """Commands 0.2 s early and 18% too much turning: the odometry calibration finds both and
+    the trajectory error falls to that of exact commands."""
+    log = synthetic_log(duration=40.0)
+    biased = _biased_commands(log, 0.2, 0.85)
+    cfg = _fast(window=None, calibrate=False)
+    exact = solve_mrclam(log, cfg).metrics["ate_m"]
+    plain = solve_mrclam(biased, cfg).metrics["ate_m"]
+    res = solve_mrclam(biased, replace(cfg, odometry_calibration=True))
+    est = np.array(res.stats["odometry_delay_s_turn_scale"])
+    np.testing.assert_allclose(est[:, 0], 0.2, atol=0.05)
+    np.testing.assert_allclose(est[:, 1], 0.85, atol=0.03)
+    assert res.metrics["ate_m"] < 0.5 * plain and res.metrics["ate_m"] < 2 * exact + 0.005
+    assert np.isnan(solve_mrclam(log, replace(cfg, window=5)).stats["odometry_delay_s_turn_scale"]).all()
 
 
 def test_iterations_continue_until_converged():

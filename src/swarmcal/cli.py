@@ -296,7 +296,7 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
         if not ok:
             raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
     return PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
-                        calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
+                        odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
                         landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
                         max_iters_per_step=a.max_iters_per_step, converge_tol=a.converge_tol,
                         range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg,
@@ -440,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-calib", action="store_true", help="hold the calibration at the (noisy) guess")
     g.add_argument("--calib-noise", action="store_true",
                    help="perturb the calibration guess by 0.05 m / 10 deg (seeded), the paper's uncalibrated mode")
+    g.add_argument("--odometry-calib", action="store_true",
+                   help="also estimate each robot's velocity-command delay and turn-rate scale (beyond the paper)")
     g.add_argument("--noise", choices=["fitted", "paper"], default=d.noise,
                    help="range-bearing sigmas: fitted to the data by a pilot solve (default) or the paper's "
                         "0.08 m / 2 deg")

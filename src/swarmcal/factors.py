@@ -261,6 +261,51 @@ class Between(_MeasuredOnGroup):
 
 
 @dataclasses.dataclass(frozen=True)
+class CalibratedBetween(Factor):
+    """Relative motion whose measurement depends on ``params`` calibration parameters to first order.
+
+    Slots ``(T_WB(t-1), T_WB(t), c)`` with ``c`` in R^p; measurement ``(B, q + d p)``: the motion
+    ``z0`` at ``c = 0`` (``group.param_shape`` flattened, ``q`` values), then ``G (d, p)`` row-major
+    (``d`` the tangent dimension); ``z(c) = z0 Exp(G c)`` and ``r = Log(z(c)^-1 T_WB(t-1)^-1 T_WB(t))``.
+    For odometry integrated from velocity commands, ``c`` holds the commands' delay and the log of
+    their turn-rate scale and ``G`` the derivative of the integrated motion
+    (:func:`swarmcal.planar.odometry_gradient`).
+    """
+
+    group: Group
+    params: int
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return (self.group, self.group, Rn(self.params))
+
+    @property
+    def residual_dim(self) -> int:
+        return self.group.tangent_dim
+
+    @property
+    def measurement_shape(self) -> tuple[int, ...]:
+        return (int(np.prod(self.group.param_shape)) + self.group.tangent_dim * self.params,)
+
+    def pack(self, z0: Array, G: Array) -> Array:
+        """Measurements ``(B, q + d p)`` from motions ``z0 (B, *param_shape)`` and ``G (B, d, p)``."""
+        B = len(z0)
+        return np.concatenate([np.reshape(z0, (B, -1)), np.reshape(G, (B, -1))], axis=1)
+
+    def _evaluate(self, values, measurement, jacobians):
+        grp, (Xa, Xb, c) = self.group, values
+        q = int(np.prod(grp.param_shape))
+        z0 = measurement[..., :q].reshape(measurement.shape[:-1] + tuple(grp.param_shape))
+        G = measurement[..., q:].reshape(measurement.shape[:-1] + (grp.tangent_dim, self.params))
+        tau = (G @ c[..., None])[..., 0]
+        r, J = Between(grp)._evaluate((Xa, Xb), grp.compose(z0, grp.exp(tau)), jacobians)
+        if not jacobians:
+            return r, None
+        # z(c + e) = z(c) Exp(Jr(G c) G e) and Log(Exp(-u) Exp(r)) = r - Jl^-1(r) u to first order
+        return r, J + [-grp.jl_inv(r) @ grp.jr(tau) @ G]
+
+
+@dataclasses.dataclass(frozen=True)
 class SensorCalibration(Factor):
     """Sensor calibration relation (the paper's l_c): ``T_WS = T_WB T_BS``.
 

@@ -260,8 +260,14 @@ class VariableStore:
             a[:k] = a[: self.n][keep]
         self.n = k
 
-    def shift(self, idx: np.ndarray, delta: np.ndarray) -> None:
-        """Move variables ``idx`` by ``delta (k, d)``: values ``X <- X (+) delta``; priors and beliefs follow."""
+    def shift(self, idx: np.ndarray, delta: np.ndarray, compiled: bool = False) -> None:
+        """Move variables ``idx`` by ``delta (k, d)``: values ``X <- X (+) delta``; priors and beliefs follow.
+        ``compiled``: by :func:`kernels.shift` where the group has a compiled ``plus``."""
+        kind = kernels.group_kind(self.group) if compiled else None
+        if kind is not None:
+            kernels.shift(kind, self.values.reshape(len(self.values), -1), idx, delta, self.prior_eta,
+                          self.prior_lam, self.belief_eta, self.belief_lam)
+            return
         self.values[idx] = self.group.plus(self.values[idx], delta)
         for eta, lam in ((self.prior_eta, self.prior_lam), (self.belief_eta, self.belief_lam)):
             lam_idx = lam[idx]
@@ -321,6 +327,8 @@ class FactorBatch:
                 v2f_eta=np.zeros((capacity, d)), v2f_lam=np.zeros((capacity, d, d)),
                 f2v_eta=np.zeros((capacity, d)), f2v_lam=np.zeros((capacity, d, d))))
         self.offsets = np.cumsum([0] + [s.dim for s in stores])
+        #: the factor type's compiled linearisation (:func:`kernels.linearisation`), if it has one
+        self.compiled_linearisation = kernels.linearisation(factor)
 
     def add(self, variables: list[np.ndarray], measurement: np.ndarray | None, sigma: np.ndarray,
             owner: np.ndarray | int, initial_lambda: float) -> np.ndarray:
@@ -388,15 +396,19 @@ class FactorBatch:
         J = np.concatenate(jac, axis=-1) * inv_sigma[..., None]
         return r, J, np.sum(r * r, axis=-1)
 
-    def _linearise_into(self, ws: _Scratch, rows: slice) -> np.ndarray:
+    def _linearise_into(self, ws: _Scratch, rows: slice, compiled: bool = False) -> np.ndarray:
         """``[J_0 | J_1 | ... | r] (k, m, D + 1)`` of factors ``rows``, whitened, at the received points
-        (scratch ``"JR"``)."""
+        (scratch ``"JR"``); by the compiled linearisation when ``compiled`` and the type has one."""
         m, o = self.factor.residual_dim, self.offsets
         meas = None if self.meas is None else self.meas[rows]
-        r, jac = self.factor.linearize(tuple(e.v2f_x[rows] for e in self.edges), meas)
-        n = len(r)
-        inv_sigma = np.divide(1.0, self.sigma[rows], out=ws("inv_sigma", (n, m)))
+        points = tuple(e.v2f_x[rows] for e in self.edges)
+        n = len(points[0])
         JR = ws("JR", (n, m, o[-1] + 1))
+        if compiled and self.compiled_linearisation is not None:
+            self.compiled_linearisation(points, meas, self.sigma[rows], JR)
+            return JR
+        r, jac = self.factor.linearize(points, meas)
+        inv_sigma = np.divide(1.0, self.sigma[rows], out=ws("inv_sigma", (n, m)))
         for k, jk in enumerate(jac):
             np.multiply(jk, inv_sigma[..., None], out=JR[..., o[k]:o[k + 1]])
         np.multiply(r, inv_sigma, out=JR[..., o[-1]])
@@ -522,7 +534,7 @@ class FactorGraph:
         delivered = np.array(upd) if self.compiled else None
         for lo in range(0, batch.n, CHUNK):
             rows = slice(lo, min(lo + CHUNK, batch.n))
-            JR = batch._linearise_into(ws, rows)
+            JR = batch._linearise_into(ws, rows, self.compiled)
             r = JR[..., batch.offsets[-1]]
             energy = np.sum(np.square(r, out=ws("r2", r.shape)), axis=-1)
             weight = robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k)
@@ -562,11 +574,16 @@ class FactorGraph:
         steps = []
         for i, e in enumerate(batch.edges):
             step = ws(f"step{i}", (n, e.store.dim))
-            step[...] = 0.0
-            at = rows.start + np.flatnonzero(delivered[i, rows])
-            if len(at):
-                stale, d = self._moves(e, at)
-                step[at[stale] - rows.start] = d
+            kind = kernels.group_kind(e.store.group)
+            if kind is not None:
+                kernels.moves(kind, e.store.values.reshape(len(e.store.values), -1), e.var,
+                              e.v2f_x.reshape(len(e.v2f_x), -1), rows.start, delivered[i], step)
+            else:
+                step[...] = 0.0
+                at = rows.start + np.flatnonzero(delivered[i, rows])
+                if len(at):
+                    stale, d = self._moves(e, at)
+                    step[at[stale] - rows.start] = d
             steps.append(step)
         scale = np.sqrt(weight) if batch.robust != "none" else np.ones(n)
         self.nonfinite += kernels.factor_messages(
@@ -726,7 +743,7 @@ class FactorGraph:
                                                    step, informed)
             idx = np.flatnonzero(informed)
             if len(idx):
-                store.shift(idx, step[idx])
+                store.shift(idx, step[idx], compiled=True)
                 for batch, _, e in edges:
                     kernels.reexpress(e.var, e.f2v_eta, e.f2v_lam, step, batch.n)
             return

@@ -133,6 +133,10 @@ START_SIGMA_LANDMARKS = (1.0, 90.0 * DEG)
 #: ... at a landmark fit with ``landmarks="unknown"`` (no anchors: the start is the gauge; about
 #: the fit's accuracy on dataset 6, 0.6 m / 10 deg at worst).
 START_SIGMA_LANDMARKS_UNKNOWN = (0.3, 10.0 * DEG)
+#: Prior sigma of the odometry calibration (command delay s, log turn-rate scale) about (0, 0).
+ODOMETRY_CALIBRATION_SIGMA = np.array([0.25, 0.2])
+#: Central-difference steps of :func:`odometry_gradient` (delay s, log turn-rate scale).
+ODOMETRY_GRADIENT_STEP = (0.1, 0.05)
 #: Floors and ceilings of fitted range-bearing sigmas (m, rad). The ceiling guards against a
 #: pilot whose calibration has not converged: on dataset 1 (cameras apparently yawed by up to
 #: ~10 deg) the uncapped fit gave 7.6-15.7 deg bearing sigmas, and the solve with them fitted
@@ -155,6 +159,8 @@ class PlanarConfig:
       ``fit_correlation`` the fit's pilot length, held-out fraction and correlation inflation;
     * ``robust`` "huber" | "dcs" | "none" on the range-bearing factors;
     * ``calibrate`` (estimate ``T_BS``, ``t_BM``) and ``calib_noise`` (perturbed guess);
+      ``odometry_calibration``: estimate each robot's command delay and turn-rate scale too
+      (module docstring, "Odometry calibration");
     * ``landmarks`` "anchors" | "unknown"; ``start`` "auto" | "groundtruth" | "landmarks";
     * ``shift_measurements`` / ``shift_target`` / ``merge_detections``: the detection
       preprocessing (module docstring);
@@ -172,6 +178,7 @@ class PlanarConfig:
     noise: NoiseMode = "fitted"
     robust: RobustKernel = "huber"
     calibrate: bool = True
+    odometry_calibration: bool = False
     calib_noise: bool = False
     landmarks: LandmarkMode = "anchors"
     start: StartMode = "auto"
@@ -235,6 +242,8 @@ class PlanarProblem:
     robots: list[int]                 # subject numbers, robot index order
     times: np.ndarray                 # (K,)
     odometry: np.ndarray              # (N, K-1, 3) dx dy dtheta between steps
+    odometry_gradient: np.ndarray     # (N, K-1, 3, 2) d Log(odometry) / d (delay, log turn scale)
+    commands: list                    # (N,) the velocity commands (mrclam.Odometry) of each robot
     groundtruth: np.ndarray           # (N, K, 3), NaN where unknown
     landmark_subjects: np.ndarray     # (L,)
     landmark_positions: np.ndarray    # (L, 2)
@@ -303,6 +312,21 @@ def motion_between(odom, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
     return integrate_odometry(odom.t, odom.v, odom.w, edges)[::2]
 
 
+def odometry_gradient(odom, times: np.ndarray) -> np.ndarray:
+    """``G (K-1, 3, 2)``: the derivative of the SE(2) motion between consecutive ``times`` (its tangent,
+    ``z(c) ~= z0 Exp(G c)``) w.r.t. ``c`` = (delay of the commands in s, log of their turn-rate
+    scale), by central differences (:data:`ODOMETRY_GRADIENT_STEP`): the commands act ``delay``
+    late and turn ``exp(log scale)`` times as fast as commanded."""
+    z0 = SE2.from_xytheta(integrate_odometry(odom.t, odom.v, odom.w, times))
+    cols = []
+    for k, h in enumerate(ODOMETRY_GRADIENT_STEP):
+        moved = [integrate_odometry(odom.t + (sign * h if k == 0 else 0.0), odom.v,
+                                    odom.w * (math.exp(sign * h) if k == 1 else 1.0), times) for sign in (1, -1)]
+        plus, minus = (SE2.minus(SE2.from_xytheta(m), z0) for m in moved)
+        cols.append((plus - minus) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
 def shift_to_step(z: np.ndarray, delta: np.ndarray, T_BS0: np.ndarray) -> np.ndarray:
     """Move (range, bearing) ``z (M, 2)`` measured in ``S(t_m)`` to ``S(t_k)``.
 
@@ -322,6 +346,7 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
     K = len(times)
     odo = np.stack([integrate_odometry(log.robots[s].odometry.t, log.robots[s].odometry.v,
                                        log.robots[s].odometry.w, times) for s in robots])
+    odo_grad = np.stack([odometry_gradient(log.robots[s].odometry, times) for s in robots])
     gt = np.full((N, K, 3), np.nan)
     for i, s in enumerate(robots):
         if log.robots[s].groundtruth is not None:
@@ -385,7 +410,8 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
             start[i] = fit[0][i]
             start_sigma[i] = START_SIGMA_LANDMARKS if config.landmarks == "anchors" else START_SIGMA_LANDMARKS_UNKNOWN
             source.append(fit[1][i])
-    return PlanarProblem(name=log.name, robots=robots, times=times, odometry=odo, groundtruth=gt,
+    return PlanarProblem(name=log.name, robots=robots, times=times, odometry=odo, odometry_gradient=odo_grad,
+                         commands=[log.robots[s].odometry for s in robots], groundtruth=gt,
                          landmark_subjects=lm.subject.copy(), landmark_positions=lm.position.copy(),
                          landmark_std=lm.std.copy(), T_BS0=T_BS0, t_BM0=t_BM0, start=start,
                          start_sigma=start_sigma, start_source=source, detections=det, skipped=skipped)
@@ -620,7 +646,12 @@ class PlanarTeam:
                             ("landmark", Rn(2))):
             g.add_store(name, group)
         g.add_batch("prior", factors.Prior(SE2), ["T_WB"])
-        g.add_batch("odometry", factors.Between(SE2), ["T_WB", "T_WB"])
+        if config.odometry_calibration:
+            g.add_store("odometry_calibration", Rn(2))
+            g.add_batch("odometry", factors.CalibratedBetween(SE2, 2), ["T_WB", "T_WB", "odometry_calibration"])
+            g.add_batch("odometry_calibration_prior", factors.Prior(Rn(2)), ["odometry_calibration"])
+        else:
+            g.add_batch("odometry", factors.Between(SE2), ["T_WB", "T_WB"])
         g.add_batch("range_bearing", factors.RangeBearing(2), ["T_WS", "t_WM"], robust=config.robust)
         g.add_batch("landmark_range_bearing", factors.RangeBearing(2), ["T_WS", "landmark"], robust=config.robust)
         g.add_batch("sensor_calibration", factors.SensorCalibration(SE2), ["T_WS", "T_WB", "T_BS"])
@@ -640,6 +671,11 @@ class PlanarTeam:
             g.add_factors("sensor_prior", [self.bs], SE2.from_xytheta(problem.T_BS0), np.array([st, st, sr]),
                           self.robot)
             g.add_factors("marker_prior", [self.bm], problem.t_BM0, st, self.robot)
+        self.oc = np.zeros(0, dtype=np.int64)
+        if config.odometry_calibration:
+            self.oc = s["odometry_calibration"].add(np.zeros((N, 2)), owner=self.robot)
+            g.add_factors("odometry_calibration_prior", [self.oc], np.zeros((N, 2)), ODOMETRY_CALIBRATION_SIGMA,
+                          self.robot)
         if config.landmarks == "anchors":
             pos = np.broadcast_to(problem.landmark_positions, (N, L, 2)).reshape(-1, 2)
             owner = np.repeat(self.robot, L)
@@ -670,13 +706,16 @@ class PlanarTeam:
         elif k == 0:
             T_WB = SE2.from_xytheta(p.start)
         else:
-            T_WB = SE2.compose(s["T_WB"].values[self.wb[:, k - 1]], SE2.from_xytheta(p.odometry[:, k - 1]))
+            T_WB = SE2.compose(s["T_WB"].values[self.wb[:, k - 1]], self.motion(k - 1))
         self.wb[:, k] = s["T_WB"].add(T_WB, owner=r)
         self.ws[:, k] = s["T_WS"].add(SE2.compose(T_WB, s["T_BS"].values[self.bs]), owner=r)
         self.wm[:, k] = s["t_WM"].add(SE2.act(T_WB, s["t_BM"].values[self.bm]), owner=r)
         if k == 0:
             sig = np.repeat(p.start_sigma, [2, 1], axis=1)
             g.add_factors("prior", [self.wb[:, 0]], SE2.from_xytheta(p.start), sig, r)
+        elif cfg.odometry_calibration:
+            z = g.batches["odometry"].factor.pack(SE2.from_xytheta(p.odometry[:, k - 1]), p.odometry_gradient[:, k - 1])
+            g.add_factors("odometry", [self.wb[:, k - 1], self.wb[:, k], self.oc], z, self.noise.odometry, r)
         else:
             g.add_factors("odometry", [self.wb[:, k - 1], self.wb[:, k]], SE2.from_xytheta(p.odometry[:, k - 1]),
                           self.noise.odometry, r)
@@ -687,6 +726,21 @@ class PlanarTeam:
         self.steps_added = k + 1
         self.comm.positions = self._positions(k)
 
+    def motion(self, k: int) -> np.ndarray:
+        """The odometry from step ``k`` to ``k + 1`` ``(N, 3, 3)``, at the current odometry calibration."""
+        z = SE2.from_xytheta(self.p.odometry[:, k])
+        if not self.config.odometry_calibration:
+            return z
+        c = self.graph.stores["odometry_calibration"].values[self.oc]
+        return SE2.compose(z, SE2.exp((self.p.odometry_gradient[:, k] @ c[..., None])[..., 0]))
+
+    def odometry_calibration(self) -> np.ndarray:
+        """``(N, 2)``: each robot's estimated command delay (s) and turn-rate scale (NaN without it)."""
+        if not self.config.odometry_calibration:
+            return np.full((len(self.robot), 2), np.nan)
+        c = self.graph.stores["odometry_calibration"].values[self.oc]
+        return np.column_stack([c[:, 0], np.exp(c[:, 1])])
+
     def _add_detections(self, k: int) -> None:
         d = self.p.detections
         lo, hi = self._det_bounds[k], self._det_bounds[k + 1]
@@ -695,6 +749,9 @@ class PlanarTeam:
         g, s = self.graph, self.graph.stores
         obs, tgt, rob = d.observer[lo:hi], d.target[lo:hi], d.is_robot[lo:hi]
         z = d.z[lo:hi].copy()
+        delta_target = d.delta_target[lo:hi]
+        if self.config.odometry_calibration:
+            z, delta_target = self._shift_calibrated(k, lo, hi, z, delta_target)
         sigma = self.noise.range_bearing[obs]
         ws = self.ws[obs, k]
         if rob.any():
@@ -704,7 +761,7 @@ class PlanarTeam:
                 ws_pose = SE2.as_xytheta(s["T_WS"].values[self.ws[o, k]])
                 wb_pose = SE2.as_xytheta(s["T_WB"].values[self.wb[t, k]])
                 bm0 = self.p.t_BM0[t]
-                move = _act(d.delta_target[lo:hi][rob], bm0) - bm0            # in B_tgt(k)
+                move = _act(delta_target[rob], bm0) - bm0            # in B_tgt(k)
                 phi = wb_pose[:, 2] - ws_pose[:, 2]
                 zr = _polar(_points(zr) - _act(np.column_stack([np.zeros((len(o), 2)), phi]), move))
             g.add_factors("range_bearing", [ws[rob], self.wm[t, k]], zr, sigma[rob], o)
@@ -723,6 +780,32 @@ class PlanarTeam:
             g.add_factors("landmark_range_bearing", [ws[lmk], var], z[lmk], sigma[lmk], o)
             self.used["landmark"] += int(lmk.sum())
 
+    def _calibrated_motion(self, i: int, t0: float, t1: np.ndarray) -> np.ndarray:
+        """Robot ``i``'s motion ``(M, 3)`` from ``t0`` to each ``t1 (M,)`` by its commands at the current
+        odometry calibration (only the commands around the interval are integrated)."""
+        odom = self.p.commands[i]
+        delay, log_scale = self.graph.stores["odometry_calibration"].values[self.oc[i]]
+        lo = max(int(np.searchsorted(odom.t, t0 - delay)) - 1, 0)
+        hi = int(np.searchsorted(odom.t, t1.max() - delay, side="right")) + 1
+        sub = type(odom)(t=odom.t[lo:hi] + delay, v=odom.v[lo:hi], w=odom.w[lo:hi] * math.exp(log_scale))
+        return motion_between(sub, np.full(len(t1), t0), t1)
+
+    def _shift_calibrated(self, k: int, lo: int, hi: int, z: np.ndarray, delta_target: np.ndarray):
+        """Detections ``lo:hi`` of step ``k`` moved to the step time (``z``) and their targets' motions
+        (``delta_target``) by the commands at the current odometry calibration."""
+        d, cfg, t0 = self.p.detections, self.config, self.p.times[k]
+        t_m = d.time[lo:hi]
+        delta_target = delta_target.copy()
+        for i in range(len(self.robot)):
+            mine = d.observer[lo:hi] == i
+            if cfg.shift_measurements and mine.any():
+                z[mine] = shift_to_step(d.z_raw[lo:hi][mine], self._calibrated_motion(i, t0, t_m[mine]),
+                                        np.broadcast_to(self.p.T_BS0[i], (int(mine.sum()), 3)))
+            seen = d.is_robot[lo:hi] & (d.target[lo:hi] == i)
+            if cfg.shift_target and seen.any():
+                delta_target[seen] = self._calibrated_motion(i, t0, t_m[seen])
+        return z, delta_target
+
     def _positions(self, k: int) -> np.ndarray:
         """Robot positions ``(N, 2)`` for the radio range: the truth where known, else the estimate."""
         est = SE2.translation(self.graph.stores["T_WB"].values[self.wb[:, k]])
@@ -736,7 +819,7 @@ class PlanarTeam:
                                         "t_WM": self.wm[:, k].copy()})
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for name, attr in (("T_WB", "wb"), ("T_WS", "ws"), ("t_WM", "wm"), ("T_BS", "bs"), ("t_BM", "bm"),
-                           ("landmark", "lm")):
+                           ("landmark", "lm"), ("odometry_calibration", "oc")):
             m = remap.get(name)
             if m is None:
                 continue
@@ -903,6 +986,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         "start_source": list(p.start_source),
         "range_bearing_sigma": noise.range_bearing.tolist(), "noise_source": noise.source,
         "noise_correlation_time": noise.tau, "landmark_residual_scale_m_deg": residual_scale,
+        "odometry_delay_s_turn_scale": team.odometry_calibration().tolist(),
     }
     return PlanarResult(name=p.name, robots=list(p.robots), times=p.times[:K].copy(), poses=poses,
                         poses_lagged=lagged, T_BS=T_BS, t_BM=t_BM, T_BS0=p.T_BS0.copy(), t_BM0=p.t_BM0.copy(),

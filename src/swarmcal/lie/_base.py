@@ -86,9 +86,39 @@ def series_or_closed(
     return np.where(small, series, closed(safe))
 
 
+#: ``(threshold, coefficients)`` of the Taylor branch of each coefficient function below (shared
+#: with the compiled linearisation of :mod:`swarmcal.kernels`, which must branch the same way)
+SINC_SERIES = (1e-4, (1.0, -1.0 / 6.0, 1.0 / 120.0))
+SINC_C_SERIES = (
+    0.5,
+    (
+        1.0 / 6.0,
+        -1.0 / 120.0,
+        1.0 / 5040.0,
+        -1.0 / 362880.0,
+        1.0 / 39916800.0,
+        -1.0 / 6227020800.0,
+        1.0 / 1307674368000.0,
+    ),
+)
+COT_C_SERIES = (
+    0.5,
+    (
+        1.0 / 12.0,
+        1.0 / 720.0,
+        1.0 / 30240.0,
+        1.0 / 1209600.0,
+        1.0 / 47900160.0,
+        691.0 / 1307674368000.0,
+        1.0 / 74724249600.0,
+        3617.0 / 10670622842880000.0,
+    ),
+)
+
+
 def sinc(theta: Array) -> Array:
     """``sin(theta) / theta``."""
-    return series_or_closed(theta, 1e-4, (1.0, -1.0 / 6.0, 1.0 / 120.0), lambda t: np.sin(t) / t)
+    return series_or_closed(theta, *SINC_SERIES, lambda t: np.sin(t) / t)
 
 
 def cosc(theta: Array) -> Array:
@@ -99,20 +129,7 @@ def cosc(theta: Array) -> Array:
 
 def sinc_c(theta: Array) -> Array:
     """``(theta - sin(theta)) / theta^3``."""
-    return series_or_closed(
-        theta,
-        0.5,
-        (
-            1.0 / 6.0,
-            -1.0 / 120.0,
-            1.0 / 5040.0,
-            -1.0 / 362880.0,
-            1.0 / 39916800.0,
-            -1.0 / 6227020800.0,
-            1.0 / 1307674368000.0,
-        ),
-        lambda t: (t - np.sin(t)) / (t * t * t),
-    )
+    return series_or_closed(theta, *SINC_C_SERIES, lambda t: (t - np.sin(t)) / (t * t * t))
 
 
 def cot_c(theta: Array) -> Array:
@@ -122,21 +139,7 @@ def cot_c(theta: Array) -> Array:
         h = 0.5 * t
         return (1.0 - h * np.cos(h) / np.sin(h)) / (t * t)
 
-    return series_or_closed(
-        theta,
-        0.5,
-        (
-            1.0 / 12.0,
-            1.0 / 720.0,
-            1.0 / 30240.0,
-            1.0 / 1209600.0,
-            1.0 / 47900160.0,
-            691.0 / 1307674368000.0,
-            1.0 / 74724249600.0,
-            3617.0 / 10670622842880000.0,
-        ),
-        closed,
-    )
+    return series_or_closed(theta, *COT_C_SERIES, closed)
 
 
 # --------------------------------------------------------------------------

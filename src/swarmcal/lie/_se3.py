@@ -16,22 +16,24 @@ def _q_c2(theta: Array) -> Array:
     return sinc_c(h) * (1.0 + sinc(h)) / 8.0
 
 
+#: ``(threshold, coefficients)`` of the Taylor branch of :func:`_q_c3` (see ``_base.SINC_SERIES``)
+Q_C3_SERIES = (
+    0.5,
+    (
+        1.0 / 120.0,
+        -1.0 / 2520.0,
+        1.0 / 120960.0,
+        -1.0 / 9979200.0,
+        1.0 / 1245404160.0,
+        -1.0 / 217945728000.0,
+        1.0 / 50812489728000.0,
+    ),
+)
+
+
 def _q_c3(theta: Array) -> Array:
     """``(2 theta - 3 sin(theta) + theta cos(theta)) / (2 theta^5) = (3 c1 - cosc) / (2 theta^2)``."""
-    return series_or_closed(
-        theta,
-        0.5,
-        (
-            1.0 / 120.0,
-            -1.0 / 2520.0,
-            1.0 / 120960.0,
-            -1.0 / 9979200.0,
-            1.0 / 1245404160.0,
-            -1.0 / 217945728000.0,
-            1.0 / 50812489728000.0,
-        ),
-        lambda t: (3.0 * sinc_c(t) - cosc(t)) / (2.0 * t * t),
-    )
+    return series_or_closed(theta, *Q_C3_SERIES, lambda t: (3.0 * sinc_c(t) - cosc(t)) / (2.0 * t * t))
 
 
 def _q_matrix(rho: Array, phi: Array, theta: Array) -> Array:

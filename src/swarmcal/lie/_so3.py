@@ -62,6 +62,12 @@ def quadratic(phi: Array, theta: Array, a: Any, b: Array) -> Array:
     return diag_skew_sym(1.0 - b * theta * theta, scaled(a, phi), scaled(0.5 * b, phi), phi)
 
 
+#: ``sin(theta)`` (and quaternion vector norm) below which :meth:`SO3Group.log` uses its series
+LOG_SERIES_BELOW = 1e-7
+#: ``cos(theta)`` below which (angles above 2 pi / 3) :meth:`SO3Group.log` goes via the quaternion
+LOG_QUATERNION_BELOW = -0.5
+
+
 def norm(phi: Array) -> Array:
     """Euclidean norm over the last axis."""
     return np.sqrt(dot(phi, phi))
@@ -107,13 +113,13 @@ class SO3Group(RotationGroup):
                             R[..., 1, 0] - R[..., 0, 1]], axis=-1)
         s = norm(w)
         c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
-        small = s < 1e-7  # theta / sin(theta) = 1 + theta^2 / 6 + O(theta^4)
+        small = s < LOG_SERIES_BELOW  # theta / sin(theta) = 1 + theta^2 / 6 + O(theta^4)
         if small.any():
             scale = np.where(small, 1.0 + s * s / 6.0, np.arctan2(s, c) / np.where(small, 1.0, s))
         else:
             scale = np.arctan2(s, c) / s
         phi = scaled(scale, w)
-        far = c < -0.5
+        far = c < LOG_QUATERNION_BELOW
         if far.any():
             phi = np.where(far[..., None], self._log_quaternion(R), phi)
         return phi
@@ -125,7 +131,7 @@ class SO3Group(RotationGroup):
         w = q[..., 3]
         n = norm(v)
         # theta / n with theta = 2 atan2(n, w); the series is exact to O(n^4) as n -> 0.
-        small = n < 1e-7  # then w ~ 1
+        small = n < LOG_SERIES_BELOW  # then w ~ 1
         safe_n = np.where(small, 1.0, n)
         safe_w = np.where(small, w, 1.0)
         series = 2.0 / safe_w - (2.0 / 3.0) * n * n / (safe_w * safe_w * safe_w)
