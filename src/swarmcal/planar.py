@@ -74,6 +74,21 @@ MR.CLAM's camera is at the robot centre and the barcode on top, so the true cali
 N(0, 0.05 m) per translation axis and N(0, 10 deg) in rotation (``t_BM``: N(0, 0.05 m) per
 axis), drawn from the seed (:func:`calibration_guess`); ``calibrate=False`` holds it fixed.
 
+Odometry calibration (``odometry_calibration``, beyond the paper)
+-----------------------------------------------------------------
+MR.CLAM's velocity commands lead the robots' motion by 0.2-0.3 s and command more turning
+than the robots execute. With ``odometry_calibration`` each robot gets a variable
+``c = (delay s, log turn-rate scale)`` in R^2 (a ``Prior`` at 0 with sigma
+:data:`ODOMETRY_CALIBRATION_SIGMA`), its odometry factors become
+:class:`~swarmcal.factors.CalibratedBetween` on ``(T_WB(k), T_WB(k+1), c)`` with the
+measurement ``z(c) = z0 Exp(G c)`` to first order, re-linearised at the current estimate of
+``c`` for the whole window at every step (:meth:`PlanarTeam.recentre_odometry`;
+:func:`odometry_at`: ``G`` by central differences of the integrated commands; the commands
+change stepwise, so a model linearised once at ``c = 0`` captured only ~40% of the correction
+at the delays of dataset 6), and the detections are moved to the step time by the
+commands at the current estimate of ``c`` when they are added (exact integration, not first
+order). ``c`` is kept by the sliding window like ``T_BS``.
+
 Sliding window
 --------------
 With ``window = W`` the graph holds the last ``W`` steps: before step ``k`` is added, the
@@ -135,8 +150,13 @@ START_SIGMA_LANDMARKS = (1.0, 90.0 * DEG)
 START_SIGMA_LANDMARKS_UNKNOWN = (0.3, 10.0 * DEG)
 #: Prior sigma of the odometry calibration (command delay s, log turn-rate scale) about (0, 0).
 ODOMETRY_CALIBRATION_SIGMA = np.array([0.25, 0.2])
-#: Central-difference steps of :func:`odometry_gradient` (delay s, log turn-rate scale).
-ODOMETRY_GRADIENT_STEP = (0.1, 0.05)
+#: Central-difference steps of :func:`odometry_at` (delay s, log turn-rate scale).
+ODOMETRY_GRADIENT_STEP = (0.02, 0.01)
+#: Without a sliding window, the odometry factors of this many past steps are re-linearised in
+#: the odometry calibration at every step (:meth:`PlanarTeam.recentre_odometry`).
+ODOMETRY_RECENTRE_STEPS = 30
+#: ... and :func:`batch_reference` re-linearises all of them and solves again this many times.
+ODOMETRY_RECENTRE_SOLVES = 2
 #: Floors and ceilings of fitted range-bearing sigmas (m, rad). The ceiling guards against a
 #: pilot whose calibration has not converged: on dataset 1 (cameras apparently yawed by up to
 #: ~10 deg) the uncapped fit gave 7.6-15.7 deg bearing sigmas, and the solve with them fitted
@@ -242,7 +262,6 @@ class PlanarProblem:
     robots: list[int]                 # subject numbers, robot index order
     times: np.ndarray                 # (K,)
     odometry: np.ndarray              # (N, K-1, 3) dx dy dtheta between steps
-    odometry_gradient: np.ndarray     # (N, K-1, 3, 2) d Log(odometry) / d (delay, log turn scale)
     commands: list                    # (N,) the velocity commands (mrclam.Odometry) of each robot
     groundtruth: np.ndarray           # (N, K, 3), NaN where unknown
     landmark_subjects: np.ndarray     # (L,)
@@ -312,19 +331,35 @@ def motion_between(odom, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
     return integrate_odometry(odom.t, odom.v, odom.w, edges)[::2]
 
 
-def odometry_gradient(odom, times: np.ndarray) -> np.ndarray:
-    """``G (K-1, 3, 2)``: the derivative of the SE(2) motion between consecutive ``times`` (its tangent,
-    ``z(c) ~= z0 Exp(G c)``) w.r.t. ``c`` = (delay of the commands in s, log of their turn-rate
-    scale), by central differences (:data:`ODOMETRY_GRADIENT_STEP`): the commands act ``delay``
-    late and turn ``exp(log scale)`` times as fast as commanded."""
-    z0 = SE2.from_xytheta(integrate_odometry(odom.t, odom.v, odom.w, times))
+def calibrated_commands(odom, c: np.ndarray, t0: float, t1: float):
+    """The commands of ``odom`` around ``[t0, t1]`` as the robot executes them at the odometry
+    calibration ``c`` = (delay s, log turn-rate scale): ``delay`` s late, turning ``exp(log scale)``
+    times as fast as commanded (``mrclam.Odometry``)."""
+    delay, log_scale = c
+    lo = max(int(np.searchsorted(odom.t, t0 - delay)) - 1, 0)
+    hi = int(np.searchsorted(odom.t, t1 - delay, side="right")) + 1
+    return type(odom)(t=odom.t[lo:hi] + delay, v=odom.v[lo:hi], w=odom.w[lo:hi] * math.exp(log_scale))
+
+
+def odometry_at(odom, times: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The motion ``(K-1, 3)`` (dx, dy, dtheta) between consecutive ``times (K,)`` at the odometry
+    calibration ``c (2,)`` (:func:`calibrated_commands`) and its derivative ``G (K-1, 3, 2)`` w.r.t.
+    ``c`` in the tangent (``z(c + e) ~= z(c) Exp(G e)``), by central differences with the steps
+    :data:`ODOMETRY_GRADIENT_STEP`."""
+    c = np.asarray(c, dtype=float)
+
+    def motion(cc):
+        cmd = calibrated_commands(odom, cc, times[0], times[-1])
+        return integrate_odometry(cmd.t, cmd.v, cmd.w, times)
+
+    z = motion(c)
     cols = []
     for k, h in enumerate(ODOMETRY_GRADIENT_STEP):
-        moved = [integrate_odometry(odom.t + (sign * h if k == 0 else 0.0), odom.v,
-                                    odom.w * (math.exp(sign * h) if k == 1 else 1.0), times) for sign in (1, -1)]
-        plus, minus = (SE2.minus(SE2.from_xytheta(m), z0) for m in moved)
+        e = np.zeros(2)
+        e[k] = h
+        plus, minus = (SE2.minus(SE2.from_xytheta(motion(c + sign * e)), SE2.from_xytheta(z)) for sign in (1, -1))
         cols.append((plus - minus) / (2 * h))
-    return np.stack(cols, axis=-1)
+    return z, np.stack(cols, axis=-1)
 
 
 def shift_to_step(z: np.ndarray, delta: np.ndarray, T_BS0: np.ndarray) -> np.ndarray:
@@ -346,7 +381,6 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
     K = len(times)
     odo = np.stack([integrate_odometry(log.robots[s].odometry.t, log.robots[s].odometry.v,
                                        log.robots[s].odometry.w, times) for s in robots])
-    odo_grad = np.stack([odometry_gradient(log.robots[s].odometry, times) for s in robots])
     gt = np.full((N, K, 3), np.nan)
     for i, s in enumerate(robots):
         if log.robots[s].groundtruth is not None:
@@ -410,7 +444,7 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
             start[i] = fit[0][i]
             start_sigma[i] = START_SIGMA_LANDMARKS if config.landmarks == "anchors" else START_SIGMA_LANDMARKS_UNKNOWN
             source.append(fit[1][i])
-    return PlanarProblem(name=log.name, robots=robots, times=times, odometry=odo, odometry_gradient=odo_grad,
+    return PlanarProblem(name=log.name, robots=robots, times=times, odometry=odo,
                          commands=[log.robots[s].odometry for s in robots], groundtruth=gt,
                          landmark_subjects=lm.subject.copy(), landmark_positions=lm.position.copy(),
                          landmark_std=lm.std.copy(), T_BS0=T_BS0, t_BM0=t_BM0, start=start,
@@ -635,9 +669,11 @@ class PlanarTeam:
     """
 
     def __init__(self, problem: PlanarProblem, config: PlanarConfig, noise: NoiseModel,
-                 initial: np.ndarray | None = None, calibration: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 initial: np.ndarray | None = None, calibration: tuple[np.ndarray, np.ndarray] | None = None,
+                 odometry_calibration: np.ndarray | None = None) -> None:
         """``initial (N, K, 3)``: initial values of ``T_WB`` (default: dead reckoning from the
-        previous step's estimate); ``calibration``: initial ``(T_BS (N, 3), t_BM (N, 2))``."""
+        previous step's estimate); ``calibration``: initial ``(T_BS (N, 3), t_BM (N, 2))``;
+        ``odometry_calibration``: initial (delay s, turn-rate scale) ``(N, 2)`` (default: 0, 1)."""
         self.p, self.config, self.noise = problem, config, noise
         self.initial = initial
         N, K, L = len(problem.robots), len(problem.times), len(problem.landmark_subjects)
@@ -673,7 +709,9 @@ class PlanarTeam:
             g.add_factors("marker_prior", [self.bm], problem.t_BM0, st, self.robot)
         self.oc = np.zeros(0, dtype=np.int64)
         if config.odometry_calibration:
-            self.oc = s["odometry_calibration"].add(np.zeros((N, 2)), owner=self.robot)
+            c0 = np.zeros((N, 2)) if odometry_calibration is None else np.column_stack(
+                [odometry_calibration[:, 0], np.log(odometry_calibration[:, 1])])
+            self.oc = s["odometry_calibration"].add(c0, owner=self.robot)
             g.add_factors("odometry_calibration_prior", [self.oc], np.zeros((N, 2)), ODOMETRY_CALIBRATION_SIGMA,
                           self.robot)
         if config.landmarks == "anchors":
@@ -714,7 +752,8 @@ class PlanarTeam:
             sig = np.repeat(p.start_sigma, [2, 1], axis=1)
             g.add_factors("prior", [self.wb[:, 0]], SE2.from_xytheta(p.start), sig, r)
         elif cfg.odometry_calibration:
-            z = g.batches["odometry"].factor.pack(SE2.from_xytheta(p.odometry[:, k - 1]), p.odometry_gradient[:, k - 1])
+            self.recentre_odometry(range(max(self.oldest, k - (cfg.window or ODOMETRY_RECENTRE_STEPS)), k - 1))
+            z = np.concatenate([self._odometry_measurement(i, k - 1, k) for i in r])
             g.add_factors("odometry", [self.wb[:, k - 1], self.wb[:, k], self.oc], z, self.noise.odometry, r)
         else:
             g.add_factors("odometry", [self.wb[:, k - 1], self.wb[:, k]], SE2.from_xytheta(p.odometry[:, k - 1]),
@@ -728,11 +767,41 @@ class PlanarTeam:
 
     def motion(self, k: int) -> np.ndarray:
         """The odometry from step ``k`` to ``k + 1`` ``(N, 3, 3)``, at the current odometry calibration."""
-        z = SE2.from_xytheta(self.p.odometry[:, k])
         if not self.config.odometry_calibration:
-            return z
+            return SE2.from_xytheta(self.p.odometry[:, k])
         c = self.graph.stores["odometry_calibration"].values[self.oc]
-        return SE2.compose(z, SE2.exp((self.p.odometry_gradient[:, k] @ c[..., None])[..., 0]))
+        return SE2.from_xytheta(np.concatenate([odometry_at(self.p.commands[i], self.p.times[k:k + 2], c[i])[0]
+                                                for i in self.robot]))
+
+    def _odometry_measurement(self, i: int, lo: int, hi: int) -> np.ndarray:
+        """Packed :class:`~swarmcal.factors.CalibratedBetween` measurements ``(hi - lo, 15)`` of robot
+        ``i``'s odometry factors from steps ``lo .. hi - 1``, linearised at the current calibration
+        ``c``: ``z0 = z(c) Exp(-G c)``, so that ``z0 Exp(G c') ~= z(c')`` near ``c``."""
+        c = self.graph.stores["odometry_calibration"].values[self.oc[i]]
+        z, G = odometry_at(self.p.commands[i], self.p.times[lo:hi + 1], c)
+        z0 = SE2.compose(SE2.from_xytheta(z), SE2.exp(-(G @ c)))
+        return self.graph.batches["odometry"].factor.pack(z0, G)
+
+    def recentre_odometry(self, steps=None) -> None:
+        """Re-linearise the odometry factors starting at ``steps`` (all in the graph by default) in the
+        odometry calibration at its current estimate (the factor is first order in it)."""
+        b = self.graph.batches["odometry"]
+        n = b.n
+        if not n:
+            return
+        where = np.full((len(self.robot), self.wb.shape[1]), False)
+        where[:, list(range(self.wb.shape[1])) if steps is None else list(steps)] = True
+        step_of = np.full(self.graph.stores["T_WB"].n, -1)
+        valid = self.wb >= 0
+        step_of[self.wb[valid]] = np.broadcast_to(np.arange(self.wb.shape[1]), self.wb.shape)[valid]
+        rows_step = step_of[b.edges[0].var[:n]]
+        rows_robot = b.owner[:n]
+        for i in self.robot:
+            rows = np.flatnonzero((rows_robot == i) & where[i, np.maximum(rows_step, 0)] & (rows_step >= 0))
+            if len(rows):
+                k = rows_step[rows]
+                meas = self._odometry_measurement(i, int(k.min()), int(k.max()) + 1)
+                b.meas[rows] = meas[k - k.min()]
 
     def odometry_calibration(self) -> np.ndarray:
         """``(N, 2)``: each robot's estimated command delay (s) and turn-rate scale (NaN without it)."""
@@ -782,13 +851,9 @@ class PlanarTeam:
 
     def _calibrated_motion(self, i: int, t0: float, t1: np.ndarray) -> np.ndarray:
         """Robot ``i``'s motion ``(M, 3)`` from ``t0`` to each ``t1 (M,)`` by its commands at the current
-        odometry calibration (only the commands around the interval are integrated)."""
-        odom = self.p.commands[i]
-        delay, log_scale = self.graph.stores["odometry_calibration"].values[self.oc[i]]
-        lo = max(int(np.searchsorted(odom.t, t0 - delay)) - 1, 0)
-        hi = int(np.searchsorted(odom.t, t1.max() - delay, side="right")) + 1
-        sub = type(odom)(t=odom.t[lo:hi] + delay, v=odom.v[lo:hi], w=odom.w[lo:hi] * math.exp(log_scale))
-        return motion_between(sub, np.full(len(t1), t0), t1)
+        odometry calibration."""
+        c = self.graph.stores["odometry_calibration"].values[self.oc[i]]
+        return motion_between(calibrated_commands(self.p.commands[i], c, t0, t1.max()), np.full(len(t1), t0), t1)
 
     def _shift_calibrated(self, k: int, lo: int, hi: int, z: np.ndarray, delta_target: np.ndarray):
         """Detections ``lo:hi`` of step ``k`` moved to the step time (``z``) and their targets' motions
@@ -869,7 +934,8 @@ class PlanarResult:
     reference, the batch solution). ``poses_lagged``: each step's estimate when it left the
     window (equal to ``poses`` for the batch). ``T_BS (N, 3)``, ``t_BM (N, 2)``: the final
     calibration; ``T_BS0``/``t_BM0`` the guess. ``groundtruth (N, K, 3)`` NaN where unknown.
-    ``metrics``: None without ground truth.
+    ``metrics``: None without ground truth. ``odometry_calibration (N, 2)``: the estimated command
+    delay (s) and turn-rate scale, NaN without ``odometry_calibration``.
     """
 
     name: str
@@ -889,6 +955,7 @@ class PlanarResult:
     config: PlanarConfig
     stats: dict
     metrics: dict | None = None
+    odometry_calibration: np.ndarray | None = None
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """``(times (K,), x y theta (K, 3))`` of robot subject ``robot``."""
@@ -993,7 +1060,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         groundtruth=p.groundtruth[:, :K].copy(), dead_reckoning=dr,
                         landmark_positions=p.landmark_positions.copy(), landmark_estimates=team.landmark_estimates(),
                         noise=noise, config=config, stats=stats,
-                        metrics=_metrics(sub, poses, lagged, T_BS, t_BM, dr))
+                        metrics=_metrics(sub, poses, lagged, T_BS, t_BM, dr),
+                        odometry_calibration=team.odometry_calibration())
 
 
 def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None = None) -> NoiseModel:
@@ -1054,7 +1122,9 @@ def batch_reference(log: MrclamLog, config: PlanarConfig | None = None, steps: i
     The robot-target shift needs the relative headings at the step times; they come from the
     initial values. Initial values: ``initial``'s fixed-lag poses and calibration when given
     (one LM solve); otherwise dead reckoning, solved once, then the factors rebuilt at that
-    solution and solved again (two LM solves). ``stats["lm"]`` holds LM's report(s).
+    solution and solved again (two LM solves). With ``odometry_calibration`` each solve is followed
+    by :data:`ODOMETRY_RECENTRE_SOLVES` more, each after re-linearising every odometry factor in the
+    solved calibration. ``stats["lm"]`` holds LM's report(s).
     """
     from swarmcal.baselines import levenberg_marquardt
 
@@ -1068,15 +1138,20 @@ def batch_reference(log: MrclamLog, config: PlanarConfig | None = None, steps: i
     runs = []
     init = None if initial is None else initial.poses_lagged[:, :K]
     calib = None if initial is None else (initial.T_BS, initial.t_BM)
+    odo = None if initial is None or not config.odometry_calibration else initial.odometry_calibration
     for _ in range(1 if initial is not None else 2):
         if init is not None:   # steps the initial result lacks: dead reckoning
             init = _pad(np.where(np.isfinite(init), init, dead_reckoning(problem)[:, :K]), len(problem.times))
-        team = PlanarTeam(problem, batch_config, noise, initial=init, calibration=calib)
+        team = PlanarTeam(problem, batch_config, noise, initial=init, calibration=calib, odometry_calibration=odo)
         for k in range(K):
             team.add_step(k)
         runs.append(levenberg_marquardt(team.graph, max_iterations))
+        for _ in range(ODOMETRY_RECENTRE_SOLVES if config.odometry_calibration else 0):
+            team.recentre_odometry()
+            runs.append(levenberg_marquardt(team.graph, max_iterations))
         init = np.stack([team.pose(k) for k in range(K)], axis=1)
         calib = team.calibration()
+        odo = team.odometry_calibration() if config.odometry_calibration else None
     wall = time.perf_counter() - start
     T_BS, t_BM = team.calibration()
     dr = dead_reckoning(problem)[:, :K]
@@ -1093,7 +1168,8 @@ def batch_reference(log: MrclamLog, config: PlanarConfig | None = None, steps: i
                         t_BM0=problem.t_BM0.copy(), groundtruth=problem.groundtruth[:, :K].copy(),
                         dead_reckoning=dr, landmark_positions=problem.landmark_positions.copy(),
                         landmark_estimates=team.landmark_estimates(), noise=noise, config=batch_config, stats=stats,
-                        metrics=_metrics(sub, init, init, T_BS, t_BM, dr))
+                        metrics=_metrics(sub, init, init, T_BS, t_BM, dr),
+                        odometry_calibration=team.odometry_calibration())
 
 
 def _pad(poses: np.ndarray, K: int) -> np.ndarray:
