@@ -5,8 +5,9 @@ per row what the numpy backend of :mod:`swarmcal.gbp` does per batch, with the s
 formulas (information form for factors of at most two slots, the matrix inversion lemma in
 the residual space for more, the same relative jitter), so both backends agree to rounding.
 The per-row algebra of small matrices runs in registers and L1 instead of through thousands
-of numpy calls on intermediate arrays. The kernels are serial: threads did not pay on the
-shared 2-core machine, where one busy core stalls every parallel call.
+of numpy calls on intermediate arrays; the factor-to-variable messages run it on ``LANES`` rows
+at once, in SIMD registers (*lane vectors*, below). The kernels are serial: threads did not pay
+on the shared 2-core machine, where one busy core stalls every parallel call.
 
 The linearisation kernels (one per factor type, :func:`linearisation`) write each factor's
 whitened residual and Jacobians with the formulas of :mod:`swarmcal.factors` and
@@ -38,7 +39,9 @@ AVAILABLE = numba is not None
 
 if AVAILABLE:
     _options = dict(cache=True, nogil=True, error_model="numpy")
-    # the message kernels: no NaN/inf assumptions (the kernels test for them); reassociation lets sums vectorise
+    # no NaN/inf assumptions (the kernels test for them); reassociation lets sums vectorise (the lane
+    # vectors' arithmetic takes no fast-math flags: each lane keeps IEEE order, with explicit fused
+    # multiply-adds)
     _jit = numba.njit(**_options, fastmath={"reassoc", "contract", "arcp"})
     # the Lie algebra keeps IEEE evaluation order, as numpy does, to agree with it to rounding
     _jit_exact = numba.njit(**_options)
@@ -50,7 +53,7 @@ else:
 
     _jit_exact = _jit_inline = _jit
 
-#: factor rows processed together, one per SIMD lane (two AVX2 registers of doubles)
+#: factor rows processed together, one per SIMD lane (one AVX-512 register of doubles, two AVX2 ones)
 LANES = 8
 
 
@@ -70,89 +73,296 @@ def _cholesky(P, n, L):
             L[i, j] = s / d
 
 
+# -- lane vectors: one scalar of ``LANES`` factor rows in one SIMD register -----------------------
+#
+# The message kernels run the per-row algebra on ``LANES`` rows at once: each scalar is a *lane
+# vector*, a numba value that is an LLVM ``<LANES x double>`` (a register), and each small matrix a
+# work array ``(w, w, LANES)`` of them. LLVM does not vectorise plain loops over the lanes (it
+# cannot prove the work arrays apart, and numba turns its SLP vectoriser off), and an 8-tuple of
+# scalars stays scalar code, so these intrinsics emit the vector instructions: loads and stores of
+# ``X[i, j, :]``, gathers and masked scatters of one entry of ``LANES`` rows of a batch array, and
+# lane-wise arithmetic, without fast-math flags (IEEE per lane).
+
+if AVAILABLE:
+    from llvmlite import ir
+    from numba.core import cgutils
+    from numba.extending import intrinsic, models, register_model
+
+    _VEC = ir.VectorType(ir.DoubleType(), LANES)
+    _I32, _I64 = ir.IntType(32), ir.IntType(64)
+
+    class _LaneVector(numba.types.Type):
+        """The numba type of a lane vector."""
+
+        def __init__(self):
+            super().__init__(name="LaneVector")
+
+    _lane_vector = _LaneVector()
+
+    @register_model(_LaneVector)
+    class _LaneVectorModel(models.PrimitiveModel):
+        def __init__(self, dmm, fe_type):
+            super().__init__(dmm, fe_type, _VEC)
+
+    def _call(builder, name, ret, *args):
+        """Call the LLVM intrinsic ``name`` (declared on first use)."""
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ret, [a.type for a in args]), name)
+        return builder.call(fn, args)
+
+    def _splat(builder, x):
+        """``x`` (an LLVM scalar) in every lane."""
+        vty = ir.VectorType(x.type, LANES)
+        v = builder.insert_element(ir.Constant(vty, ir.Undefined), x, _I32(0))
+        return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
+
+    def _lanewise(build, *args):
+        """The typing of an intrinsic of lane vectors ``args`` returning ``build(builder, *vectors)``."""
+        if all(a == _lane_vector for a in args):
+            return _lane_vector(*args), lambda context, builder, sig, values: build(builder, *values)
+
+    def _fma(builder, x, y, s):
+        return _call(builder, f"llvm.fma.v{LANES}f64", _VEC, x, y, s)
+
+    @intrinsic
+    def _vadd(typingctx, x, y):
+        """``x + y``."""
+        return _lanewise(lambda b, x, y: b.fadd(x, y), x, y)
+
+    @intrinsic
+    def _vsub(typingctx, x, y):
+        """``x - y``."""
+        return _lanewise(lambda b, x, y: b.fsub(x, y), x, y)
+
+    @intrinsic
+    def _vmul(typingctx, x, y):
+        """``x y``."""
+        return _lanewise(lambda b, x, y: b.fmul(x, y), x, y)
+
+    @intrinsic
+    def _vfma(typingctx, s, x, y):
+        """``s + x y``, fused."""
+        return _lanewise(lambda b, s, x, y: _fma(b, x, y, s), s, x, y)
+
+    @intrinsic
+    def _vfnma(typingctx, s, x, y):
+        """``s - x y``, fused."""
+        return _lanewise(lambda b, s, x, y: _fma(b, b.fneg(x), y, s), s, x, y)
+
+    @intrinsic
+    def _vrsqrt(typingctx, x):
+        """``1 / sqrt(x)``."""
+        return _lanewise(lambda b, x: b.fdiv(ir.Constant(_VEC, [1.0] * LANES),
+                                             _call(b, f"llvm.sqrt.v{LANES}f64", _VEC, x)), x)
+
+    @intrinsic
+    def _vsplat(typingctx, x):
+        """The lane vector with ``x`` (a float) in every lane."""
+        if isinstance(x, numba.types.Float):
+            return _lane_vector(x), lambda context, builder, sig, args: _splat(
+                builder, context.cast(builder, args[0], sig.args[0], numba.types.float64))
+
+    @intrinsic
+    def _vlane(typingctx, v, lane):
+        """Lane ``lane`` of ``v``."""
+        if v == _lane_vector and isinstance(lane, numba.types.Integer):
+            return numba.types.float64(v, lane), lambda context, builder, sig, args: builder.extract_element(*args)
+
+    def _is_lanes(X):
+        return isinstance(X, numba.types.Array) and X.dtype == numba.types.float64 and X.ndim == 3 \
+            and X.layout == "C"
+
+    def _lanes_pointer(context, builder, X, x, i, j):
+        """Pointer to the lane vector ``x[i, j, :]`` of the array ``x`` of type ``X``."""
+        p = cgutils.get_item_pointer(context, builder, X, context.make_array(X)(context, builder, x), [i, j, _I64(0)])
+        return builder.bitcast(p, _VEC.as_pointer())
+
+    @intrinsic
+    def _vload(typingctx, X, i, j):
+        """``X[i, j, :]`` of a C-contiguous ``X (., ., LANES)`` (not bounds-checked)."""
+        if _is_lanes(X):
+            def codegen(context, builder, sig, args):
+                return builder.load(_lanes_pointer(context, builder, sig.args[0], *args), align=8)
+            return _lane_vector(X, i, j), codegen
+
+    @intrinsic
+    def _vstore(typingctx, X, i, j, v):
+        """``X[i, j, :] = v`` for a C-contiguous ``X (., ., LANES)``."""
+        if _is_lanes(X) and v == _lane_vector:
+            def codegen(context, builder, sig, args):
+                builder.store(args[3], _lanes_pointer(context, builder, sig.args[0], *args[:3]), align=8)
+                return context.get_dummy_value()
+            return numba.types.void(X, i, j, v), codegen
+
+    def _row_pointers(context, builder, sig, args):
+        """``<LANES x ptr>`` to ``x[rows[l], *idx]`` for the arguments ``(x, rows, idx, ...)``."""
+        X, rows, idx = sig.args[:3]
+        x = context.make_array(X)(context, builder, args[0])
+        at = [_I64(0), *cgutils.unpack_tuple(builder, args[2], len(idx))]
+        first = cgutils.get_item_pointer(context, builder, X, x, at)
+        stride = cgutils.unpack_tuple(builder, x.strides, X.ndim)[0]
+        r = context.make_array(rows)(context, builder, args[1])
+        r = builder.load(builder.bitcast(r.data, ir.VectorType(_I64, LANES).as_pointer()), align=8)
+        at = builder.add(_splat(builder, builder.ptrtoint(first, _I64)), builder.mul(r, _splat(builder, stride)))
+        return builder.inttoptr(at, ir.VectorType(first.type, LANES))
+
+    def _is_gather(X, rows, idx):
+        return isinstance(X, numba.types.Array) and X.dtype == numba.types.float64 \
+            and isinstance(idx, numba.types.BaseTuple) and len(idx) == X.ndim - 1 \
+            and all(isinstance(t, numba.types.Integer) for t in idx) \
+            and isinstance(rows, numba.types.Array) and rows.dtype == numba.types.int64 and rows.layout == "C"
+
+    @intrinsic
+    def _vgather(typingctx, X, rows, idx):
+        """``X[rows[l], *idx]`` in lane ``l`` (``rows``: ``LANES`` row numbers, ``idx``: a tuple)."""
+        if _is_gather(X, rows, idx):
+            def codegen(context, builder, sig, args):
+                at = _row_pointers(context, builder, sig, args)
+                mask = ir.Constant(ir.VectorType(ir.IntType(1), LANES), [1] * LANES)
+                return _call(builder, f"llvm.masked.gather.v{LANES}f64.v{LANES}{at.type.element.intrinsic_name}",
+                             _VEC, at, _I32(8), mask, ir.Constant(_VEC, ir.Undefined))
+            return _lane_vector(X, rows, idx), codegen
+
+    @intrinsic
+    def _vscatter(typingctx, X, rows, idx, v, keep):
+        """``X[rows[l], *idx] = v[l]`` for the lanes ``l`` with ``keep[l]`` (``LANES`` booleans)."""
+        if _is_gather(X, rows, idx) and v == _lane_vector and isinstance(keep, numba.types.Array) \
+                and keep.dtype == numba.types.boolean and keep.layout == "C":
+            def codegen(context, builder, sig, args):
+                at = _row_pointers(context, builder, sig, args)
+                bytes_ = ir.VectorType(ir.IntType(8), LANES)
+                k = context.make_array(sig.args[4])(context, builder, args[4])
+                k = builder.load(builder.bitcast(k.data, bytes_.as_pointer()), align=1)
+                mask = builder.icmp_unsigned("!=", k, ir.Constant(bytes_, [0] * LANES))
+                _call(builder, f"llvm.masked.scatter.v{LANES}f64.v{LANES}{at.type.element.intrinsic_name}",
+                      ir.VoidType(), args[3], at, _I32(8), mask)
+                return context.get_dummy_value()
+            return numba.types.void(X, rows, idx, v, keep), codegen
+
+
+# -- factor-to-variable messages -------------------------------------------------------------------
+#
+# Symmetric blocks are kept as their lower triangle, and a block ``[M | v]`` with a last column as
+# the lower triangle of ``M`` and ``v``: the entries ``(a, b)``, ``b <= a``, and ``(a, d)``. Loops over
+# a row ``a`` run ``t`` over its ``a + 2`` entries, column ``b = t if t <= a else d``.
+
+
 @_jit
-def _lane_quad(P, n, A, q, p, L, R, X, out):
-    """``out[:p, :q] = A[:n, :p]^T P^-1 A[:n, :q]`` on every lane (last axis) for SPD ``P[:n, :n]``
-    (lower triangle read; ``L``, ``R`` (reciprocal diagonal), ``X``: work arrays)."""
-    for j in range(n):  # Cholesky P = L L^T
-        for l in range(LANES):
-            L[j, j, l] = P[j, j, l]
+def _lane_array(shape):
+    """``np.empty(shape + (LANES,))`` aligned to the size of a lane vector (64 bytes; numba aligns to
+    32): an unaligned lane vector spans two cache lines (all unaligned: message kernels 14% slower)."""
+    size = LANES
+    for s in shape:
+        size *= s
+    buf = np.empty(size + LANES)
+    start = (-buf.ctypes.data % (8 * LANES)) // 8
+    return buf[start:start + size].reshape(shape + (LANES,))
+
+
+@_jit
+def _lane_gram(U, m, d, out):
+    """``out[:d, :d + 1] = U[:m, :d]^T U[:m, :d + 1]`` per lane: the lower triangle of the first ``d``
+    columns, and the last column."""
+    for a in range(d):
+        for t in range(a + 2):
+            b = t if t <= a else d
+            s = _vsplat(0.0)
+            for k in range(m):
+                s = _vfma(s, _vload(U, k, a), _vload(U, k, b))
+            _vstore(out, a, b, s)
+
+
+@_jit
+def _lane_quad(P, n, A, p, L, X, out):
+    """``out[:p, :p + 1] = A[:n, :p]^T P^-1 A[:n, :p + 1]`` per lane for SPD ``P[:n, :n]`` (lower triangle
+    read), the lower triangle and the last column, by Cholesky ``P = L L^T`` (``L``: work, the
+    reciprocal of the diagonal stored on it) and ``X = L^-1 A`` (work)."""
+    for j in range(n):
+        s = _vload(P, j, j)
         for k in range(j):
-            for l in range(LANES):
-                L[j, j, l] -= L[j, k, l] * L[j, k, l]
-        for l in range(LANES):
-            L[j, j, l] = np.sqrt(L[j, j, l])
-            R[j, l] = 1.0 / L[j, j, l]
+            s = _vfnma(s, _vload(L, j, k), _vload(L, j, k))
+        inv = _vrsqrt(s)
+        _vstore(L, j, j, inv)
         for i in range(j + 1, n):
-            for l in range(LANES):
-                L[i, j, l] = P[i, j, l]
+            s = _vload(P, i, j)
             for k in range(j):
-                for l in range(LANES):
-                    L[i, j, l] -= L[i, k, l] * L[j, k, l]
-            for l in range(LANES):
-                L[i, j, l] *= R[j, l]
-    for c in range(q):  # X = L^-1 A
+                s = _vfnma(s, _vload(L, i, k), _vload(L, j, k))
+            _vstore(L, i, j, _vmul(s, inv))
+    for c in range(p + 1):
         for i in range(n):
-            for l in range(LANES):
-                X[i, c, l] = A[i, c, l]
+            s = _vload(A, i, c)
             for k in range(i):
-                for l in range(LANES):
-                    X[i, c, l] -= L[i, k, l] * X[k, c, l]
-            for l in range(LANES):
-                X[i, c, l] *= R[i, l]
-    for a in range(p):  # out = X[:, :p]^T X
-        for b in range(q):
-            for l in range(LANES):
-                out[a, b, l] = 0.0
-            for r in range(n):
-                for l in range(LANES):
-                    out[a, b, l] += X[r, a, l] * X[r, b, l]
+                s = _vfnma(s, _vload(L, i, k), _vload(X, k, c))
+            _vstore(X, i, c, _vmul(s, _vload(L, i, i)))
+    _lane_gram(X, n, p, out)
+
+
+# The inner dimension of the products (the rows of ``U``, the size of ``P``) bounds the innermost
+# loops. Called with a constant, numba compiles a version where it is one and LLVM unrolls those
+# loops: ~10% faster message kernels. These compile the common sizes so (6: SE(3); 3: R^3, SE(2);
+# 2: R^2); other sizes run the generic loops.
 
 
 @_jit
-def _lane_products(Jw, m, ca, da, cb, db, out):
-    """``out[:da, :db] = Jw[:m, ca + a]^T Jw[:m, cb[b]]`` on every lane (``cb (db,)``: columns)."""
-    for a in range(da):
-        for b in range(db):
-            for l in range(LANES):
-                out[a, b, l] = 0.0
-            for r in range(m):
-                for l in range(LANES):
-                    out[a, b, l] += Jw[r, ca + a, l] * Jw[r, cb[b], l]
+def _unrolled_gram(U, m, d, out):
+    """:func:`_lane_gram` with a constant ``m`` where it is a common size."""
+    if m == 6:
+        _lane_gram(U, 6, d, out)
+    elif m == 3:
+        _lane_gram(U, 3, d, out)
+    elif m == 2:
+        _lane_gram(U, 2, d, out)
+    else:
+        _lane_gram(U, m, d, out)
 
 
 @_jit
-def _emit(msg, l, d, lam, step, old_eta, old_lam, e, damping, eta):
-    """Finish lane ``l``'s message ``[Lambda | -eta] = msg[:d, :d + 1, l]`` (regulariser ``lam`` on the
-    diagonal, re-expressed by the variable's move ``step (d,)``, damped towards ``old_eta/old_lam[e]``)
-    and store it there; returns False (storing nothing) if it is not finite."""
+def _unrolled_quad(P, n, A, p, L, X, out):
+    """:func:`_lane_quad` with a constant ``n`` where it is a common size."""
+    if n == 6:
+        _lane_quad(P, 6, A, p, L, X, out)
+    elif n == 3:
+        _lane_quad(P, 3, A, p, L, X, out)
+    elif n == 2:
+        _lane_quad(P, 2, A, p, L, X, out)
+    else:
+        _lane_quad(P, n, A, p, L, X, out)
+
+
+@_jit
+def _emit(msg, d, lam, step, rows, edges, live, f2v_eta, f2v_lam, damping, keep):
+    """Finish and store the messages ``[Lambda | -eta] = msg[:d, :d + 1]`` (lower triangle of ``Lambda``
+    read) of a lane group: the regulariser ``lam`` (a lane vector) on the diagonal, re-expressed by
+    the variables' moves ``step[rows] (., d)``, damped towards the old messages ``f2v_eta/f2v_lam[edges]``
+    and, where ``live`` and finite, stored there (``keep``: work). Returns the number of live lanes
+    whose message is not finite (not stored)."""
     for a in range(d):
-        msg[a, a, l] += lam
-    moved = False
-    for b in range(d):
-        moved = moved or step[b] != 0.0
-    for a in range(d):
-        s = -msg[a, d, l]
-        if moved:
-            for b in range(d):
-                s -= msg[a, b, l] * step[b]
-        eta[a] = s
+        _vstore(msg, a, a, _vadd(_vload(msg, a, a), lam))
+    for a in range(d):  # eta = -(msg[:, d] + Lambda step)
+        s = _vload(msg, a, d)
+        for b in range(d):
+            s = _vfma(s, _vload(msg, max(a, b), min(a, b)), _vgather(step, rows, (b,)))
+        _vstore(msg, a, d, _vsub(_vsplat(0.0), s))
     if damping > 0.0:
+        new, old = _vsplat(1.0 - damping), _vsplat(damping)
         for a in range(d):
-            eta[a] = eta[a] * (1.0 - damping) + damping * old_eta[e, a]
-            for b in range(d):
-                msg[a, b, l] = msg[a, b, l] * (1.0 - damping) + damping * old_lam[e, a, b]
+            for t in range(a + 2):
+                v = _vgather(f2v_lam, edges, (a, t)) if t <= a else _vgather(f2v_eta, edges, (a,))
+                b = t if t <= a else d
+                _vstore(msg, a, b, _vfma(_vmul(_vload(msg, a, b), new), v, old))
+    zero = _vsplat(0.0)
+    nan = zero  # NaN in the lanes with an entry that is not finite
     for a in range(d):
-        if not np.isfinite(eta[a]):
-            return False
-        for b in range(d):
-            if not np.isfinite(msg[a, b, l]):
-                return False
+        for t in range(a + 2):
+            nan = _vfma(nan, _vload(msg, a, t if t <= a else d), zero)
+    bad = 0
+    for l in range(LANES):
+        keep[l] = live[l] and _vlane(nan, l) == 0.0
+        bad += live[l] and not keep[l]
     for a in range(d):
-        old_eta[e, a] = eta[a]
+        _vscatter(f2v_eta, edges, (a,), _vload(msg, a, d), keep)
         for b in range(d):
-            old_lam[e, a, b] = msg[a, b, l]
-    return True
+            _vscatter(f2v_lam, edges, (a, b), _vload(msg, max(a, b), min(a, b)), keep)
+    return bad
 
 
 @_jit
@@ -164,8 +374,9 @@ def factor_messages(JR, lo, offsets, scale, lam, upd, v2f_eta, v2f_lam, step, f2
     ``scale (n,)`` (the square root of the robust weight). Indexed by batch row: ``lam``
     (regulariser), ``upd (S, rows)`` (delivered), per slot ``v2f_eta/v2f_lam`` (incoming) and
     ``f2v_eta/f2v_lam`` (written). ``step[k] (n, d_k)``: the move of slot ``k``'s variable since
-    it sent its point (zero if none). Rows are processed ``LANES`` at a time, one per SIMD lane.
-    Returns the number of non-finite messages discarded.
+    it sent its point (zero if none). Rows go ``LANES`` at a time, one per lane of the lane
+    vectors; a lane group with no delivered message is skipped, the others compute every slot's
+    message and store the delivered ones. Returns the number of non-finite messages discarded.
     """
     n, m = JR.shape[0], JR.shape[1]
     S = len(offsets) - 1
@@ -173,124 +384,108 @@ def factor_messages(JR, lo, offsets, scale, lam, upd, v2f_eta, v2f_lam, step, f2
     w = m + 1
     for k in range(S):
         w = max(w, offsets[k + 1] - offsets[k] + 1)
-    Jw = np.empty((m, D + 1, LANES))
-    A = np.empty((w, w, LANES))
-    B = np.empty((w, w, LANES))
-    L = np.empty((w, w, LANES))
-    R = np.empty((w, LANES))
-    X = np.empty((w, w, LANES))
-    msg = np.empty((w, w, LANES))
-    Q = np.empty((w, w, LANES))
-    GY = np.empty((S, m, m + 1, LANES))
-    colsq = np.empty((D, LANES))
-    lam_l = np.empty(LANES)
-    nugget = np.empty(LANES)
-    rows = np.empty(LANES, dtype=np.int64)
-    cols = np.empty(w, dtype=np.int64)
-    eta = np.empty(w)
+    Jw = _lane_array((m, D + 1))  # scale [J | r]
+    G = _lane_array((D, D + 1))  # J^T [J | r] (information form)
+    GY = _lane_array((S, m, m + 1))  # G_k | y_k (residual space)
+    colsq = _lane_array((D, 1))  # diag(J^T J) (residual space)
+    A = _lane_array((w, w))
+    B = _lane_array((w, w))
+    L = _lane_array((w, w))
+    X = _lane_array((w, w))
+    Q = _lane_array((w, w))
+    msg = _lane_array((w, w))
+    rows = np.empty(LANES, dtype=np.int64)  # the chunk rows of the lane group
+    edges = np.empty(LANES, dtype=np.int64)  # and their batch rows
+    live = np.empty(LANES, dtype=np.bool_)
+    keep = np.empty(LANES, dtype=np.bool_)
     bad = 0
     for g in range(0, n, LANES):
         wanted = False
         for l in range(LANES):
             rows[l] = min(g + l, n - 1)  # lanes past the end repeat the last row and store nothing
+            edges[l] = lo + rows[l]
             for k in range(S):
-                wanted = wanted or (g + l < n and upd[k, lo + rows[l]])
+                wanted = wanted or (g + l < n and upd[k, edges[l]])
         if not wanted:
             continue
-        for l in range(LANES):
-            f = rows[l]
-            for r in range(m):
-                for c in range(D + 1):
-                    Jw[r, c, l] = JR[f, r, c] * scale[f]
-            lam_l[l] = lam[lo + f]
-            total = 0.0
-            for k in range(S):
-                for a in range(offsets[k + 1] - offsets[k]):
-                    total += v2f_lam[k][lo + f, a, a]
-            nugget[l] = total
-        for c in range(D):
-            for l in range(LANES):
-                colsq[c, l] = 0.0
-            for r in range(m):
-                for l in range(LANES):
-                    colsq[c, l] += Jw[r, c, l] * Jw[r, c, l]
-            for l in range(LANES):
-                nugget[l] += colsq[c, l]
-        for l in range(LANES):
-            nugget[l] = jitter * jitter * (nugget[l] / D + lam_l[l]) + 1e-300
+        weight = _vgather(scale, rows, ())
+        for r in range(m):
+            for c in range(D + 1):
+                _vstore(Jw, r, c, _vmul(_vgather(JR, rows, (r, c)), weight))
+        lam_l = _vgather(lam, edges, ())
+        total = _vsplat(0.0)  # the trace of the joint: incoming messages and J^T J
+        for k in range(S):
+            for a in range(offsets[k + 1] - offsets[k]):
+                total = _vadd(total, _vgather(v2f_lam[k], edges, (a, a)))
+        if S <= 2:
+            _unrolled_gram(Jw, m, D, G)
+            for c in range(D):
+                total = _vadd(total, _vload(G, c, c))
+        else:
+            for c in range(D):
+                s = _vsplat(0.0)
+                for r in range(m):
+                    s = _vfma(s, _vload(Jw, r, c), _vload(Jw, r, c))
+                _vstore(colsq, c, 0, s)
+                total = _vadd(total, s)
+        # the jitter's floor: jitter^2 (mean diagonal of the joint + lam)
+        nugget = _vfma(_vsplat(1e-300), _vsplat(jitter * jitter), _vfma(lam_l, total, _vsplat(1.0 / D)))
         if S <= 2:  # information form: one inverse of the other slot's joint block
             for i in range(S):
                 oi, di = offsets[i], offsets[i + 1] - offsets[i]
-                for b in range(di + 1):
-                    cols[b] = oi + b if b < di else D
-                _lane_products(Jw, m, oi, di, cols, di + 1, msg)  # msg = J_i^T [J_i | r]
+                for a in range(di):  # msg = J_i^T [J_i | r]
+                    for t in range(a + 2):
+                        b, col = (t, oi + t) if t <= a else (di, D)
+                        _vstore(msg, a, b, _vload(G, oi + a, col))
                 if S == 2:
                     j = 1 - i
                     oj, dj = offsets[j], offsets[j + 1] - offsets[j]
-                    _lane_products(Jw, m, oj, dj, cols, di + 1, B)  # B = J_j^T [J_i | r] - [0 | eta_j]
-                    for b in range(dj):
-                        cols[b] = oj + b
-                    _lane_products(Jw, m, oj, dj, cols, dj, A)  # A = J_j^T J_j + Lambda_j + lam I
-                    for l in range(LANES):
-                        e = lo + rows[l]
-                        for a in range(dj):
-                            for b in range(dj):
-                                A[a, b, l] += v2f_lam[j][e, a, b]
-                            A[a, a, l] += lam_l[l]
-                            A[a, a, l] += jitter * A[a, a, l] + nugget[l]
-                            B[a, di, l] -= v2f_eta[j][e, a]
-                    _lane_quad(A, dj, B, di + 1, di, L, R, X, Q)
+                    for a in range(dj):
+                        for b in range(a + 1):  # A = J_j^T J_j + Lambda_j + lam I, jittered
+                            _vstore(A, a, b, _vadd(_vload(G, oj + a, oj + b), _vgather(v2f_lam[j], edges, (a, b))))
+                        _vstore(A, a, a, _vfma(nugget, _vadd(_vload(A, a, a), lam_l), _vsplat(1.0 + jitter)))
+                        for b in range(di):  # B = J_j^T [J_i | r] - [0 | eta_j] (G: lower triangle)
+                            _vstore(B, a, b, _vload(G, oj + a, oi + b) if oj > oi else _vload(G, oi + b, oj + a))
+                        _vstore(B, a, di, _vsub(_vload(G, oj + a, D), _vgather(v2f_eta[j], edges, (a,))))
+                    _unrolled_quad(A, dj, B, di, L, X, Q)  # msg -= B^T A^-1 B
                     for a in range(di):
-                        for b in range(di + 1):
-                            for l in range(LANES):
-                                msg[a, b, l] -= Q[a, b, l]
+                        for t in range(a + 2):
+                            b = t if t <= a else di
+                            _vstore(msg, a, b, _vsub(_vload(msg, a, b), _vload(Q, a, b)))
                 for l in range(LANES):
-                    e = lo + rows[l]
-                    if g + l < n and upd[i, e]:
-                        if not _emit(msg, l, di, lam_l[l], step[i][rows[l]], f2v_eta[i], f2v_lam[i], e,
-                                     damping, eta):
-                            bad += 1
+                    live[l] = g + l < n and upd[i, edges[l]]
+                bad += _emit(msg, di, lam_l, step[i], rows, edges, live, f2v_eta[i], f2v_lam[i], damping, keep)
         else:  # residual space: G_k | y_k = J_k C_k [J_k^T | eta_k] per slot, then S_i per target
             for k in range(S):
                 ok, dk = offsets[k], offsets[k + 1] - offsets[k]
-                for l in range(LANES):
-                    e = lo + rows[l]
-                    for a in range(dk):
-                        for b in range(dk):
-                            A[a, b, l] = v2f_lam[k][e, a, b]
-                        A[a, a, l] += lam_l[l]
-                        A[a, a, l] += jitter * (colsq[ok + a, l] + A[a, a, l]) + nugget[l]
-                        B[a, m, l] = v2f_eta[k][e, a]
-                for a in range(dk):
-                    for r in range(m):
-                        for l in range(LANES):
-                            B[a, r, l] = Jw[r, ok + a, l]
-                _lane_quad(A, dk, B, m + 1, m, L, R, X, GY[k])
+                for a in range(dk):  # A = Lambda_k + lam I, jittered as a block of the joint
+                    for b in range(a + 1):
+                        _vstore(A, a, b, _vgather(v2f_lam[k], edges, (a, b)))
+                    diag = _vadd(_vload(A, a, a), lam_l)
+                    diag = _vfma(diag, _vsplat(jitter), _vadd(_vload(colsq, ok + a, 0), diag))
+                    _vstore(A, a, a, _vadd(diag, nugget))
+                    for r in range(m):  # B = [J_k^T | eta_k]
+                        _vstore(B, a, r, _vload(Jw, r, ok + a))
+                    _vstore(B, a, m, _vgather(v2f_eta[k], edges, (a,)))
+                _unrolled_quad(A, dk, B, m, L, X, GY[k])
             for i in range(S):
                 oi, di = offsets[i], offsets[i + 1] - offsets[i]
-                for a in range(m):  # A = [sum G_k | sum y_k] over the other slots, + I
-                    for b in range(m + 1):
-                        for l in range(LANES):
-                            A[a, b, l] = 0.0
+                for a in range(m):  # A = I + sum G_k, B = [J_i | r + sum y_k] over the other slots
+                    for t in range(a + 2):
+                        s = _vsplat(1.0 if t == a else 0.0) if t <= a else _vload(Jw, a, D)
                         for k in range(S):
                             if k != i:
-                                for l in range(LANES):
-                                    A[a, b, l] += GY[k, a, b, l]
-                    for l in range(LANES):
-                        A[a, a, l] += 1.0
-                for a in range(m):  # B = [J_i | r + sum y_k]
+                                s = _vadd(s, _vload(GY[k], a, t if t <= a else m))
+                        if t <= a:
+                            _vstore(A, a, t, s)
+                        else:
+                            _vstore(B, a, di, s)
                     for b in range(di):
-                        for l in range(LANES):
-                            B[a, b, l] = Jw[a, oi + b, l]
-                    for l in range(LANES):
-                        B[a, di, l] = Jw[a, D, l] + A[a, m, l]
-                _lane_quad(A, m, B, di + 1, di, L, R, X, msg)
+                        _vstore(B, a, b, _vload(Jw, a, oi + b))
+                _unrolled_quad(A, m, B, di, L, X, msg)
                 for l in range(LANES):
-                    e = lo + rows[l]
-                    if g + l < n and upd[i, e]:
-                        if not _emit(msg, l, di, lam_l[l], step[i][rows[l]], f2v_eta[i], f2v_lam[i], e,
-                                     damping, eta):
-                            bad += 1
+                    live[l] = g + l < n and upd[i, edges[l]]
+                bad += _emit(msg, di, lam_l, step[i], rows, edges, live, f2v_eta[i], f2v_lam[i], damping, keep)
     return bad
 
 
