@@ -1,6 +1,7 @@
 """Where sliding-window GBP loses against a centralised batch LM on a MR.CLAM log.
 
     python benchmarks/mrclam_gap.py --seed 0 --no-calib
+    python benchmarks/mrclam_gap.py --seed 0 --calib-noise
 
 One noise model (``PlanarConfig.noise``, fitted once), then four solves of the same factors,
 each scored by its fixed-lag RMSE ATE (a step's estimate when it leaves the window):
@@ -159,11 +160,13 @@ def main() -> None:
     p.add_argument("dataset", nargs="?", default=str(DATA), help="an MRCLAM_DatasetN folder (default: dataset 6)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-calib", action="store_true", help="hold the calibration fixed")
+    p.add_argument("--calib-noise", action="store_true", help="perturb the calibration guess (the uncalibrated mode)")
     p.add_argument("--noise", choices=["fitted", "paper"], default="fitted")
     p.add_argument("--window", type=int, default=30)
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
-    cfg = PlanarConfig(calibrate=not a.no_calib, seed=a.seed, noise=a.noise, window=a.window)
+    cfg = PlanarConfig(calibrate=not a.no_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise,
+                       window=a.window)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
     ate = {}
