@@ -14,7 +14,8 @@ each scored by its fixed-lag RMSE ATE (a step's estimate when it leaves the wind
   fixed-lag smoother does it: what any marginalisation scheme can reach at this window;
 * ``batch``: :func:`swarmcal.planar.batch_reference` (LM on the whole graph, from ``gbp``).
 
-Prints one JSON line per solve and their ratios to ``batch``.
+Prints one JSON line per solve and their ratios to ``batch``, then ``gbp``'s and ``batch``'s
+ATE over each third of the log and their final sensor-calibration rotation errors.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import scipy.sparse as sp
 
 from swarmcal import baselines
 from swarmcal.gbp import FactorGraph
+from swarmcal.lie import wrap_angle
 from swarmcal.mrclam import read_mrclam
 from swarmcal.planar import (NoiseModel, PlanarConfig, PlanarProblem, PlanarTeam, batch_reference, noise_model,
                              prepare, solve_problem, trajectory_errors)
@@ -188,6 +190,16 @@ def main() -> None:
     print(json.dumps({"solve": "batch", "ate_m": round(ate["batch"], 4), "wall_s": round(lm.stats["wall_time_s"], 1),
                       "converged": lm.stats["lm"][0]["converged"]}))
     print(json.dumps({"ratio_to_batch": {k: round(v / ate["batch"], 4) for k, v in ate.items()}}))
+    gt, K = problem.groundtruth, len(problem.times)
+    thirds = {}
+    for lo, hi in ((0, K // 3), (K // 3, 2 * K // 3), (2 * K // 3, K)):
+        a, b = (trajectory_errors(x[:, lo:hi], gt[:, lo:hi])["ate_m"] for x in (gbp.poses_lagged, lm.poses))
+        thirds[f"steps {lo}-{hi - 1}"] = {"gbp": round(a, 4), "batch": round(b, 4), "ratio": round(a / b, 3)}
+    print(json.dumps({"by_third": thirds}))
+    print(json.dumps({"T_BS_rotation_error_deg": {
+        name: {"rms": round(r.metrics["T_BS_are_deg"], 2),
+               "per_robot": np.round(np.rad2deg(np.abs(wrap_angle(r.T_BS[:, 2]))), 1).tolist()}
+        for name, r in (("gbp", gbp), ("batch", lm))}}))
 
 
 if __name__ == "__main__":
