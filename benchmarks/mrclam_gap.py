@@ -163,12 +163,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-calib", action="store_true", help="hold the calibration fixed")
     p.add_argument("--calib-noise", action="store_true", help="perturb the calibration guess (the uncalibrated mode)")
+    p.add_argument("--odometry-calib", action="store_true", help="estimate the command delay and turn-rate scale")
     p.add_argument("--noise", choices=["fitted", "paper"], default="fitted")
     p.add_argument("--window", type=int, default=30)
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
     cfg = PlanarConfig(calibrate=not a.no_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise,
-                       window=a.window)
+                       window=a.window, odometry_calibration=a.odometry_calib)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
     ate = {}
