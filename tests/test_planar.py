@@ -308,7 +308,7 @@ def test_odometry_calibration_recovers_delay_and_turn_scale():
     exact = solve_mrclam(log, cfg).metrics["ate_m"]
     plain = solve_mrclam(biased, cfg).metrics["ate_m"]
     res = solve_mrclam(biased, replace(cfg, odometry_calibration=True))
-    est = np.array(res.stats["odometry_delay_s_turn_scale"])
+    est = res.odometry_calibration
     np.testing.assert_allclose(est[:, 0], 0.2, atol=0.05)
     np.testing.assert_allclose(est[:, 1], 0.85, atol=0.05)  # about 1 sigma of a 40-step estimate
     assert res.metrics["ate_m"] < 0.5 * plain and res.metrics["ate_m"] < 2 * exact + 0.005
@@ -316,7 +316,7 @@ def test_odometry_calibration_recovers_delay_and_turn_scale():
     lm = batch_reference(biased, replace(cfg, odometry_calibration=True), initial=res, noise=res.noise)
     np.testing.assert_allclose(lm.odometry_calibration, [[0.2, 0.85]] * 3, atol=0.05)
     assert lm.metrics["ate_m"] < 0.5 * plain
-    assert np.isnan(solve_mrclam(log, replace(cfg, window=5)).stats["odometry_delay_s_turn_scale"]).all()
+    assert np.isnan(solve_mrclam(log, replace(cfg, window=5)).odometry_calibration).all()
 
 
 def test_iterations_continue_until_converged():

@@ -296,7 +296,8 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
         if not ok:
             raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
     return PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
-                        odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise, robust=a.robust,
+                        odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed,
+                        noise=a.noise, robust=a.robust,
                         landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
                         max_iters_per_step=a.max_iters_per_step, converge_tol=a.converge_tol,
                         range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg,

@@ -331,7 +331,8 @@ def mrclam(opts: Options) -> list[dict]:
     for noise in ("paper", "fitted"):
         cfg = PlanarConfig(noise=noise, window=10 if opts.quick else 30)
         runs = table2([str(d) for d in opts.data], seeds=seeds, config=cfg, jobs=opts.jobs, steps=steps,
-                      reference=opts.reference, progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))
+                      reference=opts.reference,
+                      progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))
         rows += [dict(r, noise_model=noise) for r in table2_summary(runs)]
     rows = [{k: (float("nan") if v == "unscored" else v) for k, v in r.items() if not isinstance(v, (list, dict))}
             for r in rows]  # datasets without ground truth print as nan

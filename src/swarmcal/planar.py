@@ -752,7 +752,7 @@ class PlanarTeam:
             sig = np.repeat(p.start_sigma, [2, 1], axis=1)
             g.add_factors("prior", [self.wb[:, 0]], SE2.from_xytheta(p.start), sig, r)
         elif cfg.odometry_calibration:
-            self.recentre_odometry(range(max(self.oldest, k - (cfg.window or ODOMETRY_RECENTRE_STEPS)), k - 1))
+            self.recentre_odometry(max(self.oldest, k - (cfg.window or ODOMETRY_RECENTRE_STEPS)))
             z = np.concatenate([self._odometry_measurement(i, k - 1, k) for i in r])
             g.add_factors("odometry", [self.wb[:, k - 1], self.wb[:, k], self.oc], z, self.noise.odometry, r)
         else:
@@ -769,9 +769,8 @@ class PlanarTeam:
         """The odometry from step ``k`` to ``k + 1`` ``(N, 3, 3)``, at the current odometry calibration."""
         if not self.config.odometry_calibration:
             return SE2.from_xytheta(self.p.odometry[:, k])
-        c = self.graph.stores["odometry_calibration"].values[self.oc]
-        return SE2.from_xytheta(np.concatenate([odometry_at(self.p.commands[i], self.p.times[k:k + 2], c[i])[0]
-                                                for i in self.robot]))
+        t0, t1 = self.p.times[k], self.p.times[k + 1:k + 2]
+        return SE2.from_xytheta(np.concatenate([self._calibrated_motion(i, t0, t1) for i in self.robot]))
 
     def _odometry_measurement(self, i: int, lo: int, hi: int) -> np.ndarray:
         """Packed :class:`~swarmcal.factors.CalibratedBetween` measurements ``(hi - lo, 15)`` of robot
@@ -782,26 +781,20 @@ class PlanarTeam:
         z0 = SE2.compose(SE2.from_xytheta(z), SE2.exp(-(G @ c)))
         return self.graph.batches["odometry"].factor.pack(z0, G)
 
-    def recentre_odometry(self, steps=None) -> None:
-        """Re-linearise the odometry factors starting at ``steps`` (all in the graph by default) in the
-        odometry calibration at its current estimate (the factor is first order in it)."""
+    def recentre_odometry(self, first: int = 0) -> None:
+        """Re-linearise the odometry factors that start at step ``first`` or later in the odometry
+        calibration at its current estimate (the factor is first order in it)."""
         b = self.graph.batches["odometry"]
         n = b.n
-        if not n:
-            return
-        where = np.full((len(self.robot), self.wb.shape[1]), False)
-        where[:, list(range(self.wb.shape[1])) if steps is None else list(steps)] = True
         step_of = np.full(self.graph.stores["T_WB"].n, -1)
         valid = self.wb >= 0
-        step_of[self.wb[valid]] = np.broadcast_to(np.arange(self.wb.shape[1]), self.wb.shape)[valid]
-        rows_step = step_of[b.edges[0].var[:n]]
-        rows_robot = b.owner[:n]
+        step_of[self.wb[valid]] = np.nonzero(valid)[1]
+        step = step_of[b.edges[0].var[:n]]     # the step each factor starts at
         for i in self.robot:
-            rows = np.flatnonzero((rows_robot == i) & where[i, np.maximum(rows_step, 0)] & (rows_step >= 0))
+            rows = np.flatnonzero((b.owner[:n] == i) & (step >= first))
             if len(rows):
-                k = rows_step[rows]
-                meas = self._odometry_measurement(i, int(k.min()), int(k.max()) + 1)
-                b.meas[rows] = meas[k - k.min()]
+                k = step[rows]
+                b.meas[rows] = self._odometry_measurement(i, int(k.min()), int(k.max()) + 1)[k - k.min()]
 
     def odometry_calibration(self) -> np.ndarray:
         """``(N, 2)``: each robot's estimated command delay (s) and turn-rate scale (NaN without it)."""
@@ -1053,7 +1046,6 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         "start_source": list(p.start_source),
         "range_bearing_sigma": noise.range_bearing.tolist(), "noise_source": noise.source,
         "noise_correlation_time": noise.tau, "landmark_residual_scale_m_deg": residual_scale,
-        "odometry_delay_s_turn_scale": team.odometry_calibration().tolist(),
     }
     return PlanarResult(name=p.name, robots=list(p.robots), times=p.times[:K].copy(), poses=poses,
                         poses_lagged=lagged, T_BS=T_BS, t_BM=t_BM, T_BS0=p.T_BS0.copy(), t_BM0=p.t_BM0.copy(),
@@ -1235,6 +1227,7 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
         rss = np.asarray(result.stats["rss_mib"])
         stats["rss_mib_first_last"] = [float(rss[0]), float(rss[-1])] if len(rss) else []
     doc = {"dataset": result.name, "robots": result.robots, "trajectory": "fixed-lag" if lagged else "filter",
+           "odometry_delay_s_turn_scale": result.odometry_calibration,
            "metrics": result.metrics if result.metrics is not None else "unscored",
            "settings": asdict(result.config), "range_bearing_sigma": result.noise.range_bearing,
            "odometry_sigma": result.noise.odometry, "noise_correlation_time": result.noise.tau, "stats": stats}
