@@ -166,10 +166,13 @@ def main() -> None:
     p.add_argument("--odometry-calib", action="store_true", help="estimate the command delay and turn-rate scale")
     p.add_argument("--noise", choices=["fitted", "paper"], default="fitted")
     p.add_argument("--window", type=int, default=30)
+    p.add_argument("--marginalisation", choices=["joint", "messages"], default="joint",
+                   help="how GBP's window marginalises the steps that leave it (PlanarConfig.marginalisation)")
+    p.add_argument("--no-exact", action="store_true", help="skip the exact fixed-lag smoother (the slowest solve)")
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
     cfg = PlanarConfig(calibrate=not a.no_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise,
-                       window=a.window, odometry_calibration=a.odometry_calib)
+                       window=a.window, odometry_calibration=a.odometry_calib, marginalisation=a.marginalisation)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
     ate = {}
@@ -184,8 +187,10 @@ def main() -> None:
         gbp = solve_problem(problem, c, noise)
         report(name, gbp.metrics["lagged_ate_m"], t,
                iterations_per_step=round(gbp.stats["iterations_per_step_mean"], 1))
-    t = time.perf_counter()
-    report("exact-fixed-lag", trajectory_errors(exact_fixed_lag(problem, cfg, noise), problem.groundtruth)["ate_m"], t)
+    if not a.no_exact:
+        t = time.perf_counter()
+        report("exact-fixed-lag", trajectory_errors(exact_fixed_lag(problem, cfg, noise), problem.groundtruth)["ate_m"],
+               t)
     lm = batch_reference(log, cfg, initial=gbp, noise=noise, max_iterations=300)
     ate["batch"] = lm.metrics["ate_m"]
     print(json.dumps({"solve": "batch", "ate_m": round(ate["batch"], 4), "wall_s": round(lm.stats["wall_time_s"], 1),

@@ -13,6 +13,7 @@ from swarmcal.factors import (
     CalibratedBetween,
     Factor,
     MarkerCalibration,
+    Marginal,
     Prior,
     RangeBearing,
     RangeBearing2D,
@@ -145,6 +146,18 @@ def _four_variable(dim: int) -> Case:
     return build
 
 
+def _marginal(groups) -> Case:
+    def build(rng, scale):
+        factor = Marginal(tuple(groups))
+        values = tuple(_states(G, rng) for G in groups)
+        x0 = [G.plus(X, _noise(G, rng, scale)) for G, X in zip(groups, values)]
+        m = factor.residual_dim
+        R = rng.standard_normal((B, m, m)) + 3 * np.eye(m)
+        return factor, values, factor.pack(x0, R, scale * rng.standard_normal((B, m)))
+
+    return build
+
+
 CASES: dict[str, Case] = {
     **{f"prior_{G!r}": _prior(G) for G in (SE3, SE2, SO3, SO2, Rn(3), Rn(2))},
     **{f"between_{G!r}": _between(G) for G in (SE3, SE2)},
@@ -153,6 +166,8 @@ CASES: dict[str, Case] = {
     **{f"marker_calibration_{d}d": _marker_calibration(d) for d in (3, 2)},
     **{f"range_bearing_{d}d": _range_bearing(d) for d in (3, 2)},
     **{f"range_bearing_four_variable_{d}d": _four_variable(d) for d in (3, 2)},
+    "marginal_se2_se2_r2": _marginal((SE2, SE2, Rn(2))),
+    "marginal_se3_r3": _marginal((SE3, Rn(3))),
 }
 
 

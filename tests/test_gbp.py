@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from swarmcal.gbp import FactorGraph, GBPConfig, Regulariser, robust_weight, spd_inverse
+from swarmcal.factors import Marginal
+from swarmcal.gbp import FactorGraph, GBPConfig, JointMarginal, Regulariser, robust_weight, spd_inverse
 from swarmcal.lie import Rn
 
 pytestmark = pytest.mark.usefixtures("backend")  # every test on both backends
@@ -276,3 +277,94 @@ def test_non_finite_messages_never_reach_the_estimate():
             g.iterate()
     assert np.isfinite(st.values[:4]).all() and g.nonfinite > 0
     np.testing.assert_allclose(st.values[0], [1.0, 1.0], atol=1e-8)  # the healthy factor still solves
+
+
+def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode: str):
+    """Linear-Gaussian chains ``x_g(t)`` in R^2, one per group, each with a static parameter ``theta_g``
+    seen from every step (loops), optionally cross factors between the groups' states of a step;
+    solved by sliding-window GBP (``mode``: "joint" or "messages"). Returns the exact solution, the
+    estimates of ``theta`` and of every state (by back-substitution with "joint")."""
+    d = 2
+    g = FactorGraph(GBPConfig(regulariser=Regulariser.off()))
+    st = g.add_store("x", Rn(d))
+    unary, pair = LinearFactor((d,), d), LinearFactor((d, d), d)
+    g.add_batch("unary", unary, ["x"])
+    g.add_batch("pair", pair, ["x", "x"])
+    g.add_batch("marginal", Marginal((Rn(d), Rn(d))), ["x", "x"])
+    owner = np.arange(groups)
+    rows, ids = [], {}            # dense problem over global ids; ids: global id -> store index
+
+    def add(batch, factor, gids, A, b, s, own):
+        g.add_factors(batch, [np.array([ids[i]]) for i in gids], factor.pack([a[None] for a in A], b[None]),
+                      s, own)
+        rows.append((gids, A, b, s))
+
+    theta = [("theta", k) for k in owner]
+    for k, i in zip(st.add(rng.normal(size=(groups, d)), owner=owner), theta):
+        ids[i] = k
+    for i in theta:
+        add("unary", unary, [i], [np.eye(d)], np.zeros(d), np.full(d, 10.0), i[1])
+    conditionals = []
+    for t in range(steps):
+        if t >= window:
+            old = [("x", k, t - window) for k in owner]
+            removed = {"x": np.array([ids[i] for i in old])}
+            joint = None
+            if mode == "joint":
+                joint = JointMarginal("marginal", [("x", removed["x"])],
+                                      [np.array([ids[("x", k, t - window + 1)] for k in owner]),
+                                       np.array([ids[i] for i in theta])], owner)
+            remap = g.marginalise(removed, joint)["x"]
+            if joint is not None:
+                conditionals.append((old, joint.conditional))
+            ids = {i: int(remap[k]) for i, k in ids.items() if remap[k] >= 0}
+        new = [("x", k, t) for k in owner]
+        for k, i in zip(st.add(rng.normal(size=(groups, d)), owner=owner), new):
+            ids[i] = k
+        for k, i in zip(owner, new):
+            A = [rng.normal(size=(d, d)) + 2 * np.eye(d), rng.normal(size=(d, d)) + 2 * np.eye(d)]
+            add("pair", pair, [i, theta[k]], A, rng.normal(size=d), np.full(d, 0.5), k)
+            if t == 0:
+                add("unary", unary, [i], [np.eye(d)], rng.normal(size=d), np.full(d, 0.3), k)
+            else:
+                prev = ("x", k, t - 1)
+                add("pair", pair, [prev, i], [-np.eye(d), np.eye(d)], rng.normal(size=d), np.full(d, 0.2), k)
+        if cross:
+            for k in owner[1:]:
+                add("pair", pair, [new[k - 1], new[k]], [-np.eye(d), np.eye(d)], rng.normal(size=d),
+                    np.full(d, 0.4), k)
+        for _ in range(150):
+            g.iterate()
+    order = sorted({i for r in rows for i in r[0]}, key=str)
+    index = {i: n for n, i in enumerate(order)}
+    mean, _ = dense_solution([([index[i] for i in r[0]], *r[1:]) for r in rows], len(order), d)
+    exact = {i: mean[index[i]] for i in order}
+    estimate = {i: st.values[ids[i]].copy() for i in ids}
+    for old, c in reversed(conditionals):   # back-substitution, newest first
+        d_K = np.concatenate([np.array([estimate[("x", k, old[0][2] + 1)] for k in owner]) - c.x_kept[0],
+                              np.array([estimate[i] for i in theta]) - c.x_kept[1]], axis=1)
+        x = c.x_removed[0] + c.offset + (c.gain @ d_K[..., None])[..., 0]
+        estimate.update(zip(old, x))
+    return exact, estimate
+
+
+def test_joint_marginalisation_is_exact_in_a_sliding_window():
+    """Group by group elimination into a dense factor on (oldest kept state, static parameter) leaves
+    a sliding window whose fixed point is the exact solution of the whole problem (linear-Gaussian,
+    loopy through the parameters, two independent groups), and back-substituting the stored
+    conditionals recovers every eliminated state; folding messages into unary priors does not."""
+    exact, est = _sliding_chains(np.random.default_rng(5), 2, 12, 3, cross=False, mode="joint")
+    for i, x in exact.items():
+        np.testing.assert_allclose(est[i], x, atol=1e-7, err_msg=str(i))
+    exact, est = _sliding_chains(np.random.default_rng(5), 2, 12, 3, cross=False, mode="messages")
+    assert max(np.abs(est[("theta", k)] - exact[("theta", k)]).max() for k in range(2)) > 1e-3
+
+
+def test_joint_marginalisation_across_groups_beats_folding():
+    """With factors between the groups the other group's states are summarised by their messages:
+    not exact, but the parameters end closer to the exact solution than by folding messages."""
+    errors = {}
+    for mode in ("joint", "messages"):
+        exact, est = _sliding_chains(np.random.default_rng(6), 3, 12, 3, cross=True, mode=mode)
+        errors[mode] = max(np.abs(est[("theta", k)] - exact[("theta", k)]).max() for k in range(3))
+    assert errors["joint"] < 0.5 * errors["messages"]

@@ -279,6 +279,23 @@ def test_sliding_window_is_bounded_and_accurate():
     assert np.abs(res.T_BS).max() < 0.02 and np.abs(res.t_BM).max() < 0.02
 
 
+def test_joint_marginal_follows_the_batch_calibration():
+    """Under calibration noise with a short window, each robot's dense marginal over (oldest pose,
+    calibration) ends with the calibration of the centralised batch solve, several times closer
+    than folding the leaving steps' messages into unary priors, and a lower fixed-lag error."""
+    log = synthetic_log(duration=30.0)
+    cfg = _fast(window=3, calib_noise=True, seed=1)
+    joint = solve_mrclam(log, cfg)
+    folded = solve_mrclam(log, replace(cfg, marginalisation="messages"))
+    lm = batch_reference(log, cfg, initial=joint, noise=joint.noise)
+    gap = {name: max(np.abs(r.T_BS - lm.T_BS).max(), np.abs(r.t_BM - lm.t_BM).max())
+           for name, r in (("joint", joint), ("folded", folded))}
+    assert gap["joint"] < 0.003 and gap["joint"] < 0.5 * gap["folded"]
+    assert joint.metrics["lagged_ate_m"] < folded.metrics["lagged_ate_m"]
+    with pytest.raises(ValueError, match="marginalisation"):
+        solve_mrclam(log, replace(cfg, marginalisation="fold"), steps=5)
+
+
 def _biased_commands(log: MrclamLog, delay: float, turn_scale: float) -> MrclamLog:
     """``log`` with commands stamped ``delay`` s early that command ``1 / turn_scale`` of the true turning."""
     robots = {k: replace(r, odometry=Odometry(t=r.odometry.t - delay, v=r.odometry.v, w=r.odometry.w / turn_scale))

@@ -453,6 +453,50 @@ class RangeBearingFourVariable(Factor):
         return r, [J_S @ G.adjoint(G.inverse(T_BS)), J_S, J_M @ dm_dT, J_M @ dm_dt]
 
 
+@dataclasses.dataclass(frozen=True)
+class Marginal(Factor):
+    """A linearised Gaussian over several variables: what eliminating others leaves on them.
+
+    Slots ``groups``; measurement ``(B, sum q_i + m^2 + m)``: the linearisation points ``x0_i``
+    (``group.param_shape`` flattened, ``q_i`` values each), then ``R (m, m)`` row-major and
+    ``c (m,)``, ``m`` the sum of the tangent dimensions. ``r = R [x_0 (-) x0_0, x_1 (-) x0_1, ...] + c``,
+    so ``|r|^2 = d^T R^T R d + 2 c^T R d + const`` in the steps ``d`` from ``x0``
+    (:meth:`swarmcal.gbp.FactorGraph.marginalise` makes them; already whitened: sigma 1).
+    """
+
+    groups: tuple[Group, ...]
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return self.groups
+
+    @property
+    def residual_dim(self) -> int:
+        return sum(g.tangent_dim for g in self.groups)
+
+    @property
+    def measurement_shape(self) -> tuple[int, ...]:
+        m = self.residual_dim
+        return (sum(int(np.prod(g.param_shape)) for g in self.groups) + m * m + m,)
+
+    def pack(self, x0: list[Array], R: Array, c: Array) -> Array:
+        """Measurements ``(B, ...)`` from the points ``x0[i] (B, *param_shape)``, ``R (B, m, m)``, ``c (B, m)``."""
+        B = len(R)
+        return np.concatenate([np.reshape(x, (B, -1)) for x in x0] + [np.reshape(R, (B, -1)), c], axis=1)
+
+    def _evaluate(self, values, measurement, jacobians):
+        m, lead = self.residual_dim, measurement.shape[:-1]
+        q = np.cumsum([0] + [int(np.prod(g.param_shape)) for g in self.groups])
+        R = measurement[..., q[-1]:q[-1] + m * m].reshape(lead + (m, m))
+        steps = [g.minus(x, measurement[..., q[i]:q[i + 1]].reshape(lead + tuple(g.param_shape)))
+                 for i, (g, x) in enumerate(zip(self.groups, values))]
+        r = (R @ np.concatenate(steps, axis=-1)[..., None])[..., 0] + measurement[..., q[-1] + m * m:]
+        if not jacobians:
+            return r, None
+        cols = np.cumsum([0] + [g.tangent_dim for g in self.groups])
+        return r, [R[..., cols[i]:cols[i + 1]] @ g.jr_inv(d) for i, (g, d) in enumerate(zip(self.groups, steps))]
+
+
 RangeBearing2D = RangeBearing(2)
 RangeBearing3D = RangeBearing(3)
 RangeBearingFourVariable2D = RangeBearingFourVariable(2)
@@ -466,6 +510,7 @@ __all__ = [
     "MarkerCalibration",
     "RangeBearing",
     "RangeBearingFourVariable",
+    "Marginal",
     "RangeBearing2D",
     "RangeBearing3D",
     "RangeBearingFourVariable2D",

@@ -434,6 +434,161 @@ def _outgoing(store: VariableStore, var: np.ndarray, f2v_eta: np.ndarray, f2v_la
         lam[fixed] = FIXED_INFORMATION * np.eye(store.dim)
 
 
+
+@dataclass
+class Conditional:
+    """``d_R = offset + gain d_K``: the eliminated variables' steps ``d_R (G, D_R)`` from their values
+    ``x_removed`` (per position ``(G, *param_shape)``) given the kept ones' ``d_K (G, D_K)`` from
+    ``x_kept`` (per slot), to first order: what back-substitution (smoothing) needs."""
+
+    x_removed: list[np.ndarray]
+    x_kept: list[np.ndarray]
+    gain: np.ndarray
+    offset: np.ndarray
+
+
+@dataclass
+class JointMarginal:
+    """Eliminate variables group by group (a group: one robot) into one dense Gaussian each.
+
+    Group ``g`` eliminates ``removed[p][1][g]`` (per position ``p``: store name, indices ``(G,)``)
+    and keeps ``kept[s][g]`` (indices ``(G,)`` in the store of slot ``s`` of ``batch``, a batch of
+    :class:`~swarmcal.factors.Marginal` factors owned by ``owner (G,)``). In a removed factor, the
+    variables outside the group (another robot's, or kept ones outside the slots) are summarised
+    by their messages to it, as in a GBP message; within the group the elimination is exact.
+    """
+
+    batch: str
+    removed: list[tuple[str, np.ndarray]]
+    kept: list[np.ndarray]
+    owner: np.ndarray
+    conditional: Conditional | None = None
+
+
+class _Elimination:
+    """The groups' joint Gaussians ``d^T A d + 2 b^T d`` (``A (G, D, D)``, ``b (G, D)``; the removed
+    positions first, then the kept slots) built from the removed factors, for
+    :meth:`FactorGraph.marginalise`."""
+
+    def __init__(self, graph: "FactorGraph", joint: JointMarginal) -> None:
+        self.graph, self.joint = graph, joint
+        batch = graph.batches[joint.batch]
+        places = [(graph.stores[name], np.asarray(idx)) for name, idx in joint.removed]
+        places += [(e.store, np.asarray(idx)) for e, idx in zip(batch.edges, joint.kept)]
+        dims = [st.dim for st, _ in places]
+        start = np.cumsum([0] + dims)
+        self.removed_dim = int(start[len(joint.removed)])
+        G, D = len(joint.owner), int(start[-1])
+        self.group = {name: np.full(st.n, -1) for name, st in graph.stores.items()}
+        self.offset = {name: np.full(st.n, -1) for name, st in graph.stores.items()}
+        for (st, idx), o in zip(places, start):
+            self.group[st.name][idx] = np.arange(G)
+            self.offset[st.name][idx] = o
+        self.A, self.b = np.zeros((G, D, D)), np.zeros((G, D))
+        for (st, idx), o, d in zip(places[: len(joint.removed)], start, dims):  # their unary priors
+            self.A[:, o:o + d, o:o + d] += st.prior_lam[idx]
+            self.b[:, o:o + d] -= st.prior_eta[idx]
+        self.x_removed = [st.values[idx].copy() for st, idx in places[: len(joint.removed)]]
+        self.x_kept = [st.values[idx].copy() for st, idx in places[len(joint.removed):]]
+        self.carried = [(np.zeros((G, d)), np.zeros((G, d, d))) for d in dims[len(joint.removed):]]
+        self.kept_places = places[len(joint.removed):]
+        self.kept_start = start[len(joint.removed):-1]
+
+    def add_factors(self, batch: FactorBatch, rows: np.ndarray) -> None:
+        """Add the removed factors ``rows`` of ``batch`` to the joints of the groups they touch."""
+        groups = np.array([self.group[e.store.name][e.var[rows]] for e in batch.edges])   # (S, k)
+        if (groups < 0).all():
+            return
+        o, cfg, ws = batch.offsets, self.graph.config, _Scratch()
+        meas = None if batch.meas is None else batch.meas[rows]
+        r, jac = batch.factor.linearize(tuple(e.store.values[e.var[rows]] for e in batch.edges), meas)
+        scale = np.sqrt(batch.weight[rows])[:, None] / batch.sigma[rows]
+        J, r = np.concatenate(jac, axis=-1) * scale[..., None], r * scale
+        H, h = np.swapaxes(J, 1, 2) @ J, (np.swapaxes(J, 1, 2) @ r[..., None])[..., 0]
+        incoming = []   # the variables' messages to the factors, at their current values
+        for e in batch.edges:
+            eta, lam = np.empty((len(rows), e.store.dim)), np.empty((len(rows), e.store.dim, e.store.dim))
+            _outgoing(e.store, e.var[rows], e.f2v_eta[rows], e.f2v_lam[rows], eta, lam,
+                      np.ones(len(rows), dtype=bool), ws)
+            incoming.append((eta, lam))
+        S = len(batch.edges)
+        for a in range(S):   # rows by the first slot of each group they touch, then by its slots there
+            first = (groups[a] >= 0) & ~(groups[:a] == groups[a]).any(axis=0)
+            if not first.any():
+                continue
+            same = (groups == groups[a]).T
+            for pattern in np.unique(same[first], axis=0):
+                sel = np.flatnonzero(first & (same == pattern).all(axis=1))
+                ins, outs = np.flatnonzero(pattern), np.flatnonzero(~pattern)
+                ci = np.concatenate([np.arange(o[s], o[s + 1]) for s in ins])
+                Hii, hi = H[sel][:, ci][:, :, ci], h[sel][:, ci]
+                if len(outs):
+                    co = np.concatenate([np.arange(o[s], o[s + 1]) for s in outs])
+                    Hoo, ho = H[sel][:, co][:, :, co], h[sel][:, co]
+                    at = 0
+                    for s in outs:
+                        d = o[s + 1] - o[s]
+                        Hoo[:, at:at + d, at:at + d] += incoming[s][1][sel]
+                        ho[:, at:at + d] -= incoming[s][0][sel]
+                        at += d
+                    diag = np.diagonal(Hoo, axis1=1, axis2=2).copy()
+                    _add_jitter(Hoo, diag, np.mean(diag, axis=-1), cfg.jitter)
+                    Hio = H[sel][:, ci][:, :, co]
+                    X = np.linalg.solve(Hoo, np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]], axis=-1))
+                    Hii = Hii - Hio @ X[..., :-1]
+                    hi = hi - (Hio @ X[..., -1:])[..., 0]
+                pos = np.concatenate([self.offset[batch.edges[s].store.name][batch.edges[s].var[rows[sel]]][:, None]
+                                      + np.arange(o[s + 1] - o[s]) for s in ins], axis=1)
+                g = groups[a, sel]
+                np.add.at(self.A, (g[:, None, None], pos[:, :, None], pos[:, None, :]), Hii)
+                np.add.at(self.b, (g[:, None], pos), hi)
+
+    def carry(self, e: Edge, fold: np.ndarray) -> np.ndarray:
+        """Which of the edges ``fold (n,)`` end at a kept slot variable; their messages are summed per
+        group and slot as the new factor's first messages, not folded into priors."""
+        n = len(fold)
+        var = e.var[:n]
+        offset = self.offset[e.store.name][var]
+        grouped = fold & (offset >= self.removed_dim)
+        for (st, _), start, (eta, lam) in zip(self.kept_places, self.kept_start, self.carried):
+            mine = grouped & (offset == start) if st is e.store else None
+            if mine is not None and mine.any():
+                g = self.group[st.name][var[mine]]
+                np.add.at(eta, g, e.f2v_eta[:n][mine])
+                np.add.at(lam, g, e.f2v_lam[:n][mine])
+        return grouped
+
+    def eliminate(self) -> Conditional:
+        """Schur-eliminate the removed positions of every group: the marginals ``(H_K, h_K)`` and the conditional."""
+        Dr, A, b = self.removed_dim, self.A, self.b
+        Arr = A[:, :Dr, :Dr].copy()
+        diag = np.diagonal(Arr, axis1=1, axis2=2).copy()
+        _add_jitter(Arr, diag, np.mean(diag, axis=-1), self.graph.config.jitter)
+        X = np.linalg.solve(Arr, np.concatenate([A[:, :Dr, Dr:], b[:, :Dr, None]], axis=-1))
+        Ark = A[:, :Dr, Dr:]
+        self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
+        self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]
+        return Conditional(self.x_removed, self.x_kept, -X[..., :-1], -X[..., -1])
+
+    def add_marginals(self, remaps: dict[str, np.ndarray]) -> None:
+        """Add the dense factors ``|R d + c|^2`` (``R^T R = H_K``, ``R^T c = h_K``) on the kept
+        variables (new indices), their first messages the removed factors' last ones to them."""
+        w, V = np.linalg.eigh(self.H)
+        informed = w > 1e-12 * np.maximum(w.max(axis=-1, keepdims=True), 1e-300)   # drop null directions
+        root = np.sqrt(np.where(informed, w, 1.0))
+        R = np.swapaxes(V * np.where(informed, root, 0.0)[:, None, :], 1, 2)
+        c = np.where(informed, (np.swapaxes(V, 1, 2) @ self.h[..., None])[..., 0] / root, 0.0)
+        graph, batch = self.graph, self.graph.batches[self.joint.batch]
+        variables = [remaps[st.name][idx] for st, idx in self.kept_places]
+        rows = graph.add_factors(self.joint.batch, variables, batch.factor.pack(self.x_kept, R, c),
+                                 np.ones(batch.factor.residual_dim), self.joint.owner)
+        ws = _Scratch()
+        for e, var, (eta, lam) in zip(batch.edges, variables, self.carried):
+            e.f2v_eta[rows], e.f2v_lam[rows] = eta, lam
+            out_eta, out_lam = np.empty_like(eta), np.empty_like(lam)
+            _outgoing(e.store, var, eta, lam, out_eta, out_lam, np.ones(len(var), dtype=bool), ws)
+            e.v2f_eta[rows], e.v2f_lam[rows] = out_eta, out_lam
+
 EdgeMask = Callable[[FactorBatch, int, str], "np.ndarray | None"]
 """``mask(batch, slot, direction) -> (n,) bool`` of edges whose message is delivered this
 iteration (``direction`` is ``"f2v"`` or ``"v2f"``); ``None`` delivers all."""
@@ -801,18 +956,25 @@ class FactorGraph:
             np.copyto(e.v2f_x[:n], x, where=upd.reshape((n,) + (1,) * (x.ndim - 1)))
 
     # -- marginalisation (sliding windows) -------------------------------------------
-    def marginalise(self, variables: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def marginalise(self, variables: dict[str, np.ndarray], joint: JointMarginal | None = None
+                    ) -> dict[str, np.ndarray]:
         """Remove ``variables`` (store name -> indices) and every factor touching them.
 
-        The current factor-to-variable message of each removed factor to each *kept*
-        neighbour is folded into that neighbour's unary prior, so the kept states carry
+        Without ``joint``, the current factor-to-variable message of each removed factor to each
+        *kept* neighbour is folded into that neighbour's unary prior, so the kept states carry
         what the removed part knew (exact on trees at convergence: those messages are the
-        removed subtree's marginals). Storage is compacted, so memory stays bounded in a
-        sliding window. Returns per store ``remap (old n,)``: new index, ``-1`` if removed.
+        removed subtree's marginals), but not the correlations between them. With ``joint``,
+        each of its groups eliminates its removed variables exactly (a Schur complement of the
+        removed factors, linearised at the current values) into one dense
+        :class:`~swarmcal.factors.Marginal` factor on its kept variables, and ``joint.conditional``
+        is set; messages still fold into kept variables outside the groups. Storage is
+        compacted, so memory stays bounded in a sliding window. Returns per store
+        ``remap (old n,)``: new index, ``-1`` if removed.
         """
         removed = {name: np.zeros(st.n, dtype=bool) for name, st in self.stores.items()}
         for name, idx in variables.items():
             removed[name][np.asarray(idx, dtype=np.int64)] = True
+        elim = None if joint is None else _Elimination(self, joint)
         for batch in self.batches.values():
             n = batch.n
             gone = np.zeros(n, dtype=bool)
@@ -820,12 +982,18 @@ class FactorGraph:
                 gone |= removed[e.store.name][e.var[:n]]
             if not gone.any():
                 continue
+            if elim is not None:
+                elim.add_factors(batch, np.flatnonzero(gone))
             for e in batch.edges:
                 fold = gone & ~removed[e.store.name][e.var[:n]]
+                if elim is not None:
+                    fold &= ~elim.carry(e, fold)
                 var = e.var[:n][fold]
                 np.add.at(e.store.prior_eta, var, e.f2v_eta[:n][fold])
                 np.add.at(e.store.prior_lam, var, e.f2v_lam[:n][fold])
             batch.compact(~gone)
+        if elim is not None:
+            joint.conditional = elim.eliminate()
         remaps = {}
         for name, st in self.stores.items():
             keep = ~removed[name]
@@ -837,6 +1005,8 @@ class FactorGraph:
             for e in batch.edges:
                 e.var[: batch.n] = remaps[e.store.name][e.var[: batch.n]]
         self._scatter.clear()
+        if elim is not None:
+            elim.add_marginals(remaps)
         return remaps
 
     # -- queries ---------------------------------------------------------------------

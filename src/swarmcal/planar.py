@@ -93,8 +93,16 @@ Sliding window
 --------------
 With ``window = W`` the graph holds the last ``W`` steps: before step ``k`` is added, the
 variables of step ``k - W`` (``T_WB``, ``T_WS``, ``t_WM`` of every robot) are marginalised by
-:meth:`~swarmcal.gbp.FactorGraph.marginalise` (the removed factors' messages fold into the
-kept neighbours' unary priors). ``window=None`` keeps the whole graph. Outputs: ``poses``,
+:meth:`~swarmcal.gbp.FactorGraph.marginalise`. By default (``marginalisation="joint"``) each
+robot eliminates its own leaving variables exactly into one dense
+:class:`~swarmcal.factors.Marginal` factor on its oldest kept pose, ``T_BS`` and ``t_BM`` (and
+the odometry calibration), which replaces the previous one; the other robots' variables in the
+leaving factors are summarised by their messages, so no robot needs another's sub-graph. With
+``"messages"`` the removed factors' messages fold into the kept neighbours' unary priors, which
+loses the correlation between pose and calibration and freezes what each leaving step said
+about the calibration where it was then: under calibration noise on dataset 6 that held the
+calibration near its early value (fixed-lag ATE 1.25 x the batch solve's against 1.0x jointly,
+``docs/results.md``). ``window=None`` keeps the whole graph. Outputs: ``poses``,
 the estimate of each step right after its own iterations (the filter output), and
 ``poses_lagged``, its estimate when it leaves the window (fixed-lag smoother, lag ``W``).
 
@@ -125,12 +133,13 @@ from typing import Callable, Literal
 import numpy as np
 
 from swarmcal import factors
-from swarmcal.gbp import FactorGraph, RobustKernel
+from swarmcal.gbp import FactorGraph, JointMarginal, RobustKernel
 from swarmcal.lie import SE2, SE3, Rn, wrap_angle
 from swarmcal.mrclam import ROBOTS, MrclamLog, groundtruth_at, integrate_odometry, read_mrclam, subsample_times
 from swarmcal.robots import CommunicationModel, RegulariserSchedule, SolverConfig
 
 NoiseMode = Literal["paper", "fitted"]
+MarginalMode = Literal["joint", "messages"]
 LandmarkMode = Literal["anchors", "unknown"]
 StartMode = Literal["auto", "groundtruth", "landmarks"]
 
@@ -170,7 +179,8 @@ FITTED_SIGMA_CEILING = np.array([0.5, 5.0 * DEG])
 class PlanarConfig:
     """Settings of the MR.CLAM solve (defaults: paper schedule, fitted noise, Huber, W = 30).
 
-    * ``subsample`` (s) step period; ``window`` steps kept (None: the whole graph);
+    * ``subsample`` (s) step period; ``window`` steps kept (None: the whole graph),
+      ``marginalisation`` "joint" | "messages" of the steps that leave it (module docstring);
       ``iters_per_step`` GBP iterations after each step at least, then more until converged
       (``converge_tol``), ``max_iters_per_step`` in all (module docstring, "Sliding window");
       ``max_iters_per_step <= iters_per_step`` is the fixed schedule;
@@ -192,6 +202,7 @@ class PlanarConfig:
 
     subsample: float = 1.0
     window: int | None = 30
+    marginalisation: MarginalMode = "joint"
     iters_per_step: int = 10
     max_iters_per_step: int = 100
     converge_tol: float = 0.03
@@ -695,6 +706,8 @@ class PlanarTeam:
         g.add_batch("sensor_prior", factors.Prior(SE2), ["T_BS"])
         g.add_batch("marker_prior", factors.Prior(Rn(2)), ["t_BM"])
         g.add_batch("landmark_prior", factors.Prior(Rn(2)), ["landmark"])
+        kept = ["T_WB", "T_BS", "t_BM"] + (["odometry_calibration"] if config.odometry_calibration else [])
+        g.add_batch("marginal", factors.Marginal(tuple(s.group for s in map(g.stores.get, kept))), kept)
         self.robot = np.arange(N)
         self.wb, self.ws, self.wm = (np.full((N, K), -1) for _ in range(3))
         s = g.stores
@@ -873,8 +886,15 @@ class PlanarTeam:
     def marginalise_step(self, k: int) -> dict[str, np.ndarray]:
         """Marginalise the variables of step ``k`` (every robot) and remap the index tables; returns
         :meth:`FactorGraph.marginalise`'s remaps (per store, old index -> new, -1 removed)."""
-        remap = self.graph.marginalise({"T_WB": self.wb[:, k].copy(), "T_WS": self.ws[:, k].copy(),
-                                        "t_WM": self.wm[:, k].copy()})
+        removed = {"T_WB": self.wb[:, k].copy(), "T_WS": self.ws[:, k].copy(), "t_WM": self.wm[:, k].copy()}
+        joint = None
+        if self.config.marginalisation == "joint":
+            kept = [self.wb[:, k + 1], self.bs, self.bm] + ([self.oc] if self.config.odometry_calibration else [])
+            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot)
+        elif self.config.marginalisation != "messages":
+            raise ValueError(f"unknown marginalisation {self.config.marginalisation!r}; expected 'joint' or "
+                             "'messages'")
+        remap = self.graph.marginalise(removed, joint)
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for name, attr in (("T_WB", "wb"), ("T_WS", "ws"), ("t_WM", "wm"), ("T_BS", "bs"), ("t_BM", "bm"),
                            ("landmark", "lm"), ("odometry_calibration", "oc")):
