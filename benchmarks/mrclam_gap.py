@@ -12,7 +12,10 @@ each scored by its fixed-lag RMSE ATE (a step's estimate when it leaves the wind
   and the leaving step marginalised exactly (Schur complement of the factors touching it onto
   their other variables, linearised there, kept as one dense Gaussian), the way GTSAM's batch
   fixed-lag smoother does it: what any marginalisation scheme can reach at this window;
-* ``batch``: :func:`swarmcal.planar.batch_reference` (LM on the whole graph, from ``gbp``).
+* ``batch``: :func:`swarmcal.planar.batch_reference` (LM on the whole graph, from ``gbp``);
+
+and ``gbp-smoothed``: ``gbp``'s whole log smoothed at the end by back-substituting the window's
+conditionals (joint marginalisation only; scored as a whole trajectory, not fixed-lag).
 
 Prints one JSON line per solve and their ratios to ``batch``, then ``gbp``'s and ``batch``'s
 ATE over each third of the log and their final sensor-calibration rotation errors.
@@ -140,7 +143,7 @@ def _marginal(graph: FactorGraph, removed: dict[str, np.ndarray], prior: LinearP
 
 def exact_fixed_lag(problem: PlanarProblem, config: PlanarConfig, noise: NoiseModel) -> np.ndarray:
     """Fixed-lag poses ``(N, K, 3)`` of the exact fixed-lag LM smoother (module docstring)."""
-    team = PlanarTeam(problem, config, noise)
+    team = PlanarTeam(problem, replace(config, marginalisation="messages"), noise)   # no GBP messages: folds nothing
     g, W, K = team.graph, config.window, len(problem.times)
     lagged = np.full((len(problem.robots), K, 3), np.nan)
     prior = None
@@ -187,6 +190,9 @@ def main() -> None:
         gbp = solve_problem(problem, c, noise)
         report(name, gbp.metrics["lagged_ate_m"], t,
                iterations_per_step=round(gbp.stats["iterations_per_step_mean"], 1))
+    if "smoothed_ate_m" in gbp.metrics:
+        ate["gbp-smoothed"] = gbp.metrics["smoothed_ate_m"]
+        print(json.dumps({"solve": "gbp-smoothed", "ate_m": round(ate["gbp-smoothed"], 4)}))
     if not a.no_exact:
         t = time.perf_counter()
         report("exact-fixed-lag", trajectory_errors(exact_fixed_lag(problem, cfg, noise), problem.groundtruth)["ate_m"],

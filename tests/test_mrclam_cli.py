@@ -40,6 +40,18 @@ def test_mrclam_options_take_effect(tmp_path, capsys):
     assert not (filt / "trajectories.png").exists()
 
 
+def test_mrclam_smoothed_trajectory(tmp_path, capsys):
+    out = tmp_path / "smoothed"
+    assert main(["mrclam", str(DATASET6), "--out", str(out), "--smoothed", *FLAGS]) == 0
+    text = capsys.readouterr().out
+    assert "written: smoothed" in text and ", smoothed 0." in text
+    assert json.loads((out / "metrics.json").read_text())["trajectory"] == "smoothed"
+    assert np.isfinite(np.loadtxt(out / "Robot1.tum")).all()
+    assert main(["mrclam", str(DATASET6), "--out", str(out), "--smoothed", "--marginalisation", "messages",
+                 *FLAGS]) == 2
+    assert "no 'smoothed' trajectory" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("args", [["--iters-per-step", "0"], ["--dropout", "1"], ["--duration", "-1"],
                                   ["--range-sigma", "0"], ["--converge-tol", "-1"]])
 def test_mrclam_bad_options_are_clear_errors(tmp_path, capsys, args):

@@ -282,7 +282,8 @@ def test_sliding_window_is_bounded_and_accurate():
 def test_joint_marginal_follows_the_batch_calibration():
     """Under calibration noise with a short window, each robot's dense marginal over (oldest pose,
     calibration) ends with the calibration of the centralised batch solve, several times closer
-    than folding the leaving steps' messages into unary priors, and a lower fixed-lag error."""
+    than folding the leaving steps' messages into unary priors, with a lower fixed-lag error; its
+    conditionals smooth the whole log to within millimetres of the batch solve."""
     log = synthetic_log(duration=30.0)
     cfg = _fast(window=3, calib_noise=True, seed=1)
     joint = solve_mrclam(log, cfg)
@@ -292,6 +293,10 @@ def test_joint_marginal_follows_the_batch_calibration():
            for name, r in (("joint", joint), ("folded", folded))}
     assert gap["joint"] < 0.003 and gap["joint"] < 0.5 * gap["folded"]
     assert joint.metrics["lagged_ate_m"] < folded.metrics["lagged_ate_m"]
+    # back-substituting the stored conditionals smooths the whole log to about the batch solution
+    assert np.abs(joint.poses_smoothed[..., :2] - lm.poses[..., :2]).max() < 0.005
+    assert joint.metrics["smoothed_ate_m"] < min(joint.metrics["lagged_ate_m"], 1.1 * lm.metrics["ate_m"])
+    assert folded.poses_smoothed is None and "smoothed_ate_m" not in folded.metrics
     with pytest.raises(ValueError, match="marginalisation"):
         solve_mrclam(log, replace(cfg, marginalisation="fold"), steps=5)
 

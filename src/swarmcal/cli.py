@@ -295,7 +295,7 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
     for name, ok, what in checks:
         if not ok:
             raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
-    return PlanarConfig(window=a.window or None, subsample=a.subsample, calibrate=not a.no_calib,
+    return PlanarConfig(window=a.window or None, marginalisation=a.marginalisation, subsample=a.subsample, calibrate=not a.no_calib,
                         odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed,
                         noise=a.noise, robust=a.robust,
                         landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
@@ -319,14 +319,19 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
                               steps=steps)
     except ValueError as exc:  # e.g. --start-prior groundtruth on a log without it
         raise CliError(str(exc)) from exc
-    paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, lagged=a.lagged)
+    trajectory = "fixed-lag" if a.lagged else "smoothed" if a.smoothed else "filter"
+    try:
+        paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, trajectory=trajectory)
+    except ValueError as exc:  # --smoothed with --marginalisation messages
+        raise CliError(str(exc)) from exc
     stats = result.stats
     print(f"{log.name}: {stats.get('steps', '?')} steps in {stats['wall_time_s']:.1f} s -> {a.out}")
     if result.metrics:
         m = result.metrics
         per_robot = ", ".join(f"Robot{k} {v:.3f}" for k, v in zip(result.robots, m["ate_m_per_robot"]))
-        print(f"RMSE ATE: filter {m['ate_m']:.4f} m (per robot: {per_robot}), fixed-lag {m['lagged_ate_m']:.4f} m; "
-              f"written: {'fixed-lag' if a.lagged else 'filter'}")
+        smoothed = f", smoothed {m['smoothed_ate_m']:.4f} m" if "smoothed_ate_m" in m else ""
+        print(f"RMSE ATE: filter {m['ate_m']:.4f} m (per robot: {per_robot}), fixed-lag {m['lagged_ate_m']:.4f} m"
+              f"{smoothed}; written: {trajectory}")
     else:
         print("no ground truth: unscored")
     for p in paths:
@@ -430,9 +435,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="estimate folder")
     s.add_argument("--duration", type=float, metavar="S",
                    help="solve only the first S seconds of the log (default: all of it)")
-    s.add_argument("--lagged", action="store_true",
-                   help="write each step's fixed-lag estimate (when it left the window) instead of the filter "
-                        "estimate (right after its own iterations)")
+    which = s.add_mutually_exclusive_group()
+    which.add_argument("--lagged", action="store_true",
+                       help="write each step's fixed-lag estimate (when it left the window) instead of the filter "
+                            "estimate (right after its own iterations)")
+    which.add_argument("--smoothed", action="store_true",
+                       help="write the whole log smoothed at the end (the window's conditionals back-substituted)")
     s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
     s.add_argument("--seed", type=int, default=d.seed,
                    help="seed of the calibration noise, the dropout and the noise fit's hold-out")
@@ -460,6 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = s.add_argument_group("solver")
     g.add_argument("--window", type=int, default=d.window, metavar="W",
                    help="sliding window in steps (default %(default)s; 0 = the whole graph)")
+    g.add_argument("--marginalisation", choices=["joint", "messages"], default=d.marginalisation,
+                   help="the steps leaving the window: each robot's exact dense marginal on its oldest pose and "
+                        "calibration (joint, default) or their messages folded into unary priors")
     g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
                    help="solver step, s (default %(default)s)")
     g.add_argument("--iters-per-step", type=int, default=d.iters_per_step, metavar="K",

@@ -499,7 +499,7 @@ class _Elimination:
         groups = np.array([self.group[e.store.name][e.var[rows]] for e in batch.edges])   # (S, k)
         if (groups < 0).all():
             return
-        o, cfg, ws = batch.offsets, self.graph.config, _Scratch()
+        o, ws = batch.offsets, _Scratch()
         meas = None if batch.meas is None else batch.meas[rows]
         r, jac = batch.factor.linearize(tuple(e.store.values[e.var[rows]] for e in batch.edges), meas)
         scale = np.sqrt(batch.weight[rows])[:, None] / batch.sigma[rows]
@@ -531,10 +531,9 @@ class _Elimination:
                         Hoo[:, at:at + d, at:at + d] += incoming[s][1][sel]
                         ho[:, at:at + d] -= incoming[s][0][sel]
                         at += d
-                    diag = np.diagonal(Hoo, axis1=1, axis2=2).copy()
-                    _add_jitter(Hoo, diag, np.mean(diag, axis=-1), cfg.jitter)
                     Hio = H[sel][:, ci][:, :, co]
-                    X = np.linalg.solve(Hoo, np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]], axis=-1))
+                    X = np.linalg.pinv(Hoo, hermitian=True) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]],
+                                                                             axis=-1)
                     Hii = Hii - Hio @ X[..., :-1]
                     hi = hi - (Hio @ X[..., -1:])[..., 0]
                 pos = np.concatenate([self.offset[batch.edges[s].store.name][batch.edges[s].var[rows[sel]]][:, None]
@@ -561,10 +560,8 @@ class _Elimination:
     def eliminate(self) -> Conditional:
         """Schur-eliminate the removed positions of every group: the marginals ``(H_K, h_K)`` and the conditional."""
         Dr, A, b = self.removed_dim, self.A, self.b
-        Arr = A[:, :Dr, :Dr].copy()
-        diag = np.diagonal(Arr, axis1=1, axis2=2).copy()
-        _add_jitter(Arr, diag, np.mean(diag, axis=-1), self.graph.config.jitter)
-        X = np.linalg.solve(Arr, np.concatenate([A[:, :Dr, Dr:], b[:, :Dr, None]], axis=-1))
+        # pseudo-inverses: a direction without information is eliminated without a say in the rest
+        X = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True) @ np.concatenate([A[:, :Dr, Dr:], b[:, :Dr, None]], axis=-1)
         Ark = A[:, :Dr, Dr:]
         self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
         self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]

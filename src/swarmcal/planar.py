@@ -741,6 +741,9 @@ class PlanarTeam:
                                        np.random.default_rng(config.seed + 1))
         self.steps_added = 0
         self.oldest = 0
+        #: per marginalised step (joint marginalisation): ``(k, T_WB(k) then (N, 3, 3), kept values,
+        #: gain (N, 3, D_K), offset (N, 3))``, the conditional of ``T_WB(k)`` for :meth:`smoothed`
+        self.conditionals: list[tuple] = []
         self.used = {"robot": 0, "landmark": 0}
         self._det_bounds = np.searchsorted(problem.detections.step, np.arange(K + 1))
 
@@ -895,6 +898,9 @@ class PlanarTeam:
             raise ValueError(f"unknown marginalisation {self.config.marginalisation!r}; expected 'joint' or "
                              "'messages'")
         remap = self.graph.marginalise(removed, joint)
+        if joint is not None:
+            c = joint.conditional
+            self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :3], c.offset[:, :3]))
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for name, attr in (("T_WB", "wb"), ("T_WS", "ws"), ("t_WM", "wm"), ("T_BS", "bs"), ("t_BM", "bm"),
                            ("landmark", "lm"), ("odometry_calibration", "oc")):
@@ -905,6 +911,25 @@ class PlanarTeam:
             setattr(self, attr, np.where(table >= 0, m[np.maximum(table, 0)], -1))
         self.oldest = k + 1
         return remap
+
+    def smoothed(self) -> np.ndarray:
+        """``T_WB`` of every step added ``(N, K, 3)``: the window's current estimates and, before it, each
+        marginalised step back-substituted from its stored conditional given the (smoothed) next pose
+        and the current calibration, newest first: the whole log's smoothing solution to first order
+        (exact on linear-Gaussian problems), without keeping the old steps' factors. NaN for steps
+        marginalised by folding messages (no conditional)."""
+        s, N = self.graph.stores, len(self.robot)
+        out = np.full((N, self.steps_added, 3, 3), np.nan)
+        for k in range(self.oldest, self.steps_added):
+            out[:, k] = s["T_WB"].values[self.wb[:, k]]
+        groups = self.graph.batches["marginal"].factor.groups
+        static = [s["T_BS"].values[self.bs], s["t_BM"].values[self.bm]]
+        if self.config.odometry_calibration:
+            static.append(s["odometry_calibration"].values[self.oc])
+        for k, x, kept, gain, offset in reversed(self.conditionals):
+            d = np.concatenate([g.minus(v, x0) for g, v, x0 in zip(groups, [out[:, k + 1]] + static, kept)], axis=1)
+            out[:, k] = SE2.plus(x, offset + (gain @ d[..., None])[..., 0])
+        return SE2.as_xytheta(out.reshape(-1, 3, 3)).reshape(N, self.steps_added, 3)
 
     def iterate(self, n: int, most: int = 0, tol: float = 0.0) -> int:
         """``n`` GBP iterations, then more, up to ``most`` in all, until an iteration moves no
@@ -948,7 +973,9 @@ class PlanarResult:
     window (equal to ``poses`` for the batch). ``T_BS (N, 3)``, ``t_BM (N, 2)``: the final
     calibration; ``T_BS0``/``t_BM0`` the guess. ``groundtruth (N, K, 3)`` NaN where unknown.
     ``metrics``: None without ground truth. ``odometry_calibration (N, 2)``: the estimated command
-    delay (s) and turn-rate scale, NaN without ``odometry_calibration``.
+    delay (s) and turn-rate scale, NaN without ``odometry_calibration``. ``poses_smoothed``: the
+    whole log smoothed at the end by back-substitution (:meth:`PlanarTeam.smoothed`; None when the
+    window folded messages).
     """
 
     name: str
@@ -969,6 +996,7 @@ class PlanarResult:
     stats: dict
     metrics: dict | None = None
     odometry_calibration: np.ndarray | None = None
+    poses_smoothed: np.ndarray | None = None
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """``(times (K,), x y theta (K, 3))`` of robot subject ``robot``."""
@@ -1001,13 +1029,17 @@ def trajectory_errors(poses: np.ndarray, gt: np.ndarray) -> dict:
             "scored_steps": int(n.sum())}
 
 
-def _metrics(problem: PlanarProblem, poses: np.ndarray, lagged: np.ndarray, T_BS, t_BM, dr) -> dict | None:
+def _metrics(problem: PlanarProblem, poses: np.ndarray, lagged: np.ndarray, T_BS, t_BM, dr,
+             smoothed: np.ndarray | None = None) -> dict | None:
     if not problem.has_groundtruth:
         return None
     gt = problem.groundtruth
     out = trajectory_errors(poses, gt)
     lag = trajectory_errors(lagged, gt)
     out["lagged_ate_m"], out["lagged_are_deg"] = lag["ate_m"], lag["are_deg"]
+    if smoothed is not None:
+        smooth = trajectory_errors(smoothed, gt)
+        out["smoothed_ate_m"], out["smoothed_are_deg"] = smooth["ate_m"], smooth["are_deg"]
     out["dead_reckoning_ate_m"] = trajectory_errors(dr, gt)["ate_m"]
     out["T_BS_ate_m"] = float(np.sqrt(np.mean(np.sum(T_BS[:, :2] ** 2, -1))))
     out["T_BS_are_deg"] = float(np.rad2deg(np.sqrt(np.mean(wrap_angle(T_BS[:, 2]) ** 2))))
@@ -1042,6 +1074,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         rss[k] = _rss_mib()
     for k in range(team.oldest, K):
         lagged[:, k] = team.pose(k)
+    smoothed = team.smoothed() if config.marginalisation == "joint" or W is None else None
     wall = time.perf_counter() - start
     T_BS, t_BM = team.calibration()
     p = problem
@@ -1068,11 +1101,11 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         "noise_correlation_time": noise.tau, "landmark_residual_scale_m_deg": residual_scale,
     }
     return PlanarResult(name=p.name, robots=list(p.robots), times=p.times[:K].copy(), poses=poses,
-                        poses_lagged=lagged, T_BS=T_BS, t_BM=t_BM, T_BS0=p.T_BS0.copy(), t_BM0=p.t_BM0.copy(),
-                        groundtruth=p.groundtruth[:, :K].copy(), dead_reckoning=dr,
+                        poses_lagged=lagged, poses_smoothed=smoothed, T_BS=T_BS, t_BM=t_BM, T_BS0=p.T_BS0.copy(),
+                        t_BM0=p.t_BM0.copy(), groundtruth=p.groundtruth[:, :K].copy(), dead_reckoning=dr,
                         landmark_positions=p.landmark_positions.copy(), landmark_estimates=team.landmark_estimates(),
                         noise=noise, config=config, stats=stats,
-                        metrics=_metrics(sub, poses, lagged, T_BS, t_BM, dr),
+                        metrics=_metrics(sub, poses, lagged, T_BS, t_BM, dr, smoothed),
                         odometry_calibration=team.odometry_calibration())
 
 
@@ -1215,13 +1248,16 @@ def _se3(poses: np.ndarray) -> np.ndarray:
     return out
 
 
+TRAJECTORIES = ("filter", "fixed-lag", "smoothed")
+
+
 def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot: bool = True,
-                          lagged: bool = False) -> list[Path]:
+                          trajectory: str = "filter") -> list[Path]:
     """Write ``result`` into the estimate folder ``out_dir`` (created).
 
     ``RobotK.tum`` (TUM lines ``timestamp tx ty tz qx qy qz qw``, dataset time in s, z = 0, one
-    line per step: the filter output ``poses``, or the fixed-lag ``poses_lagged`` with
-    ``lagged``), ``calibration.csv`` (``robot,bs_x,bs_y,bs_theta,bm_x,bm_y``),
+    line per step) of ``trajectory``: "filter" (``poses``), "fixed-lag" (``poses_lagged``) or
+    "smoothed" (``poses_smoothed``); ``calibration.csv`` (``robot,bs_x,bs_y,bs_theta,bm_x,bm_y``),
     ``metrics.json`` (metrics or ``"unscored"``, settings, noise, stats without per-step arrays
     plus per-step time / RSS summaries) and ``trajectories.png`` (with ``plot``). Returns the paths.
     """
@@ -1230,7 +1266,10 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    poses = result.poses_lagged if lagged else result.poses
+    poses = {"filter": result.poses, "fixed-lag": result.poses_lagged, "smoothed": result.poses_smoothed}.get(trajectory)
+    if poses is None:
+        raise ValueError(f"no {trajectory!r} trajectory in this result; expected one of "
+                         f"{', '.join(t for t in TRAJECTORIES if t != 'smoothed' or result.poses_smoothed is not None)}")
     for i, k in enumerate(result.robots):
         ok = np.isfinite(poses[i]).all(-1)
         path = out / f"Robot{k}.tum"
@@ -1246,7 +1285,7 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
     if "rss_mib" in result.stats:
         rss = np.asarray(result.stats["rss_mib"])
         stats["rss_mib_first_last"] = [float(rss[0]), float(rss[-1])] if len(rss) else []
-    doc = {"dataset": result.name, "robots": result.robots, "trajectory": "fixed-lag" if lagged else "filter",
+    doc = {"dataset": result.name, "robots": result.robots, "trajectory": trajectory,
            "odometry_delay_s_turn_scale": result.odometry_calibration,
            "metrics": result.metrics if result.metrics is not None else "unscored",
            "settings": asdict(result.config), "range_bearing_sigma": result.noise.range_bearing,
@@ -1305,13 +1344,15 @@ def _table2_task(job: dict) -> dict:
     if res.metrics is not None:
         m = res.metrics
         row.update(ate_m=m["ate_m"], are_deg=m["are_deg"], lagged_ate_m=m["lagged_ate_m"],
+                   smoothed_ate_m=m.get("smoothed_ate_m", float("nan")),
                    T_BS_ate_m=m["T_BS_ate_m"], T_BS_are_deg=m["T_BS_are_deg"], t_BM_ate_m=m["t_BM_ate_m"])
         for k, a in zip(res.robots, m["ate_m_per_robot"]):
             row[f"ate_m_robot{k}"] = a
         if job.get("reference"):
             lm = batch_reference(log, cfg, steps=job.get("steps"), initial=res, max_iterations=300)
             row.update(batch_ate_m=lm.metrics["ate_m"], batch_wall_time_s=lm.stats["wall_time_s"],
-                       lagged_over_batch=m["lagged_ate_m"] / lm.metrics["ate_m"])
+                       lagged_over_batch=m["lagged_ate_m"] / lm.metrics["ate_m"],
+                       smoothed_over_batch=row["smoothed_ate_m"] / lm.metrics["ate_m"])
     else:
         row["ate_m"] = "unscored"
     return row
@@ -1359,8 +1400,8 @@ def table2_summary(rows: list[dict]) -> list[dict]:
         row = {"dataset": d, "noise": noise, "auto_calib": cal, "seeds": len(rs)}
         scored = [r for r in rs if r.get("scored")]
         if scored:
-            for m in ("ate_m", "are_deg", "lagged_ate_m", "T_BS_ate_m", "T_BS_are_deg", "t_BM_ate_m",
-                      "batch_ate_m", "lagged_over_batch"):
+            for m in ("ate_m", "are_deg", "lagged_ate_m", "smoothed_ate_m", "T_BS_ate_m", "T_BS_are_deg",
+                      "t_BM_ate_m", "batch_ate_m", "lagged_over_batch", "smoothed_over_batch"):
                 if m not in scored[0]:
                     continue
                 v = np.array([r[m] for r in scored], dtype=float)
