@@ -46,4 +46,4 @@ def test_quick_mrclam_table2(tmp_path):
     # the batch LM reference solves the same factors: the fixed-lag GBP output is near it
     assert all(r["batch_ate_m"] > 0 and 0.8 < r["lagged_over_batch"] < 1.3 for r in rows)
     assert all(0.8 < r["smoothed_over_batch"] < 1.15 for r in rows)
-    assert (tmp_path / "table2.csv").exists()
+    assert (tmp_path / "table2.csv").exists() and (tmp_path / "table2_runs_fitted.csv").exists()

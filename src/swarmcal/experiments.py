@@ -334,6 +334,7 @@ def mrclam(opts: Options) -> list[dict]:
                       reference=opts.reference,
                       progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))
         rows += [dict(r, noise_model=noise) for r in table2_summary(runs)]
+        _write_csv(opts.out / f"table2_runs_{noise}.csv", runs)
     rows = [{k: (float("nan") if v == "unscored" else v) for k, v in r.items() if not isinstance(v, (list, dict))}
             for r in rows]  # datasets without ground truth print as nan
     _write_csv(opts.out / "table2.csv", rows)

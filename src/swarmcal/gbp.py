@@ -586,6 +586,7 @@ class _Elimination:
             _outgoing(e.store, var, eta, lam, out_eta, out_lam, np.ones(len(var), dtype=bool), ws)
             e.v2f_eta[rows], e.v2f_lam[rows] = out_eta, out_lam
 
+
 EdgeMask = Callable[[FactorBatch, int, str], "np.ndarray | None"]
 """``mask(batch, slot, direction) -> (n,) bool`` of edges whose message is delivered this
 iteration (``direction`` is ``"f2v"`` or ``"v2f"``); ``None`` delivers all."""

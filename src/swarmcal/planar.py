@@ -100,11 +100,14 @@ the odometry calibration), which replaces the previous one; the other robots' va
 leaving factors are summarised by their messages, so no robot needs another's sub-graph. With
 ``"messages"`` the removed factors' messages fold into the kept neighbours' unary priors, which
 loses the correlation between pose and calibration and freezes what each leaving step said
-about the calibration where it was then: under calibration noise on dataset 6 that held the
-calibration near its early value (fixed-lag ATE 1.25 x the batch solve's against 1.0x jointly,
-``docs/results.md``). ``window=None`` keeps the whole graph. Outputs: ``poses``,
-the estimate of each step right after its own iterations (the filter output), and
-``poses_lagged``, its estimate when it leaves the window (fixed-lag smoother, lag ``W``).
+about the calibration where it was then: under calibration noise on dataset 6 (seed 0) that
+held the calibration near its early value (5.2 deg RMS rotation error at the end against 1.0
+jointly; fixed-lag ATE 0.155 against 0.125 m, ``docs/results.md``). Each robot also keeps the
+conditional of its eliminated pose on the kept variables (~450 bytes a robot and step), and
+:meth:`PlanarTeam.smoothed` back-substitutes them at the end. ``window=None`` keeps the whole
+graph. Outputs: ``poses``, the estimate of each step right after its own iterations (the filter
+output), ``poses_lagged``, its estimate when it leaves the window (fixed-lag smoother, lag
+``W``), and ``poses_smoothed``, the whole log smoothed at the end.
 
 Each step gets ``iters_per_step`` iterations, then more until converged: until an iteration
 moves no pose ``T_WB`` by ``converge_tol`` (0.03) of its standard deviation or more, at most
