@@ -297,6 +297,9 @@ def test_joint_marginal_follows_the_batch_calibration():
     assert np.abs(joint.poses_smoothed[..., :2] - lm.poses[..., :2]).max() < 0.005
     assert joint.metrics["smoothed_ate_m"] < min(joint.metrics["lagged_ate_m"], 1.1 * lm.metrics["ate_m"])
     assert folded.poses_smoothed is None and "smoothed_ate_m" not in folded.metrics
+    unsmoothed = solve_mrclam(log, replace(cfg, smooth=False))
+    assert unsmoothed.poses_smoothed is None
+    np.testing.assert_array_equal(unsmoothed.poses_lagged, joint.poses_lagged)
     with pytest.raises(ValueError, match="marginalisation"):
         solve_mrclam(log, replace(cfg, marginalisation="fold"), steps=5)
 

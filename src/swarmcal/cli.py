@@ -295,7 +295,8 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
     for name, ok, what in checks:
         if not ok:
             raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
-    return PlanarConfig(window=a.window or None, marginalisation=a.marginalisation, subsample=a.subsample, calibrate=not a.no_calib,
+    return PlanarConfig(window=a.window or None, marginalisation=a.marginalisation, smooth=not a.no_smooth,
+                        subsample=a.subsample, calibrate=not a.no_calib,
                         odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed,
                         noise=a.noise, robust=a.robust,
                         landmarks=a.landmarks, start=a.start_prior, iters_per_step=a.iters_per_step,
@@ -471,6 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--marginalisation", choices=["joint", "messages"], default=d.marginalisation,
                    help="the steps leaving the window: each robot's exact dense marginal on its oldest pose and "
                         "calibration (joint, default) or their messages folded into unary priors")
+    g.add_argument("--no-smooth", action="store_true",
+                   help="do not keep the joint marginal's conditionals (no smoothed trajectory; memory stays flat "
+                        "however long the log, instead of growing by a few KB a step)")
     g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
                    help="solver step, s (default %(default)s)")
     g.add_argument("--iters-per-step", type=int, default=d.iters_per_step, metavar="K",

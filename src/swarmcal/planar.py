@@ -183,7 +183,9 @@ class PlanarConfig:
     """Settings of the MR.CLAM solve (defaults: paper schedule, fitted noise, Huber, W = 30).
 
     * ``subsample`` (s) step period; ``window`` steps kept (None: the whole graph),
-      ``marginalisation`` "joint" | "messages" of the steps that leave it (module docstring);
+      ``marginalisation`` "joint" | "messages" of the steps that leave it (module docstring),
+      ``smooth``: keep the joint marginal's conditionals for ``poses_smoothed`` (memory then grows
+      by a few KB a step; off, it stays flat however long the run);
       ``iters_per_step`` GBP iterations after each step at least, then more until converged
       (``converge_tol``), ``max_iters_per_step`` in all (module docstring, "Sliding window");
       ``max_iters_per_step <= iters_per_step`` is the fixed schedule;
@@ -206,6 +208,7 @@ class PlanarConfig:
     subsample: float = 1.0
     window: int | None = 30
     marginalisation: MarginalMode = "joint"
+    smooth: bool = True
     iters_per_step: int = 10
     max_iters_per_step: int = 100
     converge_tol: float = 0.03
@@ -901,7 +904,7 @@ class PlanarTeam:
             raise ValueError(f"unknown marginalisation {self.config.marginalisation!r}; expected 'joint' or "
                              "'messages'")
         remap = self.graph.marginalise(removed, joint)
-        if joint is not None:
+        if joint is not None and self.config.smooth:
             c = joint.conditional
             self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :3], c.offset[:, :3]))
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
@@ -977,8 +980,8 @@ class PlanarResult:
     calibration; ``T_BS0``/``t_BM0`` the guess. ``groundtruth (N, K, 3)`` NaN where unknown.
     ``metrics``: None without ground truth. ``odometry_calibration (N, 2)``: the estimated command
     delay (s) and turn-rate scale, NaN without ``odometry_calibration``. ``poses_smoothed``: the
-    whole log smoothed at the end by back-substitution (:meth:`PlanarTeam.smoothed`; None when the
-    window folded messages).
+    whole log smoothed at the end by back-substitution (:meth:`PlanarTeam.smoothed`; None without
+    ``smooth`` or when the window folded messages).
     """
 
     name: str
@@ -1077,7 +1080,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         rss[k] = _rss_mib()
     for k in range(team.oldest, K):
         lagged[:, k] = team.pose(k)
-    smoothed = team.smoothed() if config.marginalisation == "joint" or W is None else None
+    smoothed = team.smoothed() if W is None or (config.marginalisation == "joint" and config.smooth) else None
     wall = time.perf_counter() - start
     T_BS, t_BM = team.calibration()
     p = problem
