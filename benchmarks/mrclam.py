@@ -1,7 +1,7 @@
 """Time and memory of the sliding-window MR.CLAM solve as the log proceeds (flat with log length).
 
     python benchmarks/mrclam.py --plot docs/results/mrclam_time_memory.png
-    python benchmarks/mrclam.py --no-smooth
+    python benchmarks/mrclam.py --smooth
 
 Runs ``swarmcal mrclam``'s default solve (window 30, fitted noise) on one whole log and
 prints, for every block of ``--every`` steps, the mean wall time per step (ms), the mean
@@ -64,10 +64,10 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--every", type=int, default=100, help="steps per printed block (default %(default)s)")
     p.add_argument("--plot", type=Path, help="write the figure here (PNG)")
-    p.add_argument("--no-smooth", action="store_true", help="PlanarConfig(smooth=False): keep no conditionals")
+    p.add_argument("--smooth", action="store_true", help="PlanarConfig(smooth=True): keep the conditionals too")
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
-    res = solve_mrclam(log, PlanarConfig(window=a.window, seed=a.seed, smooth=not a.no_smooth))
+    res = solve_mrclam(log, PlanarConfig(window=a.window, seed=a.seed, smooth=a.smooth))
     s = res.stats
     ms, iters, rss = 1e3 * np.asarray(s["step_time_s"]), np.asarray(s["iterations_per_step"]), np.asarray(s["rss_mib"])
     K = len(ms)

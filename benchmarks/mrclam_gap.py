@@ -175,7 +175,7 @@ def main() -> None:
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
     cfg = PlanarConfig(calibrate=not a.no_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise,
-                       window=a.window, odometry_calibration=a.odometry_calib, marginalisation=a.marginalisation)
+                       window=a.window, odometry_calibration=a.odometry_calib, marginalisation=a.marginalisation, smooth=True)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
     ate = {}

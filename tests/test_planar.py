@@ -285,7 +285,7 @@ def test_joint_marginal_follows_the_batch_calibration():
     than folding the leaving steps' messages into unary priors, with a lower fixed-lag error; its
     conditionals smooth the whole log to within millimetres of the batch solve."""
     log = synthetic_log(duration=30.0)
-    cfg = _fast(window=3, calib_noise=True, seed=1)
+    cfg = _fast(window=3, calib_noise=True, seed=1, smooth=True)
     joint = solve_mrclam(log, cfg)
     folded = solve_mrclam(log, replace(cfg, marginalisation="messages"))
     lm = batch_reference(log, cfg, initial=joint, noise=joint.noise)

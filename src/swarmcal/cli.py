@@ -295,7 +295,7 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
     for name, ok, what in checks:
         if not ok:
             raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
-    return PlanarConfig(window=a.window or None, marginalisation=a.marginalisation, smooth=not a.no_smooth,
+    return PlanarConfig(window=a.window or None, marginalisation=a.marginalisation, smooth=a.smoothed,
                         subsample=a.subsample, calibrate=not a.no_calib,
                         odometry_calibration=a.odometry_calib, calib_noise=a.calib_noise, seed=a.seed,
                         noise=a.noise, robust=a.robust,
@@ -441,7 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="write each step's fixed-lag estimate (when it left the window) instead of the filter "
                             "estimate (right after its own iterations)")
     which.add_argument("--smoothed", action="store_true",
-                       help="write the whole log smoothed at the end (the window's conditionals back-substituted)")
+                       help="write the whole log smoothed at the end (the window's conditionals back-substituted; "
+                            "they cost ~4 KB of memory a step, which otherwise stays flat)")
     s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
     s.add_argument("--seed", type=int, default=d.seed,
                    help="seed of the calibration noise, the dropout and the noise fit's hold-out")
@@ -472,9 +473,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--marginalisation", choices=["joint", "messages"], default=d.marginalisation,
                    help="the steps leaving the window: each robot's exact dense marginal on its oldest pose and "
                         "calibration (joint, default) or their messages folded into unary priors")
-    g.add_argument("--no-smooth", action="store_true",
-                   help="do not keep the joint marginal's conditionals (no smoothed trajectory; memory stays flat "
-                        "however long the log, instead of growing by a few KB a step)")
     g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
                    help="solver step, s (default %(default)s)")
     g.add_argument("--iters-per-step", type=int, default=d.iters_per_step, metavar="K",

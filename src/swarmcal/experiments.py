@@ -329,7 +329,7 @@ def mrclam(opts: Options) -> list[dict]:
     seeds = 1 if opts.quick else opts.seeds
     rows = []
     for noise in ("paper", "fitted"):
-        cfg = PlanarConfig(noise=noise, window=10 if opts.quick else 30)
+        cfg = PlanarConfig(noise=noise, window=10 if opts.quick else 30, smooth=True)
         runs = table2([str(d) for d in opts.data], seeds=seeds, config=cfg, jobs=opts.jobs, steps=steps,
                       reference=opts.reference,
                       progress=lambda it, total, desc: progress(it, total, f"{desc} ({noise})", opts.show_progress))

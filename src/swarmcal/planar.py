@@ -103,7 +103,8 @@ loses the correlation between pose and calibration and freezes what each leaving
 about the calibration where it was then: under calibration noise on dataset 6 (seed 0) that
 held the calibration near its early value (5.2 deg RMS rotation error at the end against 1.0
 jointly; fixed-lag ATE 0.155 against 0.125 m, ``docs/results.md``). Each robot also keeps the
-conditional of its eliminated pose on the kept variables (~450 bytes a robot and step), and
+conditional of its eliminated pose on the kept variables with ``smooth`` (448 bytes of arrays a
+robot and step, ~4 KB a step for five robots with Python's overhead), and
 :meth:`PlanarTeam.smoothed` back-substitutes them at the end. ``window=None`` keeps the whole
 graph. Outputs: ``poses``, the estimate of each step right after its own iterations (the filter
 output), ``poses_lagged``, its estimate when it leaves the window (fixed-lag smoother, lag
@@ -185,7 +186,7 @@ class PlanarConfig:
     * ``subsample`` (s) step period; ``window`` steps kept (None: the whole graph),
       ``marginalisation`` "joint" | "messages" of the steps that leave it (module docstring),
       ``smooth``: keep the joint marginal's conditionals for ``poses_smoothed`` (memory then grows
-      by a few KB a step; off, it stays flat however long the run);
+      by ~4 KB a step on MR.CLAM; off, the default, it stays flat however long the run);
       ``iters_per_step`` GBP iterations after each step at least, then more until converged
       (``converge_tol``), ``max_iters_per_step`` in all (module docstring, "Sliding window");
       ``max_iters_per_step <= iters_per_step`` is the fixed schedule;
@@ -208,7 +209,7 @@ class PlanarConfig:
     subsample: float = 1.0
     window: int | None = 30
     marginalisation: MarginalMode = "joint"
-    smooth: bool = True
+    smooth: bool = False
     iters_per_step: int = 10
     max_iters_per_step: int = 100
     converge_tol: float = 0.03
