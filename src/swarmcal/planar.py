@@ -1301,21 +1301,24 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
     path.write_text(json.dumps(_json_safe(doc), indent=1) + "\n")
     paths.append(path)
     if plot:
-        paths.append(plot_trajectories(result, out / "trajectories.png"))
+        paths.append(plot_trajectories(result, out / "trajectories.png", trajectory))
     return paths
 
 
-def plot_trajectories(result: PlanarResult, path: str | os.PathLike) -> Path:
-    """Estimated (solid) against true (dashed) trajectories, surveyed landmarks (black x)."""
+def plot_trajectories(result: PlanarResult, path: str | os.PathLike, trajectory: str = "filter") -> Path:
+    """Estimated (solid; ``trajectory`` as in :func:`write_mrclam_estimate`) against true (dashed)
+    trajectories, surveyed landmarks (black x)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    poses = {"filter": result.poses, "fixed-lag": result.poses_lagged, "smoothed": result.poses_smoothed}[trajectory]
+    metric = {"filter": "ate_m", "fixed-lag": "lagged_ate_m", "smoothed": "smoothed_ate_m"}[trajectory]
     fig, ax = plt.subplots(figsize=(9, 6))
     colours = plt.cm.tab10(np.arange(len(result.robots)))
     for i, k in enumerate(result.robots):
-        ax.plot(result.poses[i, :, 0], result.poses[i, :, 1], "-", color=colours[i], lw=1.2, label=f"Robot{k}")
+        ax.plot(poses[i, :, 0], poses[i, :, 1], "-", color=colours[i], lw=1.2, label=f"Robot{k}")
         if np.isfinite(result.groundtruth[i]).any():
             ax.plot(result.groundtruth[i, :, 0], result.groundtruth[i, :, 1], "--", color=colours[i], lw=0.8,
                     alpha=0.7)
@@ -1323,9 +1326,9 @@ def plot_trajectories(result: PlanarResult, path: str | os.PathLike) -> Path:
     est = result.landmark_estimates
     if result.config.landmarks == "unknown" and np.isfinite(est).any():
         ax.plot(*est.T, "k+", ms=7, label="landmarks (estimated)")
-    title = f"{result.name}: estimate (solid)"
+    title = f"{result.name}: {trajectory} estimate (solid)"
     if result.metrics is not None:
-        title += f" vs ground truth (dashed); RMSE ATE {result.metrics['ate_m']:.3f} m"
+        title += f" vs ground truth (dashed); RMSE ATE {result.metrics[metric]:.3f} m"
     else:
         title += " (unscored: no ground truth)"
     ax.set_title(title, fontsize=10)
