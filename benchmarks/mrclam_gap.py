@@ -11,7 +11,8 @@ each scored by its fixed-lag RMSE ATE (a step's estimate when it leaves the wind
 * ``exact-fixed-lag``: the same window solved to convergence by centralised LM after every step,
   and the leaving step marginalised exactly (Schur complement of the factors touching it onto
   their other variables, linearised there, kept as one dense Gaussian), the way GTSAM's batch
-  fixed-lag smoother does it: what any marginalisation scheme can reach at this window;
+  fixed-lag smoother does it (a reference, not a bound: under calibration noise per-step LM can
+  settle in a worse minimum than GBP, ``docs/results.md``);
 * ``batch``: :func:`swarmcal.planar.batch_reference` (LM on the whole graph, from ``gbp``);
 
 and ``gbp-smoothed``: ``gbp``'s whole log smoothed at the end by back-substituting the window's
@@ -175,7 +176,8 @@ def main() -> None:
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
     cfg = PlanarConfig(calibrate=not a.no_calib, calib_noise=a.calib_noise, seed=a.seed, noise=a.noise,
-                       window=a.window, odometry_calibration=a.odometry_calib, marginalisation=a.marginalisation, smooth=True)
+                       window=a.window, odometry_calibration=a.odometry_calib, marginalisation=a.marginalisation,
+                       smooth=True)
     problem = prepare(log, cfg)
     noise = noise_model(problem, cfg)
     ate = {}

@@ -381,17 +381,19 @@ class FactorBatch:
                     a[:k] = a[: self.n][keep]
         self.n = k
 
-    def linearise(self, points: list[np.ndarray] | None = None):
-        """Whitened residuals ``(n, m)``, stacked Jacobians ``(n, m, D)`` and energies ``(n,)``.
+    def linearise(self, points: list[np.ndarray] | None = None, rows: np.ndarray | slice | None = None):
+        """Whitened residuals ``(k, m)``, stacked Jacobians ``(k, m, D)`` and energies ``(k,)`` of the
+        factors ``rows`` (default: all ``n``).
 
-        ``points`` default to the linearisation points the factors received (``v2f_x``).
+        ``points`` (one per slot, for those rows) default to the linearisation points the factors
+        received (``v2f_x``).
         """
-        n = self.n
+        rows = slice(0, self.n) if rows is None else rows
         if points is None:
-            points = [e.v2f_x[:n] for e in self.edges]
-        meas = None if self.meas is None else self.meas[:n]
+            points = [e.v2f_x[rows] for e in self.edges]
+        meas = None if self.meas is None else self.meas[rows]
         r, jac = self.factor.linearize(tuple(points), meas)
-        inv_sigma = 1.0 / self.sigma[:n]
+        inv_sigma = 1.0 / self.sigma[rows]
         r = r * inv_sigma
         J = np.concatenate(jac, axis=-1) * inv_sigma[..., None]
         return r, J, np.sum(r * r, axis=-1)
@@ -432,7 +434,6 @@ def _outgoing(store: VariableStore, var: np.ndarray, f2v_eta: np.ndarray, f2v_la
     if fixed.any():
         eta[fixed] = 0.0
         lam[fixed] = FIXED_INFORMATION * np.eye(store.dim)
-
 
 
 @dataclass
@@ -500,10 +501,9 @@ class _Elimination:
         if (groups < 0).all():
             return
         o, ws = batch.offsets, _Scratch()
-        meas = None if batch.meas is None else batch.meas[rows]
-        r, jac = batch.factor.linearize(tuple(e.store.values[e.var[rows]] for e in batch.edges), meas)
-        scale = np.sqrt(batch.weight[rows])[:, None] / batch.sigma[rows]
-        J, r = np.concatenate(jac, axis=-1) * scale[..., None], r * scale
+        r, J, _ = batch.linearise([e.store.values[e.var[rows]] for e in batch.edges], rows)
+        scale = np.sqrt(batch.weight[rows])[:, None]
+        J, r = J * scale[..., None], r * scale
         H, h = np.swapaxes(J, 1, 2) @ J, (np.swapaxes(J, 1, 2) @ r[..., None])[..., 0]
         incoming = []   # the variables' messages to the factors, at their current values
         for e in batch.edges:
@@ -550,19 +550,20 @@ class _Elimination:
         offset = self.offset[e.store.name][var]
         grouped = fold & (offset >= self.removed_dim)
         for (st, _), start, (eta, lam) in zip(self.kept_places, self.kept_start, self.carried):
-            mine = grouped & (offset == start) if st is e.store else None
-            if mine is not None and mine.any():
-                g = self.group[st.name][var[mine]]
-                np.add.at(eta, g, e.f2v_eta[:n][mine])
-                np.add.at(lam, g, e.f2v_lam[:n][mine])
+            if st is not e.store:
+                continue
+            mine = grouped & (offset == start)
+            g = self.group[st.name][var[mine]]
+            np.add.at(eta, g, e.f2v_eta[:n][mine])
+            np.add.at(lam, g, e.f2v_lam[:n][mine])
         return grouped
 
     def eliminate(self) -> Conditional:
         """Schur-eliminate the removed positions of every group: the marginals ``(H_K, h_K)`` and the conditional."""
         Dr, A, b = self.removed_dim, self.A, self.b
-        # pseudo-inverses: a direction without information is eliminated without a say in the rest
-        X = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True) @ np.concatenate([A[:, :Dr, Dr:], b[:, :Dr, None]], axis=-1)
         Ark = A[:, :Dr, Dr:]
+        # pseudo-inverses: a direction without information is eliminated without a say in the rest
+        X = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True) @ np.concatenate([Ark, b[:, :Dr, None]], axis=-1)
         self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
         self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]
         return Conditional(self.x_removed, self.x_kept, -X[..., :-1], -X[..., -1])

@@ -692,6 +692,8 @@ class PlanarTeam:
         """``initial (N, K, 3)``: initial values of ``T_WB`` (default: dead reckoning from the
         previous step's estimate); ``calibration``: initial ``(T_BS (N, 3), t_BM (N, 2))``;
         ``odometry_calibration``: initial (delay s, turn-rate scale) ``(N, 2)`` (default: 0, 1)."""
+        if config.marginalisation not in ("joint", "messages"):
+            raise ValueError(f"unknown marginalisation {config.marginalisation!r}; expected 'joint' or 'messages'")
         self.p, self.config, self.noise = problem, config, noise
         self.initial = initial
         N, K, L = len(problem.robots), len(problem.times), len(problem.landmark_subjects)
@@ -901,9 +903,6 @@ class PlanarTeam:
         if self.config.marginalisation == "joint":
             kept = [self.wb[:, k + 1], self.bs, self.bm] + ([self.oc] if self.config.odometry_calibration else [])
             joint = JointMarginal("marginal", list(removed.items()), kept, self.robot)
-        elif self.config.marginalisation != "messages":
-            raise ValueError(f"unknown marginalisation {self.config.marginalisation!r}; expected 'joint' or "
-                             "'messages'")
         remap = self.graph.marginalise(removed, joint)
         if joint is not None and self.config.smooth:
             c = joint.conditional
