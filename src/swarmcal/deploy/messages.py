@@ -1,55 +1,64 @@
 """The versioned compact binary schema of the GBP boundary messages robots exchange.
 
-A robot sends, per GBP iteration and per neighbour, one *batch*: the messages of every
-inter-robot edge between the two, all of one direction (factor-to-variable for factors
-the sender owns, or variable-to-factor for variables the sender owns). Every record is a
-Gaussian ``(eta, Lambda)`` in the tangent space at a linearisation point that travels
-with it (the variable's point for f2v, the point the v2f message was computed at).
+A robot sends, per GBP iteration and per neighbour, at most one *batch* per direction: the
+messages of the inter-robot edges between the two, all of one direction (factor-to-variable for
+factors the sender owns, or variable-to-factor for variables the sender owns). Every record is a
+Gaussian ``(eta, Lambda)`` in the tangent space at a linearisation point that travels with it
+(the variable's point for f2v, the point the v2f message was computed at).
 
 Layout, little-endian, no padding::
 
-    header (41 + len(sender) + len(receiver) bytes)
+    header (30 + len(sender) + len(receiver) bytes)
       4s   magic b"SWCL"
-      u1   schema version (= 2; version 1 had no SE(2) / R^2 kinds)
+      u1   schema version (= 3; 2 had float64 records only and an f8x3 position, 1 no SE(2) / R^2)
       u1   kind: 1 = factor-to-variable batch, 2 = variable-to-factor batch
       u1   n, then n bytes: sender robot id (UTF-8, [A-Za-z0-9_.-]+, 1 <= n <= 64)
       u1   m, then m bytes: receiver robot id (same rules)
       u8   iteration stamp (monotonic per sender)
-      f8x3 sender position in the world frame (for the receiver's communication radius)
+      f4x3 sender position in the world frame (for the receiver's communication radius)
+      u1   encoding: bits 0-3 the record encoding (0 = F8, 1 = F4 below), bit 7 set: the body
+           is one zlib stream (at most MAX_BODY_BYTES once inflated); other bits 0
+    body
       u1   S, the number of sections (0..2)
-    S sections (5 bytes + records), variable kinds strictly increasing
-      u1   variable kind: 1 = SE(3) pose (tangent d = 6), 2 = R^3 point (d = 3),
-                         3 = SE(2) pose (d = 3), 4 = R^2 point (d = 2)
-      u4   K, then K fixed-size records:
-             u8                edge id (opaque, chosen by the graph builder)
-             f8x12 | f8x3 | f8x6 | f8x2
-                               linearisation point: top 3x4 [R | t] of T row-major | the point |
-                               top 2x3 [R | t] of the SE(2) T row-major | the point
-             f8xd              eta
-             f8x(d(d+1)/2)     upper triangle of Lambda, row-major (np.triu_indices(d))
+      S sections (5 bytes + records), variable kinds strictly increasing
+        u1   variable kind: 1 = SE(3) pose (tangent d = 6), 2 = R^3 point (d = 3),
+                           3 = SE(2) pose (d = 3), 4 = R^2 point (d = 2)
+        u4   K, then K fixed-size records:
+               u8              edge id (opaque, chosen by the graph builder)
+               p floats        linearisation point: top 3x4 [R | t] of T row-major (p = 12) | the
+                               point (3) | top 2x3 [R | t] of the SE(2) T row-major (6) | the point (2)
+               d floats        eta
+               d(d+1)/2 floats F8: upper triangle of Lambda, row-major (np.triu_indices(d));
+                               F4: lower triangle of a Cholesky factor C of Lambda = C C^T,
+                               row-major (np.tril_indices(d))
+             floats are f8 in F8 and f4 in F4
     nothing after the last section
 
-A record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 8 + 24 + 24 + 48 = 104 bytes for
-R^3, 8 + 48 + 24 + 48 = 128 bytes for SE(2) and 8 + 16 + 16 + 24 = 64 bytes for R^2. Sections let one batch carry pose and point edges together, one per
-(sender, receiver, iteration), while every record in a section has the same size.
+An F8 record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 104 for R^3, 128 for SE(2) and 64 for
+R^2; an F4 record 164, 56, 68 and 36. Sections let one batch carry pose and point edges together,
+while every record in a section has the same size.
 
-Why this format: fixed-size records decode as one ``np.frombuffer`` with a structured
-dtype (no per-record Python code, no copy before the vectorised checks); it needs no
-schema compiler or generated code on the robots; the version byte lets a later schema
-change anything after it, and a decoder rejects versions it does not know.
+Why this format: fixed-size records decode as one ``np.frombuffer`` with a structured dtype (no
+per-record Python code, no copy before the vectorised checks); it needs no schema compiler or
+generated code on the robots; the version byte lets a later schema change anything after it, and
+a decoder rejects versions it does not know. F4 halves the records: float32 keeps ~7 significant
+digits of the point (3 um at 50 m) and of eta, and a Cholesky factor keeps Lambda positive
+semi-definite through the rounding (the information spans 1e-2 .. 1e7 on the paper's graph, far
+inside float32's range; its entries rounded on their own could come out indefinite).
 
 Validation (:func:`decode_batch`): a malformed header or framing (magic, version, kind,
-ids, receiver / sender mismatch, non-finite position, lengths, duplicate edge ids)
-rejects the whole batch with :class:`InvalidMessage`; a record that is unknown
-(``known_edges``), non-finite, whose pose point is not a rigid transform, or whose
-Lambda is not symmetric positive semi-definite is dropped and counted, so one bad record
-does not discard the good ones. Zero information (Lambda = 0) is legal.
+ids, receiver / sender mismatch, non-finite position, encoding, a body that does not inflate,
+lengths, duplicate edge ids) rejects the whole batch with :class:`InvalidMessage`; a record
+that is unknown (``known_edges``), non-finite, whose pose point is not a rigid transform, or
+whose Lambda is not symmetric positive semi-definite (F8) is dropped and counted, so one bad
+record does not discard the good ones. Zero information (Lambda = 0) is legal.
 """
 
 from __future__ import annotations
 
 import re
 import struct
+import zlib
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -57,14 +66,21 @@ from enum import IntEnum
 import numpy as np
 
 MAGIC = b"SWCL"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_ID_BYTES = 64
+#: Largest inflated body of a compressed batch (a bigger one is refused, not inflated).
+MAX_BODY_BYTES = 1 << 24
 _ID_RE = re.compile(r"[A-Za-z0-9_.-]+")
 
 #: Tolerance on ``|R^T R - I|`` and ``|det R - 1|`` of a received SE(3) linearisation point.
 ROTATION_TOL = 1e-6
 #: Smallest eigenvalue of a received Lambda, relative to its largest entry, still taken as PSD.
 PSD_TOL = 1e-9
+#: Jitter, relative to the largest diagonal entry, added to Lambda before its Cholesky factor is
+#: taken for F4 (a PSD Lambda may be singular); far below float32's resolution.
+CHOLESKY_JITTER = 1e-10
+#: Bit of the encoding byte: the body is zlib-compressed.
+COMPRESSED = 0x80
 
 
 class MessageKind(IntEnum):
@@ -83,24 +99,34 @@ class VarKind(IntEnum):
     R2 = 4
 
 
+class Encoding(IntEnum):
+    """How a batch's records hold their numbers: F8 float64 with Lambda's upper triangle, F4 float32
+    with the lower triangle of a Cholesky factor of Lambda."""
+
+    F8 = 0
+    F4 = 1
+
+
 TANGENT_DIM = {VarKind.SE3: 6, VarKind.R3: 3, VarKind.SE2: 3, VarKind.R2: 2}
 _POINT_SHAPE = {VarKind.SE3: (4, 4), VarKind.R3: (3,), VarKind.SE2: (3, 3), VarKind.R2: (2,)}
 _POINT_WIRE = {VarKind.SE3: 12, VarKind.R3: 3, VarKind.SE2: 6, VarKind.R2: 2}
 #: The poses' matrix size (the wire carries their top rows; the last is 0 ... 0 1).
 _POSE_SIZE = {VarKind.SE3: 4, VarKind.SE2: 3}
 _TRIU = {k: np.triu_indices(d) for k, d in TANGENT_DIM.items()}
+_TRIL = {k: np.tril_indices(d) for k, d in TANGENT_DIM.items()}
+_FLOAT = {Encoding.F8: "<f8", Encoding.F4: "<f4"}
 
-#: Numpy dtype of one wire record per variable kind.
+#: Numpy dtype of one wire record per encoding and variable kind.
 RECORD_DTYPE = {
-    k: np.dtype([("edge", "<u8"), ("point", "<f8", (_POINT_WIRE[k],)),
-                 ("eta", "<f8", (d,)), ("lam", "<f8", (d * (d + 1) // 2,))])
-    for k, d in TANGENT_DIM.items()
+    enc: {k: np.dtype([("edge", "<u8"), ("point", f, (_POINT_WIRE[k],)), ("eta", f, (d,)),
+                       ("lam", f, (d * (d + 1) // 2,))]) for k, d in TANGENT_DIM.items()}
+    for enc, f in _FLOAT.items()
 }
-#: Bytes per record: 320 for SE(3), 104 for R^3, 128 for SE(2), 64 for R^2.
-RECORD_SIZE = {k: dt.itemsize for k, dt in RECORD_DTYPE.items()}
+#: Bytes per record: F8 320 for SE(3), 104 for R^3, 128 for SE(2), 64 for R^2; F4 164, 56, 68, 36.
+RECORD_SIZE = {enc: {k: dt.itemsize for k, dt in dts.items()} for enc, dts in RECORD_DTYPE.items()}
 
 _FIXED = struct.Struct("<4sBB")  # magic, version, kind
-_STAMP = struct.Struct("<Q3dB")  # iteration, position, number of sections
+_STAMP = struct.Struct("<Q3fB")  # iteration, position, encoding
 _SECTION = struct.Struct("<BI")  # variable kind, K
 
 
@@ -170,41 +196,96 @@ class MessageBatch:
     records: dict[VarKind, EdgeRecords]
     dropped: int = 0
     drop_reasons: dict[str, int] = field(default_factory=dict)
+    encoding: Encoding = Encoding.F4
 
     def __len__(self) -> int:
         return sum(len(r) for r in self.records.values())
 
 
+@dataclass(frozen=True, eq=False)
+class RawBatch:
+    """A batch whose header and framing passed (:func:`parse_batch`): its records still as the
+    structured wire arrays ``raw[var kind] (K,)`` of :data:`RECORD_DTYPE` ``[encoding]``, unchecked."""
+
+    kind: MessageKind
+    sender: str
+    receiver: str
+    iteration: int
+    position: np.ndarray
+    encoding: Encoding
+    raw: dict[VarKind, np.ndarray]
+
+
+def pack_records(vk: VarKind, edge_id: np.ndarray, point: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+                 encoding: Encoding = Encoding.F4) -> np.ndarray:
+    """The wire records ``(K,)`` (:data:`RECORD_DTYPE`) of K messages of kind ``vk``: ``edge_id (K,)``,
+    ``point (K, *point shape)``, ``eta (K, d)``, ``lam (K, d, d)`` symmetric PSD."""
+    k = len(edge_id)
+    rec = np.empty(k, dtype=RECORD_DTYPE[encoding][vk])
+    rec["edge"] = edge_id
+    n = _POSE_SIZE.get(vk)
+    rec["point"] = point if n is None else point[:, :n - 1, :].reshape(k, _POINT_WIRE[vk])
+    rec["eta"] = eta
+    if encoding == Encoding.F8:
+        rec["lam"] = lam[:, _TRIU[vk][0], _TRIU[vk][1]]
+    else:
+        chol = _cholesky(lam)
+        rec["lam"] = chol[:, _TRIL[vk][0], _TRIL[vk][1]]
+    return rec
+
+
+def _cholesky(lam: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factors ``(K, d, d)`` of PSD ``lam (K, d, d)`` plus :data:`CHOLESKY_JITTER` of
+    each one's largest diagonal entry; a matrix that round-off made slightly indefinite has its
+    negative eigenvalues clipped first."""
+    d = lam.shape[-1]
+    eye = np.eye(d)
+    jitter = CHOLESKY_JITTER * np.abs(np.diagonal(lam, axis1=1, axis2=2)).max(axis=1, initial=0.0) + 1e-300
+    try:
+        return np.linalg.cholesky(lam + jitter[:, None, None] * eye)
+    except np.linalg.LinAlgError:
+        w, q = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 1, 2)))
+        w = np.maximum(w, 0.0) + jitter[:, None]
+        return np.linalg.cholesky((q * w[:, None, :]) @ np.swapaxes(q, 1, 2))
+
+
+def batch_header(kind: MessageKind, sender: str, receiver: str, iteration: int, position: np.ndarray,
+                 encoding: Encoding = Encoding.F4, compressed: bool = False) -> bytes:
+    """The header bytes of a batch (everything before the body); ValueError on bad ids or stamp."""
+    ids = [check_robot_id(r).encode() for r in (sender, receiver)]
+    if not 0 <= int(iteration) < 2**64:
+        raise ValueError(f"iteration {iteration} is outside uint64")
+    pos = np.asarray(position, dtype=np.float64).reshape(3)
+    return b"".join([_FIXED.pack(MAGIC, SCHEMA_VERSION, MessageKind(kind)), bytes([len(ids[0])]), ids[0],
+                     bytes([len(ids[1])]), ids[1],
+                     _STAMP.pack(int(iteration), *pos, Encoding(encoding) | (COMPRESSED if compressed else 0))])
+
+
+def batch_body(sections: Iterable[tuple[VarKind, np.ndarray]], compressed: bool = False) -> bytes:
+    """The body of a batch from ``(variable kind, packed records)`` in increasing kind order."""
+    sections = [(vk, rec) for vk, rec in sections if len(rec)]
+    parts = [bytes([len(sections)])]
+    for vk, rec in sections:
+        parts += [_SECTION.pack(vk, len(rec)), rec.tobytes()]
+    body = b"".join(parts)
+    return zlib.compress(body, 6) if compressed else body
+
+
 def encode_batch(kind: MessageKind, sender: str, receiver: str, iteration: int,
-                 position: np.ndarray, records: Iterable[EdgeRecords]) -> bytes:
+                 position: np.ndarray, records: Iterable[EdgeRecords], encoding: Encoding = Encoding.F4,
+                 compressed: bool = False) -> bytes:
     """The wire bytes of one batch; ``records`` holds at most one block per variable kind.
 
     ``position (3,)`` is the sender's world position. Raises ValueError on arguments that
     cannot be encoded (bad ids, iteration outside uint64, two blocks of one kind).
     """
-    kind = MessageKind(kind)
-    ids = [check_robot_id(r).encode() for r in (sender, receiver)]
-    if not 0 <= int(iteration) < 2**64:
-        raise ValueError(f"iteration {iteration} is outside uint64")
-    pos = np.asarray(position, dtype=np.float64).reshape(3)
+    head = batch_header(kind, sender, receiver, iteration, position, encoding, compressed)
     blocks = sorted((r for r in records if len(r)), key=lambda r: r.var_kind)
     kinds = [b.var_kind for b in blocks]
     if len(set(kinds)) != len(kinds):
         raise ValueError("at most one EdgeRecords block per variable kind")
-    parts = [_FIXED.pack(MAGIC, SCHEMA_VERSION, kind)]
-    for raw in ids:
-        parts += [bytes([len(raw)]), raw]
-    parts.append(_STAMP.pack(int(iteration), *pos, len(blocks)))
-    for b in blocks:
-        vk = b.var_kind
-        rec = np.empty(len(b), dtype=RECORD_DTYPE[vk])
-        rec["edge"] = b.edge_id
-        n = _POSE_SIZE.get(vk)
-        rec["point"] = b.point if n is None else b.point[:, :n - 1, :].reshape(len(b), _POINT_WIRE[vk])
-        rec["eta"] = b.eta
-        rec["lam"] = b.lam[:, _TRIU[vk][0], _TRIU[vk][1]]
-        parts += [_SECTION.pack(vk, len(b)), rec.tobytes()]
-    return b"".join(parts)
+    return head + batch_body([(b.var_kind, pack_records(b.var_kind, b.edge_id, b.point, b.eta, b.lam, encoding))
+                              for b in blocks], compressed)
 
 
 class _Reader:
@@ -234,15 +315,24 @@ class _Reader:
             raise InvalidMessage(f"bad {what} id {raw[:MAX_ID_BYTES]!r}") from None
 
 
-def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
-                 known_edges: Collection[int] | np.ndarray | None = None,
-                 expected_sender: str | None = None) -> MessageBatch:
-    """Parse and validate one batch; raises :class:`InvalidMessage` only.
+def _inflate(data: memoryview) -> bytes:
+    """The zlib stream ``data`` inflated, at most :data:`MAX_BODY_BYTES`, nothing after it."""
+    z = zlib.decompressobj()
+    try:
+        out = z.decompress(data, MAX_BODY_BYTES)
+    except zlib.error as exc:
+        raise InvalidMessage(f"body does not inflate: {exc}") from None
+    if z.unconsumed_tail:
+        raise InvalidMessage(f"body inflates beyond {MAX_BODY_BYTES} bytes")
+    if not z.eof or z.unused_data:
+        raise InvalidMessage("body is not one whole zlib stream")
+    return out
 
-    ``expected_receiver`` / ``expected_sender`` (e.g. the robot's own id and the sender
-    named by the transport key) reject a batch addressed elsewhere or spoofed;
-    ``known_edges`` (edge ids, a set or a uint64 array) drops records of other edges.
-    """
+
+def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
+                expected_sender: str | None = None) -> RawBatch:
+    """The header and framing of one batch, checked; its records unchecked (:class:`RawBatch`).
+    Raises :class:`InvalidMessage` only (the batch-level rejections of :func:`decode_batch`)."""
     r = _Reader(data)
     magic, version, kind = r.unpack(_FIXED, "header")
     if magic != MAGIC:
@@ -256,10 +346,16 @@ def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | 
         raise InvalidMessage(f"receiver mismatch: addressed to {receiver!r}, not {expected_receiver!r}")
     if expected_sender is not None and sender != expected_sender:
         raise InvalidMessage(f"sender mismatch: says {sender!r}, expected {expected_sender!r}")
-    iteration, *position, n_sections = r.unpack(_STAMP, "header")
-    position = np.array(position)
+    iteration, x, y, z, code = r.unpack(_STAMP, "header")
+    position = np.array((x, y, z))
     if not np.isfinite(position).all():
         raise InvalidMessage("non-finite sender position")
+    if code & ~COMPRESSED not in Encoding._value2member_map_:
+        raise InvalidMessage(f"unknown encoding {code}")
+    encoding = Encoding(code & ~COMPRESSED)
+    if code & COMPRESSED:
+        r = _Reader(_inflate(r.buf[r.pos:]))
+    (n_sections,) = r.take(1, "section count")
     raw: dict[VarKind, np.ndarray] = {}
     for _ in range(n_sections):
         vk, k = r.unpack(_SECTION, "section header")
@@ -268,26 +364,43 @@ def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | 
         vk = VarKind(vk)
         if raw and vk <= max(raw):
             raise InvalidMessage("sections out of order or repeated")
-        size = RECORD_SIZE[vk]
+        size = RECORD_SIZE[encoding][vk]
         if k > (len(r.buf) - r.pos) // size:
             raise InvalidMessage(f"truncated: {k} {vk.name} records need {k * size} bytes, "
                                  f"{len(r.buf) - r.pos} left")
-        raw[vk] = np.frombuffer(r.take(k * size, "records"), dtype=RECORD_DTYPE[vk])
+        raw[vk] = np.frombuffer(r.take(k * size, "records"), dtype=RECORD_DTYPE[encoding][vk])
     if r.pos != len(r.buf):
         raise InvalidMessage(f"wrong length: {len(r.buf) - r.pos} trailing bytes")
-    all_ids = np.concatenate([a["edge"] for a in raw.values()] + [np.empty(0, "<u8")])
-    all_ids.sort()
-    if (all_ids[1:] == all_ids[:-1]).any():
-        raise InvalidMessage("duplicate edge id")
-    known = None if known_edges is None else _as_ids(known_edges)
+    ids = [a["edge"] for a in raw.values()]
+    if sum(map(len, ids)) > 1:
+        all_ids = np.sort(np.concatenate(ids))
+        if (all_ids[1:] == all_ids[:-1]).any():
+            raise InvalidMessage("duplicate edge id")
+    return RawBatch(MessageKind(kind), sender, receiver, iteration, position, encoding, raw)
 
+
+def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
+                 known_edges: Collection[int] | np.ndarray | None = None,
+                 expected_sender: str | None = None) -> MessageBatch:
+    """Parse and validate one batch; raises :class:`InvalidMessage` only.
+
+    ``expected_receiver`` / ``expected_sender`` (e.g. the robot's own id and the sender
+    named by the transport key) reject a batch addressed elsewhere or spoofed;
+    ``known_edges`` (edge ids, a set or a uint64 array) drops records of other edges.
+    """
+    b = parse_batch(data, expected_receiver, expected_sender)
+    known = None if known_edges is None else _as_ids(known_edges)
     reasons: dict[str, int] = {}
     records = {}
     for vk in VarKind:
-        a = raw.get(vk)
-        records[vk] = EdgeRecords.empty(vk) if a is None else _decode_records(vk, a, known, reasons)
-    return MessageBatch(MessageKind(kind), sender, receiver, iteration, position, records,
-                        sum(reasons.values()), reasons)
+        a = b.raw.get(vk)
+        if a is None:
+            records[vk] = EdgeRecords.empty(vk)
+            continue
+        ok, point, eta, lam = unpack_records(vk, b.encoding, a, known, reasons)
+        records[vk] = EdgeRecords(vk, np.array(a["edge"][ok]), point[ok], eta[ok], lam[ok])
+    return MessageBatch(b.kind, b.sender, b.receiver, b.iteration, b.position, records,
+                        sum(reasons.values()), reasons, b.encoding)
 
 
 def _as_ids(ids: Collection[int] | np.ndarray) -> np.ndarray:
@@ -296,21 +409,32 @@ def _as_ids(ids: Collection[int] | np.ndarray) -> np.ndarray:
     return np.fromiter(ids, dtype=np.uint64, count=len(ids))
 
 
-def _decode_records(vk: VarKind, a: np.ndarray, known: np.ndarray | None,
-                    reasons: dict[str, int]) -> EdgeRecords:
-    """Validated arrays of one section's structured records ``a (K,)``; counts drops in ``reasons``."""
+def unpack_records(vk: VarKind, encoding: Encoding, a: np.ndarray, known: np.ndarray | None,
+                   reasons: dict[str, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Records ``a (K,)`` of kind ``vk`` as float64 arrays, checked: ``(ok (K,) bool, point (K, *shape),
+    eta (K, d), lam (K, d, d))``, ``ok`` False for a record that is dropped, counted in ``reasons``
+    (unknown edge, non-finite, not a rigid transform, Lambda not PSD). Vectorised over K."""
     k, d = len(a), TANGENT_DIM[vk]
-    iu, ju = _TRIU[vk]
+    tri = a["lam"].astype(np.float64)
     lam = np.zeros((k, d, d))
-    lam[:, iu, ju] = a["lam"]
-    lam[:, ju, iu] = a["lam"]
+    if encoding == Encoding.F8:
+        iu, ju = _TRIU[vk]
+        lam[:, iu, ju] = tri
+        lam[:, ju, iu] = tri
+    else:
+        il, jl = _TRIL[vk]
+        lam[:, il, jl] = tri
+        with np.errstate(all="ignore"):
+            lam = np.matmul(lam, np.swapaxes(lam, 1, 2))   # C C^T: PSD by construction
+    wire_point = a["point"].astype(np.float64)
     n = _POSE_SIZE.get(vk)
     if n is not None:
         point = np.zeros((k, n, n))
-        point[:, :n - 1, :] = a["point"].reshape(k, n - 1, n)
+        point[:, :n - 1, :] = wire_point.reshape(k, n - 1, n)
         point[:, n - 1, n - 1] = 1.0
     else:
-        point = np.array(a["point"])
+        point = wire_point
+    eta = a["eta"].astype(np.float64)
     ok = np.ones(k, dtype=bool)
 
     def drop(bad: np.ndarray, reason: str) -> None:
@@ -321,18 +445,19 @@ def _decode_records(vk: VarKind, a: np.ndarray, known: np.ndarray | None,
 
     if known is not None:
         drop(~np.isin(a["edge"], known), "unknown edge")
-    finite = (np.isfinite(a["point"]).all(axis=1) & np.isfinite(a["eta"]).all(axis=1)
-              & np.isfinite(a["lam"]).all(axis=1))
-    drop(~finite, "non-finite")
+    finite = np.isfinite(wire_point).all(axis=1) & np.isfinite(eta).all(axis=1) & np.isfinite(lam).all(axis=(1, 2))
+    if not finite.all():
+        drop(~finite, "non-finite")
     with np.errstate(all="ignore"):
         if n is not None:
             rot = point[:, :n - 1, :n - 1]
             gram = np.einsum("kji,kjl->kil", rot, rot) - np.eye(n - 1)
             det = np.linalg.det(rot) if k else np.zeros(0)
-            drop((np.abs(gram).max(axis=(1, 2)) > ROTATION_TOL) | ~(np.abs(det - 1.0) <= ROTATION_TOL),
+            drop((np.abs(gram).max(axis=(1, 2), initial=0.0) > ROTATION_TOL) | ~(np.abs(det - 1.0) <= ROTATION_TOL),
                  "not a rigid transform")
-        drop(~_psd(lam, ok), "Lambda not positive semi-definite")
-    return EdgeRecords(vk, np.array(a["edge"][ok]), point[ok], np.array(a["eta"][ok]), lam[ok])
+        if encoding == Encoding.F8:
+            drop(~_psd(lam, ok), "Lambda not positive semi-definite")
+    return ok, point, eta, lam
 
 
 def _psd(lam: np.ndarray, ok: np.ndarray) -> np.ndarray:

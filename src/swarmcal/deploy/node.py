@@ -36,7 +36,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from swarmcal.deploy import state as state_file
-from swarmcal.deploy.messages import EdgeRecords, InvalidMessage, MessageKind, VarKind, decode_batch, encode_batch
+from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, RawBatch, VarKind, batch_body,
+                                      batch_header, encode_batch, pack_records, parse_batch, unpack_records)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
@@ -76,15 +77,111 @@ class NodeStats:
         self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
 
+@dataclass(frozen=True)
+class WireConfig:
+    """How a node sends its boundary messages (docs/deployment.md, "Bytes on the air").
+
+    ``encoding``: how records hold their numbers (:class:`~swarmcal.deploy.messages.Encoding`);
+    ``compressed``: zlib the batches' bodies; ``threshold``: a record goes out only when its message
+    moved by more than this since it was last sent, in its own information metric
+    (:meth:`Sent.select`; 0: every record every iteration); ``refresh``: and at least every
+    ``refresh`` iterations (so a lost or superseded batch heals).
+    """
+
+    encoding: Encoding = Encoding.F4
+    compressed: bool = False
+    threshold: float = 0.01
+    refresh: int = 30
+
+    def __post_init__(self) -> None:
+        Encoding(self.encoding)
+        if not self.threshold >= 0 or type(self.refresh) is not int or self.refresh < 1:
+            raise ValueError(f"wire threshold must be >= 0 and refresh a whole number >= 1, got "
+                             f"{self.threshold!r}, {self.refresh!r}")
+
+
+class Sent:
+    """The last message sent on each edge of one direction, by edge id: ``ids (k,)`` sorted, the
+    message's mean ``mean (k, d)`` (R^d points), its information ``lam (k, d, d)``, the iteration ``at (k,)``."""
+
+    _ARRAYS = (("ids", np.uint64), ("mean", np.float64), ("lam", np.float64), ("at", np.int64))
+
+    def __init__(self, d: int) -> None:
+        self.d = d
+        self.ids, self.at = np.empty(0, np.uint64), np.empty(0, np.int64)
+        self.mean, self.lam = np.empty((0, d)), np.empty((0, d, d))
+
+    def select(self, ids: np.ndarray, x: np.ndarray, eta: np.ndarray, lam: np.ndarray, iteration: int,
+               wire: WireConfig, allowed: np.ndarray) -> np.ndarray:
+        """Which of the messages ``(eta (k, d), lam (k, d, d))`` at points ``x (k, d)`` on edges ``ids (k,)``
+        go out now (``allowed (k,)``: to a peer not blocked), and remember them as sent. A message goes
+        if it was never sent, was sent ``wire.refresh`` iterations ago or more, or moved by more than
+        ``wire.threshold``: its mean by that many of its own standard deviations
+        (``sqrt(dm^T Lambda dm)``) or its information by that fraction (Frobenius norms)."""
+        if wire.threshold <= 0:
+            return allowed.copy()
+        d = self.d
+        jitter = 1e-9 * np.abs(np.diagonal(lam, axis1=1, axis2=2)).max(axis=1, initial=0.0) + 1e-300
+        mean = x + np.linalg.solve(lam + jitter[:, None, None] * np.eye(d), eta[..., None])[..., 0]
+        if len(self.ids):
+            at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
+            found = self.ids[at] == ids
+            old_mean, old_lam, old_at = self.mean[at], self.lam[at], self.at[at]
+        else:
+            found = np.zeros(len(ids), dtype=bool)
+            old_mean, old_lam, old_at = mean, lam, np.zeros(len(ids), np.int64)
+        dm = mean - old_mean
+        moved = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", dm, lam, dm), 0.0))
+        change = lam - old_lam
+        informed = np.sqrt(np.einsum("kij,kij->k", change, change)) / (
+            np.sqrt(np.einsum("kij,kij->k", lam, lam)) + np.sqrt(np.einsum("kij,kij->k", old_lam, old_lam)) + 1e-300)
+        go = allowed & (~found | (iteration - old_at >= wire.refresh) | (moved > wire.threshold)
+                        | (informed > wire.threshold))
+        kept = go | found
+        order = np.argsort(ids[kept])
+        self.ids = ids[kept][order]
+        self.mean = np.where(go[:, None], mean, old_mean)[kept][order]
+        self.lam = np.where(go[:, None, None], lam, old_lam)[kept][order]
+        self.at = np.where(go, iteration, old_at)[kept][order]
+        return go
+
+    def state(self, prefix: str) -> dict[str, np.ndarray]:
+        """The table as named arrays (for the crash-safe state)."""
+        return {f"{prefix}/{name}": getattr(self, name) for name, _ in self._ARRAYS}
+
+    def load_state(self, arrays: dict[str, np.ndarray], prefix: str, bad) -> list:
+        """Check :meth:`state`'s output (``bad(why)`` makes the error to raise); the assignments to make."""
+        got = {name: arrays.get(f"{prefix}/{name}") for name, _ in self._ARRAYS}
+        k = len(got["ids"]) if got["ids"] is not None else -1
+        shapes = {"ids": (k,), "mean": (k, self.d), "lam": (k, self.d, self.d), "at": (k,)}
+        for name, dtype in self._ARRAYS:
+            a = got[name]
+            if a is None or a.dtype != dtype or a.shape != shapes[name] or \
+                    (a.dtype.kind == "f" and not np.isfinite(a).all()):
+                raise bad(f"sent-message table {prefix}/{name} is missing, misshapen or not finite")
+        if not (got["ids"][1:] > got["ids"][:-1]).all():
+            raise bad(f"sent-message table {prefix}/ids is not sorted")
+        return [(self, name, got[name].copy()) for name, _ in self._ARRAYS]
+
+
+def _last_of_each(ids: np.ndarray) -> np.ndarray:
+    """Positions ``(u,)``, increasing, of the last occurrence of each value of ``ids (k,)``."""
+    if len(ids) < 2:
+        return np.arange(len(ids))
+    _, first = np.unique(ids[::-1], return_index=True)
+    return np.sort(len(ids) - 1 - first)
+
+
 class RobotNode:
     """One robot's GBP node on its own share of the team: robot ``robot_id`` of ``source``, a
     swarmcal :class:`~swarmcal.io.Dataset` (SE(3)) or a :class:`~swarmcal.mrclam.node.MrclamSource`
     (SE(2)); it reads only its own rows. ``roster``: the robot ids it accepts batches from
-    (default, and at most: the source's robots).
+    (default, and at most: the source's robots); ``wire``: how it sends (:class:`WireConfig`).
     """
 
     def __init__(self, source, robot_id: str, config: SolverConfig | None = None,
-                 drop_probability: float = 0.0, roster: Collection[str] | None = None) -> None:
+                 drop_probability: float = 0.0, roster: Collection[str] | None = None,
+                 wire: WireConfig | None = None) -> None:
         self.robots, self.id = list(source.robots), robot_id
         if robot_id not in self.robots:
             raise ValueError(f"robot {robot_id!r} is not one of the team's robots ({', '.join(self.robots)})")
@@ -114,6 +211,11 @@ class RobotNode:
         self.last_stamp: dict[tuple[str, int], int] = {}
         self.blocked: set[str] = set()
         self.last_move = float("inf")
+        self.wire = wire or WireConfig()
+        #: the last message sent per edge, per direction of :attr:`_DIRECTIONS`
+        self.sent = [Sent(self.team.d), Sent(self.team.d)]
+        self._out: tuple[int, list] | None = None   # this iteration's chosen records (iteration, bodies)
+        self._tag_index: dict[str, tuple] = {}
 
     @property
     def steps_added(self) -> int:
@@ -129,14 +231,19 @@ class RobotNode:
         self.recorder.done(t, iterations)
 
     def _rows(self, batch: str, ids: np.ndarray) -> np.ndarray:
-        """Factor rows of ``batch`` tagged with edge ids ``ids (k,)``, ``-1`` where unknown."""
+        """Factor rows of ``batch`` tagged with edge ids ``ids (k,)``, ``-1`` where unknown (the sorted
+        tags are kept until the batch's rows change)."""
         b = self.graph.batches[batch]
         tags = b.tag[: b.n]
-        order = np.argsort(tags, kind="stable")
-        pos = np.minimum(np.searchsorted(tags[order], ids), max(b.n - 1, 0))
-        hit = (b.n > 0) & (tags[order][pos] == ids) if b.n else np.zeros(len(ids), dtype=bool)
-        return np.where(hit, order[pos] if b.n else -1, -1)
-
+        cached = self._tag_index.get(batch)
+        if cached is None or len(cached[0]) != b.n or not np.array_equal(cached[0], tags):
+            order = np.argsort(tags, kind="stable")
+            cached = self._tag_index[batch] = (tags.copy(), order, tags[order])
+        _, order, ordered = cached
+        if not b.n:
+            return np.full(len(ids), -1)
+        pos = np.minimum(np.searchsorted(ordered, ids), b.n - 1)
+        return np.where(ordered[pos] == ids, order[pos], -1)
     # -- one iteration ---------------------------------------------------------------------
     def iterate(self) -> None:
         """One local GBP iteration; mirrored markers' v2f messages only come from the network.
@@ -171,114 +278,161 @@ class RobotNode:
             out[: self.team.d] = self.team.group.translation(self.team.T_WB(self.steps_added - 1)[0])
         return out
 
+    #: what crosses the network, per direction: (kind, batch, slot of the mirrored / observed marker)
+    _DIRECTIONS = ((MessageKind.F2V, "range_bearing", 1), (MessageKind.V2F, "observed_by", 0))
+
+    def _messages(self, kind: MessageKind, name: str, slot: int):
+        """The boundary messages of one direction now: ``(edge ids (k,), peer (k,), point (k, d),
+        eta (k, d), lam (k, d, d))`` (views of the graph's arrays)."""
+        b = self.graph.batches[name]
+        e, ids = b.edges[slot], b.tag[: b.n]
+        _, obs, tgt = split_edge_id(ids)
+        if kind == MessageKind.F2V:
+            return ids, tgt, e.v2f_x[: b.n], e.f2v_eta[: b.n], e.f2v_lam[: b.n]
+        return ids, obs, e.v2f_x[: b.n], e.v2f_eta[: b.n], e.v2f_lam[: b.n]
+
     def outgoing(self, stamp: int) -> list[tuple[str, bytes]]:
-        """The boundary messages of this iteration: ``(receiver, payload)`` per neighbour and kind."""
-        out = []
+        """The boundary messages of this iteration: ``(receiver, payload)`` per neighbour and kind.
+
+        With ``wire.threshold > 0`` a record goes out only if its message changed by more than the
+        threshold since it was last sent (:class:`Sent`), or was last sent ``wire.refresh``
+        iterations ago; a neighbour with nothing to send gets no batch, a blocked one none either.
+        The choice is made once per iteration: calling again before the next :meth:`iterate` gives
+        the same records (with the new ``stamp``)."""
+        wire = self.wire
+        if self._out is None or self._out[0] != self.stats.iterations:
+            blocked = np.array([r in self.blocked for r in self.robots])
+            chosen = []
+            for (kind, name, slot), sent in zip(self._DIRECTIONS, self.sent):
+                ids, peer, x, eta, lam = self._messages(kind, name, slot)
+                go = sent.select(ids, x, eta, lam, self.stats.iterations, wire, ~blocked[peer])
+                order = np.argsort(peer[go], kind="stable")
+                idx = np.flatnonzero(go)[order]
+                if not len(idx):
+                    continue
+                rec = pack_records(self.var_kind, ids[idx], x[idx], eta[idx], lam[idx], wire.encoding)
+                p = peer[idx]
+                cuts = np.flatnonzero(p[1:] != p[:-1]) + 1
+                for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(p)]):
+                    chosen.append((kind, self.robots[p[lo]], batch_body([(self.var_kind, rec[lo:hi])],
+                                                                        wire.compressed)))
+            self._out = (self.stats.iterations, chosen)
         pos = self.position()
-        for kind, name, slot in ((MessageKind.F2V, "range_bearing", 1), (MessageKind.V2F, "observed_by", 0)):
-            b = self.graph.batches[name]
-            if not b.n:
-                continue
-            e, ids = b.edges[slot], b.tag[: b.n]
-            _, obs, tgt = split_edge_id(ids)
-            peer = tgt if kind == MessageKind.F2V else obs
-            if kind == MessageKind.F2V:
-                eta, lam = e.f2v_eta[: b.n], e.f2v_lam[: b.n]
-            else:
-                eta, lam = e.v2f_eta[: b.n], e.v2f_lam[: b.n]
-            x = e.v2f_x[: b.n]
-            for p in np.unique(peer):
-                sel = peer == p
-                rec = EdgeRecords(self.var_kind, ids[sel], x[sel], eta[sel], lam[sel])
-                out.append((self.robots[p], encode_batch(kind, self.id, self.robots[p], stamp, pos, [rec])))
-        return out
+        return [(peer, batch_header(kind, self.id, peer, stamp, pos, wire.encoding, wire.compressed) + body)
+                for kind, peer, body in self._out[1]]
+
     def receive(self, sender: str, payload: bytes) -> None:
         """Validate and apply one batch; anything wrong is dropped and counted, never raised."""
-        st = self.stats
-        st.batches_received += 1
-        st.bytes_received += len(payload)
-        if sender in self.blocked:
-            st.injected_drops += 1
-            return
-        if self.drop_probability > 0 and self.rng.random() < self.drop_probability:
-            st.injected_drops += 1
-            return
-        if sender not in self.roster:
-            st.unknown_senders += 1
-            return
-        try:
-            batch = decode_batch(payload, expected_receiver=self.id)
-        except InvalidMessage as exc:
-            st.invalid_batches += 1
-            st.count(str(exc).split(":")[0][:60])
-            return
-        if batch.sender != sender:
-            st.forged_senders += 1
-            return
-        j = self.robots.index(sender)
-        key = (batch.sender, int(batch.kind))
-        now = time.time_ns()
-        if batch.iteration <= self.last_stamp.get(key, -1) or abs(batch.iteration - now) > MAX_CLOCK_SKEW_NS:
-            st.stale_batches += 1
-            return
-        st.invalid_records += batch.dropped
-        rec = batch.records[self.var_kind]
-        # records of a variable kind this team has no edges of (an SE(3) team sent R^2 points, say)
-        st.invalid_records += sum(len(r) for k, r in batch.records.items() if k != self.var_kind)
-        self.comm.positions = np.stack([batch.position, self.position()])
-        if not self.comm.in_range(np.zeros(1, int), np.ones(1, int))[0]:
-            st.out_of_range_batches += 1
-            return
-        arrived = self.comm.arrives(np.zeros(len(rec), int), np.ones(len(rec), int))
-        st.comm_failures += int((~arrived).sum())
-        if not arrived.all():
-            rec = EdgeRecords(self.var_kind, rec.edge_id[arrived], rec.point[arrived], rec.eta[arrived],
-                              rec.lam[arrived])
-        if len(rec) == 0:
-            return
-        self.last_stamp[key] = batch.iteration
-        t, obs, tgt = split_edge_id(rec.edge_id)
-        if batch.kind == MessageKind.F2V:
-            ok = (tgt == self.i) & (obs == j)
-            self._apply_f2v(rec, t, obs, ok)
-        else:
-            ok = (obs == self.i) & (tgt == j)
-            self._apply_v2f(rec, ok)
+        self.receive_many([(sender, payload)])
 
-    def _apply_f2v(self, rec: EdgeRecords, t: np.ndarray, obs: np.ndarray, ok: np.ndarray) -> None:
-        """A peer's factor message to my ``t_WM(t)``: create the remote factor on first sight."""
+    def receive_many(self, batches: list[tuple[str, bytes]]) -> None:
+        """Validate and apply ``(sender, payload)`` batches, in order: the headers one by one, the records of
+        all of them at once (vectorised); anything wrong is dropped and counted, never raised."""
+        st = self.stats
+        accepted: list[RawBatch] = []
+        for sender, payload in batches:
+            st.batches_received += 1
+            st.bytes_received += len(payload)
+            if sender in self.blocked or (self.drop_probability > 0 and self.rng.random() < self.drop_probability):
+                st.injected_drops += 1
+                continue
+            if sender not in self.roster:
+                st.unknown_senders += 1
+                continue
+            try:
+                batch = parse_batch(payload, expected_receiver=self.id)
+            except InvalidMessage as exc:
+                st.invalid_batches += 1
+                st.count(str(exc).split(":")[0][:60])
+                continue
+            if batch.sender != sender:
+                st.forged_senders += 1
+                continue
+            key = (batch.sender, int(batch.kind))
+            if batch.iteration <= self.last_stamp.get(key, -1) or \
+                    abs(batch.iteration - time.time_ns()) > MAX_CLOCK_SKEW_NS:
+                st.stale_batches += 1
+                continue
+            self.last_stamp[key] = batch.iteration
+            accepted.append(batch)
+        if accepted:
+            self._apply(accepted)
+
+    def _apply(self, accepted: list[RawBatch]) -> None:
+        """Check the records of ``accepted`` batches and apply them (the communication model as in-process:
+        a batch from out of range is dropped, each record lost with ``comm_failure``)."""
+        st, vk = self.stats, self.var_kind
+        # records of a variable kind this team has no edges of (an SE(3) team sent R^2 points, say)
+        st.invalid_records += sum(len(a) for b in accepted for k, a in b.raw.items() if k != vk)
+        parts, reasons = [], {}
+        for enc in {b.encoding for b in accepted}:
+            which = [i for i, b in enumerate(accepted) if b.encoding == enc and vk in b.raw]
+            if not which:
+                continue
+            raw = np.concatenate([accepted[i].raw[vk] for i in which])
+            ok, point, eta, lam = unpack_records(vk, enc, raw, None, reasons)
+            of = np.repeat(which, [len(accepted[i].raw[vk]) for i in which])
+            parts.append((of[ok], raw["edge"][ok], point[ok], eta[ok], lam[ok]))
+        st.invalid_records += sum(reasons.values())
+        if not parts:
+            return
+        of, edge, point, eta, lam = (np.concatenate(a) for a in zip(*parts))
+        order = np.argsort(of, kind="stable")   # arrival order
+        of, edge, point, eta, lam = of[order], edge[order], point[order], eta[order], lam[order]
+        B = len(accepted)
+        self.comm.positions = np.vstack([np.stack([b.position for b in accepted]), self.position()])
+        near = self.comm.in_range(np.arange(B), np.full(B, B))
+        st.out_of_range_batches += int((~near).sum())
+        keep = near[of]
+        arrived = self.comm.arrives(of[keep], np.full(int(keep.sum()), B))
+        st.comm_failures += int((~arrived).sum())
+        keep[keep] = arrived
+        sender = np.array([self.robots.index(b.sender) for b in accepted])[of]
+        kind = np.array([int(b.kind) for b in accepted])[of]
+        t, obs, tgt = split_edge_id(edge)
+        for k, apply, mine, theirs in ((MessageKind.F2V, self._apply_f2v, tgt, obs),
+                                       (MessageKind.V2F, self._apply_v2f, obs, tgt)):
+            sel = keep & (kind == k)
+            if sel.any():
+                last = np.flatnonzero(sel)[_last_of_each(edge[sel])]   # one edge twice: the later stands
+                apply(edge[last], t[last], obs[last], point[last], eta[last], lam[last],
+                      (mine[last] == self.i) & (theirs[last] == sender[last]))
+
+    def _apply_f2v(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
+                   lam: np.ndarray, ok: np.ndarray) -> None:
+        """Peers' factor messages to my ``t_WM(t)``: create the remote factor on first sight."""
         early = ok & (t >= self.steps_added)
         late = ok & (t < self.team.oldest)
         self.stats.early_records += int(early.sum())
         self.stats.late_records += int(late.sum())
         self.stats.invalid_records += int((~ok).sum())
         ok &= ~early & ~late
-        idx = self._rows("observed_by", rec.edge_id)
+        idx = self._rows("observed_by", edge)
         new = ok & (idx < 0)
         if new.any():
             idx[new] = self.graph.add_factors("observed_by", [self.team.wm[self.i, t[new]]], None,
-                                              np.zeros((int(new.sum()), 0)), obs[new], rec.edge_id[new])
+                                              np.zeros((int(new.sum()), 0)), obs[new], edge[new])
         e = self.graph.batches["observed_by"].edges[0]
         k = idx[ok]
-        d = e.store.values[e.var[k]] - rec.point[ok]   # R^d: re-express at my current point
-        e.f2v_eta[k] = rec.eta[ok] - (rec.lam[ok] @ d[..., None])[..., 0]
-        e.f2v_lam[k] = rec.lam[ok]
+        d = e.store.values[e.var[k]] - point[ok]   # R^d: re-express at my current point
+        e.f2v_eta[k] = eta[ok] - np.einsum("kij,kj->ki", lam[ok], d)
+        e.f2v_lam[k] = lam[ok]
         self.stats.records_applied += int(ok.sum())
 
-    def _apply_v2f(self, rec: EdgeRecords, ok: np.ndarray) -> None:
-        """A target's variable message to my range-bearing factor: adopt its point."""
-        idx = self._rows("range_bearing", rec.edge_id)
+    def _apply_v2f(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
+                   lam: np.ndarray, ok: np.ndarray) -> None:
+        """Targets' variable messages to my range-bearing factors: adopt their points."""
+        idx = self._rows("range_bearing", edge)
         self.stats.late_records += int((ok & (idx < 0)).sum())   # a step that left my window
         self.stats.invalid_records += int((~ok).sum())
         sel = ok & (idx >= 0)
         k = idx[sel]
         e = self.graph.batches["range_bearing"].edges[1]
-        e.v2f_x[k] = rec.point[sel]
-        e.v2f_eta[k] = rec.eta[sel]
-        e.v2f_lam[k] = rec.lam[sel]
-        e.store.values[e.var[k]] = rec.point[sel]
+        e.v2f_x[k] = point[sel]
+        e.v2f_eta[k] = eta[sel]
+        e.v2f_lam[k] = lam[sel]
+        e.store.values[e.var[k]] = point[sel]
         self.stats.records_applied += int(sel.sum())
-
     # -- results ---------------------------------------------------------------------------
     def result(self) -> Run:
         """The outputs so far (:class:`~swarmcal.team.Run`)."""
@@ -312,6 +466,8 @@ class RobotNode:
         team_arrays, team_meta = self.team.state()
         arrays |= {f"team/{k}": v for k, v in team_arrays.items()}
         arrays |= {f"recorder/{k}": v for k, v in self.recorder.state().items()}
+        for i, sent in enumerate(self.sent):
+            arrays |= sent.state(f"send/{i}")
         meta = {"robot": self.id, "source": self.fingerprint(), "graph": graph_meta, "team": team_meta,
                 "stats": self.stats.__dict__, "last_stamp": [[s, k, v] for (s, k), v in self.last_stamp.items()],
                 "rng": self.rng.bit_generator.state, "comm_rng": self.comm.rng.bit_generator.state}
@@ -337,6 +493,9 @@ class RobotNode:
         plan += self.team.load_state({k[5:]: v for k, v in arrays.items() if k.startswith("team/")},
                                      meta.get("team"), sizes, self.steps, bad)
         plan += self.recorder.load_state({k[9:]: v for k, v in arrays.items() if k.startswith("recorder/")}, bad)
+        for i, sent in enumerate(self.sent):
+            plan += sent.load_state(arrays, f"send/{i}", bad)
+        plan.append((self, "_out", None))
         try:
             stats = NodeStats(**meta["stats"])
             if not all(type(v) is int for k, v in stats.__dict__.items() if k != "reasons") or \
