@@ -552,8 +552,7 @@ class InProcessTeam:
     def iterate(self, k: int = 1) -> None:
         for _ in range(k):
             for node, link in zip(self.nodes, self.links):
-                for sender, payload in link.receive():
-                    node.receive(sender, payload)
+                node.receive_many(link.receive())
                 node.iterate()
             stamp = time.time_ns()
             for node, link in zip(self.nodes, self.links):
