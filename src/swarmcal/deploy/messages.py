@@ -56,6 +56,7 @@ record does not discard the good ones. Zero information (Lambda = 0) is legal.
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 import zlib
@@ -115,6 +116,7 @@ _POSE_SIZE = {VarKind.SE3: 4, VarKind.SE2: 3}
 _TRIU = {k: np.triu_indices(d) for k, d in TANGENT_DIM.items()}
 _TRIL = {k: np.tril_indices(d) for k, d in TANGENT_DIM.items()}
 _FLOAT = {Encoding.F8: "<f8", Encoding.F4: "<f4"}
+_ENCODINGS = {int(e): e for e in Encoding}
 
 #: Numpy dtype of one wire record per encoding and variable kind.
 RECORD_DTYPE = {
@@ -211,15 +213,16 @@ class RawBatch:
     sender: str
     receiver: str
     iteration: int
-    position: np.ndarray
+    position: tuple[float, float, float]
     encoding: Encoding
     raw: dict[VarKind, np.ndarray]
 
 
 def pack_records(vk: VarKind, edge_id: np.ndarray, point: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-                 encoding: Encoding = Encoding.F4) -> np.ndarray:
+                 encoding: Encoding = Encoding.F4, chol: np.ndarray | None = None) -> np.ndarray:
     """The wire records ``(K,)`` (:data:`RECORD_DTYPE`) of K messages of kind ``vk``: ``edge_id (K,)``,
-    ``point (K, *point shape)``, ``eta (K, d)``, ``lam (K, d, d)`` symmetric PSD."""
+    ``point (K, *point shape)``, ``eta (K, d)``, ``lam (K, d, d)`` symmetric PSD (F4: or its
+    :func:`cholesky` factors ``chol (K, d, d)`` if the caller has them)."""
     k = len(edge_id)
     rec = np.empty(k, dtype=RECORD_DTYPE[encoding][vk])
     rec["edge"] = edge_id
@@ -229,24 +232,49 @@ def pack_records(vk: VarKind, edge_id: np.ndarray, point: np.ndarray, eta: np.nd
     if encoding == Encoding.F8:
         rec["lam"] = lam[:, _TRIU[vk][0], _TRIU[vk][1]]
     else:
-        chol = _cholesky(lam)
-        rec["lam"] = chol[:, _TRIL[vk][0], _TRIL[vk][1]]
+        rec["lam"] = (cholesky(lam) if chol is None else chol)[:, _TRIL[vk][0], _TRIL[vk][1]]
     return rec
 
 
-def _cholesky(lam: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors ``(K, d, d)`` of PSD ``lam (K, d, d)`` plus :data:`CHOLESKY_JITTER` of
-    each one's largest diagonal entry; a matrix that round-off made slightly indefinite has its
-    negative eigenvalues clipped first."""
+def cholesky(lam: np.ndarray, jitter: float = CHOLESKY_JITTER) -> np.ndarray:
+    """Lower factors ``C (K, d, d)``, ``C C^T = lam + jitter * (largest diagonal entry) I``, of PSD
+    ``lam (K, d, d)`` (a pivot that round-off made negative is taken as 0). Loops over ``d`` on a
+    batch-last copy, each step one operation over the batch (numpy's batched LAPACK calls cost
+    several times as much per small matrix)."""
     d = lam.shape[-1]
-    eye = np.eye(d)
-    jitter = CHOLESKY_JITTER * np.abs(np.diagonal(lam, axis1=1, axis2=2)).max(axis=1, initial=0.0) + 1e-300
-    try:
-        return np.linalg.cholesky(lam + jitter[:, None, None] * eye)
-    except np.linalg.LinAlgError:
-        w, q = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 1, 2)))
-        w = np.maximum(w, 0.0) + jitter[:, None]
-        return np.linalg.cholesky((q * w[:, None, :]) @ np.swapaxes(q, 1, 2))
+    a = lam.transpose(1, 2, 0).copy()
+    diag = np.arange(d)
+    a[diag, diag] += jitter * np.abs(a[diag, diag]).max(axis=0, initial=0.0) + 1e-300
+    c = np.zeros_like(a)
+    for j in range(d):
+        pivot = np.sqrt(np.maximum(a[j, j] - np.square(c[j, :j]).sum(axis=0), 0.0))
+        c[j, j] = pivot
+        inv = np.divide(1.0, pivot, out=np.zeros_like(pivot), where=pivot > 0)
+        for i in range(j + 1, d):
+            c[i, j] = (a[i, j] - (c[i, :j] * c[j, :j]).sum(axis=0)) * inv
+    return c.transpose(2, 0, 1)
+
+
+def cholesky_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``x (K, d)`` with ``C C^T x = b (K, d)`` for lower ``c (K, d, d)`` of :func:`cholesky` (a zero
+    pivot gives a zero component)."""
+    d = c.shape[-1]
+    ct, y, x = c.transpose(1, 2, 0), np.zeros((d, len(b))), np.zeros((d, len(b)))
+    inv = np.divide(1.0, ct[np.arange(d), np.arange(d)], out=np.zeros((d, len(b))),
+                    where=ct[np.arange(d), np.arange(d)] > 0)
+    for i in range(d):
+        y[i] = (b[:, i] - (ct[i, :i] * y[:i]).sum(axis=0)) * inv[i]
+    for i in reversed(range(d)):
+        x[i] = (y[i] - (ct[i + 1:, i] * x[i + 1:]).sum(axis=0)) * inv[i]
+    return x.T
+
+
+def _gram(tri: np.ndarray, vk: VarKind) -> np.ndarray:
+    """``C C^T (K, d, d)`` of the lower triangles ``tri (K, d(d+1)/2)`` (np.tril_indices order)."""
+    d = TANGENT_DIM[vk]
+    c = np.zeros((d, d, len(tri)))
+    c[_TRIL[vk]] = tri.T
+    return np.einsum("imk,jmk->kij", c, c)
 
 
 def batch_header(kind: MessageKind, sender: str, receiver: str, iteration: int, position: np.ndarray,
@@ -288,34 +316,32 @@ def encode_batch(kind: MessageKind, sender: str, receiver: str, iteration: int,
                               for b in blocks], compressed)
 
 
-class _Reader:
-    """Bounds-checked cursor over the received bytes."""
+_ID_CACHE: dict[bytes, str] = {}   # robot ids already checked (bounded: MAX_ID_CACHE)
+MAX_ID_CACHE = 4096
+_KINDS = {int(k): k for k in MessageKind}
+_VAR_KINDS = {int(k): k for k in VarKind}
 
-    def __init__(self, data: bytes | bytearray | memoryview) -> None:
-        self.buf = memoryview(data).cast("B")
-        self.pos = 0
 
-    def take(self, n: int, what: str) -> memoryview:
-        if self.pos + n > len(self.buf):
-            raise InvalidMessage(f"truncated: {what} needs {n} bytes at offset {self.pos}, "
-                                 f"{len(self.buf) - self.pos} left")
-        out = self.buf[self.pos:self.pos + n]
-        self.pos += n
-        return out
-
-    def unpack(self, st: struct.Struct, what: str) -> tuple:
-        return st.unpack(self.take(st.size, what))
-
-    def robot_id(self, what: str) -> str:
-        (n,) = self.take(1, f"{what} length")
-        raw = bytes(self.take(n, what))
+def _robot_id(buf: bytes, at: int, what: str) -> tuple[str, int]:
+    """The robot id at ``buf[at]`` (length byte, then UTF-8) and the offset after it."""
+    if at >= len(buf):
+        raise InvalidMessage(f"truncated: {what} length needs 1 byte at offset {at}, 0 left")
+    n = buf[at]
+    raw = buf[at + 1:at + 1 + n]
+    if len(raw) < n:
+        raise InvalidMessage(f"truncated: {what} needs {n} bytes at offset {at + 1}, {len(raw)} left")
+    rid = _ID_CACHE.get(raw)
+    if rid is None:
         try:
-            return check_robot_id(raw.decode("utf-8"))
+            rid = check_robot_id(raw.decode("utf-8"))
         except (UnicodeDecodeError, ValueError):
             raise InvalidMessage(f"bad {what} id {raw[:MAX_ID_BYTES]!r}") from None
+        if len(_ID_CACHE) < MAX_ID_CACHE:
+            _ID_CACHE[raw] = rid
+    return rid, at + 1 + n
 
 
-def _inflate(data: memoryview) -> bytes:
+def _inflate(data: bytes) -> bytes:
     """The zlib stream ``data`` inflated, at most :data:`MAX_BODY_BYTES`, nothing after it."""
     z = zlib.decompressobj()
     try:
@@ -333,50 +359,62 @@ def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | N
                 expected_sender: str | None = None) -> RawBatch:
     """The header and framing of one batch, checked; its records unchecked (:class:`RawBatch`).
     Raises :class:`InvalidMessage` only (the batch-level rejections of :func:`decode_batch`)."""
-    r = _Reader(data)
-    magic, version, kind = r.unpack(_FIXED, "header")
+    buf = bytes(data)
+    if len(buf) < _FIXED.size:
+        raise InvalidMessage(f"truncated: header needs {_FIXED.size} bytes at offset 0, {len(buf)} left")
+    magic, version, kind = _FIXED.unpack_from(buf)
     if magic != MAGIC:
         raise InvalidMessage(f"bad magic {magic!r}")
     if version != SCHEMA_VERSION:
         raise InvalidMessage(f"unsupported schema version {version} (this decoder reads {SCHEMA_VERSION})")
-    if kind not in MessageKind._value2member_map_:
+    if kind not in _KINDS:
         raise InvalidMessage(f"unknown batch kind {kind}")
-    sender, receiver = r.robot_id("sender"), r.robot_id("receiver")
+    sender, at = _robot_id(buf, _FIXED.size, "sender")
+    receiver, at = _robot_id(buf, at, "receiver")
     if expected_receiver is not None and receiver != expected_receiver:
         raise InvalidMessage(f"receiver mismatch: addressed to {receiver!r}, not {expected_receiver!r}")
     if expected_sender is not None and sender != expected_sender:
         raise InvalidMessage(f"sender mismatch: says {sender!r}, expected {expected_sender!r}")
-    iteration, x, y, z, code = r.unpack(_STAMP, "header")
-    position = np.array((x, y, z))
-    if not np.isfinite(position).all():
+    if len(buf) < at + _STAMP.size:
+        raise InvalidMessage(f"truncated: header needs {_STAMP.size} bytes at offset {at}, {len(buf) - at} left")
+    iteration, x, y, z, code = _STAMP.unpack_from(buf, at)
+    at += _STAMP.size
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         raise InvalidMessage("non-finite sender position")
-    if code & ~COMPRESSED not in Encoding._value2member_map_:
+    encoding = code & ~COMPRESSED
+    if encoding not in _ENCODINGS:
         raise InvalidMessage(f"unknown encoding {code}")
-    encoding = Encoding(code & ~COMPRESSED)
     if code & COMPRESSED:
-        r = _Reader(_inflate(r.buf[r.pos:]))
-    (n_sections,) = r.take(1, "section count")
+        buf, at = _inflate(buf[at:]), 0
+    if at >= len(buf):
+        raise InvalidMessage(f"truncated: section count needs 1 byte at offset {at}, 0 left")
+    n_sections, at = buf[at], at + 1
     raw: dict[VarKind, np.ndarray] = {}
     for _ in range(n_sections):
-        vk, k = r.unpack(_SECTION, "section header")
-        if vk not in VarKind._value2member_map_:
+        if len(buf) < at + _SECTION.size:
+            raise InvalidMessage(f"truncated: section header needs {_SECTION.size} bytes at offset {at}, "
+                                 f"{len(buf) - at} left")
+        vk, k = _SECTION.unpack_from(buf, at)
+        at += _SECTION.size
+        if vk not in _VAR_KINDS:
             raise InvalidMessage(f"unknown variable kind {vk}")
-        vk = VarKind(vk)
+        vk = _VAR_KINDS[vk]
         if raw and vk <= max(raw):
             raise InvalidMessage("sections out of order or repeated")
-        size = RECORD_SIZE[encoding][vk]
-        if k > (len(r.buf) - r.pos) // size:
-            raise InvalidMessage(f"truncated: {k} {vk.name} records need {k * size} bytes, "
-                                 f"{len(r.buf) - r.pos} left")
-        raw[vk] = np.frombuffer(r.take(k * size, "records"), dtype=RECORD_DTYPE[encoding][vk])
-    if r.pos != len(r.buf):
-        raise InvalidMessage(f"wrong length: {len(r.buf) - r.pos} trailing bytes")
-    ids = [a["edge"] for a in raw.values()]
-    if sum(map(len, ids)) > 1:
-        all_ids = np.sort(np.concatenate(ids))
-        if (all_ids[1:] == all_ids[:-1]).any():
+        dt = RECORD_DTYPE[_ENCODINGS[encoding]][vk]
+        if k > (len(buf) - at) // dt.itemsize:
+            raise InvalidMessage(f"truncated: {k} {vk.name} records need {k * dt.itemsize} bytes, "
+                                 f"{len(buf) - at} left")
+        raw[vk] = np.frombuffer(buf, dtype=dt, count=k, offset=at)
+        at += k * dt.itemsize
+    if at != len(buf):
+        raise InvalidMessage(f"wrong length: {len(buf) - at} trailing bytes")
+    count = sum(len(a) for a in raw.values())
+    if count > 1:
+        ids = np.sort(np.concatenate([a["edge"] for a in raw.values()]) if len(raw) > 1 else raw[vk]["edge"])
+        if (ids[1:] == ids[:-1]).any():
             raise InvalidMessage("duplicate edge id")
-    return RawBatch(MessageKind(kind), sender, receiver, iteration, position, encoding, raw)
+    return RawBatch(_KINDS[kind], sender, receiver, iteration, (x, y, z), _ENCODINGS[encoding], raw)
 
 
 def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
@@ -399,7 +437,7 @@ def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | 
             continue
         ok, point, eta, lam = unpack_records(vk, b.encoding, a, known, reasons)
         records[vk] = EdgeRecords(vk, np.array(a["edge"][ok]), point[ok], eta[ok], lam[ok])
-    return MessageBatch(b.kind, b.sender, b.receiver, b.iteration, b.position, records,
+    return MessageBatch(b.kind, b.sender, b.receiver, b.iteration, np.array(b.position), records,
                         sum(reasons.values()), reasons, b.encoding)
 
 
@@ -416,16 +454,14 @@ def unpack_records(vk: VarKind, encoding: Encoding, a: np.ndarray, known: np.nda
     (unknown edge, non-finite, not a rigid transform, Lambda not PSD). Vectorised over K."""
     k, d = len(a), TANGENT_DIM[vk]
     tri = a["lam"].astype(np.float64)
-    lam = np.zeros((k, d, d))
     if encoding == Encoding.F8:
+        lam = np.zeros((k, d, d))
         iu, ju = _TRIU[vk]
         lam[:, iu, ju] = tri
         lam[:, ju, iu] = tri
     else:
-        il, jl = _TRIL[vk]
-        lam[:, il, jl] = tri
         with np.errstate(all="ignore"):
-            lam = np.matmul(lam, np.swapaxes(lam, 1, 2))   # C C^T: PSD by construction
+            lam = _gram(tri, vk)   # C C^T: PSD by construction
     wire_point = a["point"].astype(np.float64)
     n = _POSE_SIZE.get(vk)
     if n is not None:

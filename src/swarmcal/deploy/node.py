@@ -37,7 +37,8 @@ import numpy as np
 
 from swarmcal.deploy import state as state_file
 from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, RawBatch, VarKind, batch_body,
-                                      batch_header, encode_batch, pack_records, parse_batch, unpack_records)
+                                      batch_header, cholesky, cholesky_solve, encode_batch, pack_records, parse_batch,
+                                      unpack_records)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
@@ -112,17 +113,18 @@ class Sent:
         self.mean, self.lam = np.empty((0, d)), np.empty((0, d, d))
 
     def select(self, ids: np.ndarray, x: np.ndarray, eta: np.ndarray, lam: np.ndarray, iteration: int,
-               wire: WireConfig, allowed: np.ndarray) -> np.ndarray:
+               wire: WireConfig, allowed: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Which of the messages ``(eta (k, d), lam (k, d, d))`` at points ``x (k, d)`` on edges ``ids (k,)``
         go out now (``allowed (k,)``: to a peer not blocked), and remember them as sent. A message goes
         if it was never sent, was sent ``wire.refresh`` iterations ago or more, or moved by more than
         ``wire.threshold``: its mean by that many of its own standard deviations
-        (``sqrt(dm^T Lambda dm)``) or its information by that fraction (Frobenius norms)."""
+        (``sqrt(dm^T Lambda dm)``) or its information by that fraction (Frobenius norms). Returns that
+        mask ``(k,)`` and the :func:`~swarmcal.deploy.messages.cholesky` factors of ``lam`` (None if not
+        computed)."""
         if wire.threshold <= 0:
-            return allowed.copy()
-        d = self.d
-        jitter = 1e-9 * np.abs(np.diagonal(lam, axis1=1, axis2=2)).max(axis=1, initial=0.0) + 1e-300
-        mean = x + np.linalg.solve(lam + jitter[:, None, None] * np.eye(d), eta[..., None])[..., 0]
+            return allowed.copy(), None
+        c = cholesky(lam)
+        mean = x + cholesky_solve(c, eta)
         if len(self.ids):
             at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
             found = self.ids[at] == ids
@@ -131,10 +133,10 @@ class Sent:
             found = np.zeros(len(ids), dtype=bool)
             old_mean, old_lam, old_at = mean, lam, np.zeros(len(ids), np.int64)
         dm = mean - old_mean
-        moved = np.sqrt(np.maximum(np.einsum("ki,kij,kj->k", dm, lam, dm), 0.0))
-        change = lam - old_lam
-        informed = np.sqrt(np.einsum("kij,kij->k", change, change)) / (
-            np.sqrt(np.einsum("kij,kij->k", lam, lam)) + np.sqrt(np.einsum("kij,kij->k", old_lam, old_lam)) + 1e-300)
+        moved = np.sqrt(np.square(np.einsum("kji,kj->ki", c, dm)).sum(axis=1))   # |C^T dm|, C C^T ~ Lambda
+        flat = (len(ids), self.d * self.d)
+        informed = np.linalg.norm((lam - old_lam).reshape(flat), axis=1) / (
+            np.linalg.norm(lam.reshape(flat), axis=1) + np.linalg.norm(old_lam.reshape(flat), axis=1) + 1e-300)
         go = allowed & (~found | (iteration - old_at >= wire.refresh) | (moved > wire.threshold)
                         | (informed > wire.threshold))
         kept = go | found
@@ -143,7 +145,7 @@ class Sent:
         self.mean = np.where(go[:, None], mean, old_mean)[kept][order]
         self.lam = np.where(go[:, None, None], lam, old_lam)[kept][order]
         self.at = np.where(go, iteration, old_at)[kept][order]
-        return go
+        return go, c
 
     def state(self, prefix: str) -> dict[str, np.ndarray]:
         """The table as named arrays (for the crash-safe state)."""
@@ -162,6 +164,11 @@ class Sent:
         if not (got["ids"][1:] > got["ids"][:-1]).all():
             raise bad(f"sent-message table {prefix}/ids is not sorted")
         return [(self, name, got[name].copy()) for name, _ in self._ARRAYS]
+
+
+def _count(mask: np.ndarray) -> int:
+    """The number of True entries of ``mask`` (a Python int, as the counters are)."""
+    return int(np.count_nonzero(mask))
 
 
 def _last_of_each(ids: np.ndarray) -> np.ndarray:
@@ -200,6 +207,7 @@ class RobotNode:
         self.graph = self.team.graph
         self.roster = frozenset(self.robots).intersection(self.robots if roster is None else roster)
         self.var_kind = VarKind.R3 if self.team.d == 3 else VarKind.R2
+        self._pending: list[RawBatch] = []
         self.stats = NodeStats()
         seed = config.seed * 1000 + self.i
         self.rng = np.random.default_rng(seed + 7)
@@ -248,10 +256,11 @@ class RobotNode:
     def iterate(self) -> None:
         """One local GBP iteration; mirrored markers' v2f messages only come from the network.
         ``last_move``: the largest step of a pose in it, in its belief's standard deviations."""
+        self._flush()
         st = self.graph.stores["T_WB"]
         before = st.values[: st.n].copy() if self.config.converge_tol > 0 else None
         self.team.iterate(1, mask=self._mask)
-        self.stats.iterations += 1
+        self._stats.iterations += 1
         if before is not None and len(before) == st.n:
             d = self.team.group.minus(st.values[: st.n], before)
             self.last_move = float(np.sqrt(np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d).max(initial=0.0)))
@@ -299,132 +308,162 @@ class RobotNode:
         iterations ago; a neighbour with nothing to send gets no batch, a blocked one none either.
         The choice is made once per iteration: calling again before the next :meth:`iterate` gives
         the same records (with the new ``stamp``)."""
+        self._flush()
         wire = self.wire
-        if self._out is None or self._out[0] != self.stats.iterations:
+        if self._out is None or self._out[0] != self._stats.iterations:
             blocked = np.array([r in self.blocked for r in self.robots])
             chosen = []
             for (kind, name, slot), sent in zip(self._DIRECTIONS, self.sent):
                 ids, peer, x, eta, lam = self._messages(kind, name, slot)
-                go = sent.select(ids, x, eta, lam, self.stats.iterations, wire, ~blocked[peer])
+                go, chol = sent.select(ids, x, eta, lam, self._stats.iterations, wire, ~blocked[peer])
                 order = np.argsort(peer[go], kind="stable")
                 idx = np.flatnonzero(go)[order]
                 if not len(idx):
                     continue
-                rec = pack_records(self.var_kind, ids[idx], x[idx], eta[idx], lam[idx], wire.encoding)
+                rec = pack_records(self.var_kind, ids[idx], x[idx], eta[idx], lam[idx], wire.encoding,
+                                   None if chol is None else chol[idx])
                 p = peer[idx]
                 cuts = np.flatnonzero(p[1:] != p[:-1]) + 1
                 for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(p)]):
                     chosen.append((kind, self.robots[p[lo]], batch_body([(self.var_kind, rec[lo:hi])],
                                                                         wire.compressed)))
-            self._out = (self.stats.iterations, chosen)
+            self._out = (self._stats.iterations, chosen)
         pos = self.position()
         return [(peer, batch_header(kind, self.id, peer, stamp, pos, wire.encoding, wire.compressed) + body)
                 for kind, peer, body in self._out[1]]
 
+    #: received batches waiting to be applied at most (more are applied at once)
+    MAX_PENDING = 256
+
+    @property
+    def stats(self) -> NodeStats:
+        """The node's counters (batches received and not applied yet are applied first)."""
+        if self._pending:
+            self._flush()
+        return self._stats
+
+    @stats.setter
+    def stats(self, value: NodeStats) -> None:
+        self._stats = value
+
     def receive(self, sender: str, payload: bytes) -> None:
-        """Validate and apply one batch; anything wrong is dropped and counted, never raised."""
-        self.receive_many([(sender, payload)])
+        """Take one batch: its header is validated now (anything wrong is dropped and counted, never
+        raised), its records are checked and applied with the other batches received before the next
+        :meth:`iterate` or :meth:`outgoing`, all at once (:meth:`receive_many`), or when :attr:`stats`
+        is read."""
+        st = self._stats
+        st.batches_received += 1
+        st.bytes_received += len(payload)
+        if sender in self.blocked or (self.drop_probability > 0 and self.rng.random() < self.drop_probability):
+            st.injected_drops += 1
+            return
+        if sender not in self.roster:
+            st.unknown_senders += 1
+            return
+        try:
+            batch = parse_batch(payload, expected_receiver=self.id)
+        except InvalidMessage as exc:
+            st.invalid_batches += 1
+            st.count(str(exc).split(":")[0][:60])
+            return
+        if batch.sender != sender:
+            st.forged_senders += 1
+            return
+        key = (sender, int(batch.kind))
+        if batch.iteration <= self.last_stamp.get(key, -1) or \
+                abs(batch.iteration - time.time_ns()) > MAX_CLOCK_SKEW_NS:
+            st.stale_batches += 1
+            return
+        self.last_stamp[key] = batch.iteration
+        self._pending.append(batch)
+        if len(self._pending) >= self.MAX_PENDING:
+            self._flush()
 
     def receive_many(self, batches: list[tuple[str, bytes]]) -> None:
-        """Validate and apply ``(sender, payload)`` batches, in order: the headers one by one, the records of
-        all of them at once (vectorised); anything wrong is dropped and counted, never raised."""
-        st = self.stats
-        accepted: list[RawBatch] = []
+        """:meth:`receive` each ``(sender, payload)``, in order, and apply them."""
         for sender, payload in batches:
-            st.batches_received += 1
-            st.bytes_received += len(payload)
-            if sender in self.blocked or (self.drop_probability > 0 and self.rng.random() < self.drop_probability):
-                st.injected_drops += 1
-                continue
-            if sender not in self.roster:
-                st.unknown_senders += 1
-                continue
-            try:
-                batch = parse_batch(payload, expected_receiver=self.id)
-            except InvalidMessage as exc:
-                st.invalid_batches += 1
-                st.count(str(exc).split(":")[0][:60])
-                continue
-            if batch.sender != sender:
-                st.forged_senders += 1
-                continue
-            key = (batch.sender, int(batch.kind))
-            if batch.iteration <= self.last_stamp.get(key, -1) or \
-                    abs(batch.iteration - time.time_ns()) > MAX_CLOCK_SKEW_NS:
-                st.stale_batches += 1
-                continue
-            self.last_stamp[key] = batch.iteration
-            accepted.append(batch)
-        if accepted:
-            self._apply(accepted)
+            self.receive(sender, payload)
+        self._flush()
 
-    def _apply(self, accepted: list[RawBatch]) -> None:
-        """Check the records of ``accepted`` batches and apply them (the communication model as in-process:
-        a batch from out of range is dropped, each record lost with ``comm_failure``)."""
-        st, vk = self.stats, self.var_kind
+    def _flush(self) -> None:
+        """Check the records of the batches taken since the last flush and apply them, vectorised over all
+        of them (the communication model as in-process: a batch from out of range is dropped, each record
+        lost with ``comm_failure``)."""
+        accepted, self._pending = self._pending, []
+        if not accepted:
+            return
+        st, vk = self._stats, self.var_kind
         # records of a variable kind this team has no edges of (an SE(3) team sent R^2 points, say)
         st.invalid_records += sum(len(a) for b in accepted for k, a in b.raw.items() if k != vk)
         parts, reasons = [], {}
         for enc in {b.encoding for b in accepted}:
-            which = [i for i, b in enumerate(accepted) if b.encoding == enc and vk in b.raw]
+            which = [i for i, b in enumerate(accepted) if b.encoding == enc and len(b.raw.get(vk, ()))]
             if not which:
                 continue
-            raw = np.concatenate([accepted[i].raw[vk] for i in which])
+            raw = accepted[which[0]].raw[vk] if len(which) == 1 else np.frombuffer(
+                b"".join([accepted[i].raw[vk].tobytes() for i in which]), dtype=accepted[which[0]].raw[vk].dtype)
             ok, point, eta, lam = unpack_records(vk, enc, raw, None, reasons)
             of = np.repeat(which, [len(accepted[i].raw[vk]) for i in which])
-            parts.append((of[ok], raw["edge"][ok], point[ok], eta[ok], lam[ok]))
+            parts.append((of, raw["edge"], point, eta, lam) if ok.all() else
+                         (of[ok], raw["edge"][ok], point[ok], eta[ok], lam[ok]))
         st.invalid_records += sum(reasons.values())
         if not parts:
             return
-        of, edge, point, eta, lam = (np.concatenate(a) for a in zip(*parts))
-        order = np.argsort(of, kind="stable")   # arrival order
-        of, edge, point, eta, lam = of[order], edge[order], point[order], eta[order], lam[order]
-        B = len(accepted)
-        self.comm.positions = np.vstack([np.stack([b.position for b in accepted]), self.position()])
-        near = self.comm.in_range(np.arange(B), np.full(B, B))
-        st.out_of_range_batches += int((~near).sum())
-        keep = near[of]
-        arrived = self.comm.arrives(of[keep], np.full(int(keep.sum()), B))
-        st.comm_failures += int((~arrived).sum())
-        keep[keep] = arrived
+        of, edge, point, eta, lam = parts[0] if len(parts) == 1 else (np.concatenate(a) for a in zip(*parts))
+        if len(parts) > 1:
+            order = np.argsort(of, kind="stable")   # arrival order
+            of, edge, point, eta, lam = of[order], edge[order], point[order], eta[order], lam[order]
+        B, comm = len(accepted), self.comm
+        if np.isfinite(comm.radius) or comm.failure > 0:
+            comm.positions = np.vstack([np.array([b.position for b in accepted]), self.position()])
+            near = comm.in_range(np.arange(B), np.full(B, B))
+            st.out_of_range_batches += _count(~near)
+            keep = near[of]
+            arrived = comm.arrives(of[keep], np.full(_count(keep), B))
+            st.comm_failures += _count(~arrived)
+            keep[keep] = arrived
+            of, edge, point, eta, lam = of[keep], edge[keep], point[keep], eta[keep], lam[keep]
         sender = np.array([self.robots.index(b.sender) for b in accepted])[of]
         kind = np.array([int(b.kind) for b in accepted])[of]
         t, obs, tgt = split_edge_id(edge)
+        pairs = {(b.sender, b.kind) for b in accepted}
         for k, apply, mine, theirs in ((MessageKind.F2V, self._apply_f2v, tgt, obs),
                                        (MessageKind.V2F, self._apply_v2f, obs, tgt)):
-            sel = keep & (kind == k)
-            if sel.any():
-                last = np.flatnonzero(sel)[_last_of_each(edge[sel])]   # one edge twice: the later stands
-                apply(edge[last], t[last], obs[last], point[last], eta[last], lam[last],
-                      (mine[last] == self.i) & (theirs[last] == sender[last]))
+            sel = np.flatnonzero(kind == k)
+            if not len(sel):
+                continue
+            if len(pairs) < B:   # a sender's two batches of one kind: the later message of an edge stands
+                sel = sel[_last_of_each(edge[sel])]
+            apply(edge[sel], t[sel], obs[sel], point[sel], eta[sel], lam[sel],
+                  (mine[sel] == self.i) & (theirs[sel] == sender[sel]))
 
     def _apply_f2v(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
                    lam: np.ndarray, ok: np.ndarray) -> None:
         """Peers' factor messages to my ``t_WM(t)``: create the remote factor on first sight."""
         early = ok & (t >= self.steps_added)
         late = ok & (t < self.team.oldest)
-        self.stats.early_records += int(early.sum())
-        self.stats.late_records += int(late.sum())
-        self.stats.invalid_records += int((~ok).sum())
+        self._stats.early_records += _count(early)
+        self._stats.late_records += _count(late)
+        self._stats.invalid_records += _count(~ok)
         ok &= ~early & ~late
         idx = self._rows("observed_by", edge)
         new = ok & (idx < 0)
         if new.any():
             idx[new] = self.graph.add_factors("observed_by", [self.team.wm[self.i, t[new]]], None,
-                                              np.zeros((int(new.sum()), 0)), obs[new], edge[new])
+                                              np.zeros((_count(new), 0)), obs[new], edge[new])
         e = self.graph.batches["observed_by"].edges[0]
         k = idx[ok]
         d = e.store.values[e.var[k]] - point[ok]   # R^d: re-express at my current point
         e.f2v_eta[k] = eta[ok] - np.einsum("kij,kj->ki", lam[ok], d)
         e.f2v_lam[k] = lam[ok]
-        self.stats.records_applied += int(ok.sum())
+        self._stats.records_applied += _count(ok)
 
     def _apply_v2f(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
                    lam: np.ndarray, ok: np.ndarray) -> None:
         """Targets' variable messages to my range-bearing factors: adopt their points."""
         idx = self._rows("range_bearing", edge)
-        self.stats.late_records += int((ok & (idx < 0)).sum())   # a step that left my window
-        self.stats.invalid_records += int((~ok).sum())
+        self._stats.late_records += _count(ok & (idx < 0))   # a step that left my window
+        self._stats.invalid_records += _count(~ok)
         sel = ok & (idx >= 0)
         k = idx[sel]
         e = self.graph.batches["range_bearing"].edges[1]
@@ -432,7 +471,7 @@ class RobotNode:
         e.v2f_eta[k] = eta[sel]
         e.v2f_lam[k] = lam[sel]
         e.store.values[e.var[k]] = point[sel]
-        self.stats.records_applied += int(sel.sum())
+        self._stats.records_applied += _count(sel)
     # -- results ---------------------------------------------------------------------------
     def result(self) -> Run:
         """The outputs so far (:class:`~swarmcal.team.Run`)."""
@@ -495,7 +534,7 @@ class RobotNode:
         plan += self.recorder.load_state({k[9:]: v for k, v in arrays.items() if k.startswith("recorder/")}, bad)
         for i, sent in enumerate(self.sent):
             plan += sent.load_state(arrays, f"send/{i}", bad)
-        plan.append((self, "_out", None))
+        plan += [(self, "_out", None), (self, "_pending", [])]
         try:
             stats = NodeStats(**meta["stats"])
             if not all(type(v) is int for k, v in stats.__dict__.items() if k != "reasons") or \
