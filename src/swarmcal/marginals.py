@@ -406,15 +406,35 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
                       "residual": float(np.max(np.sqrt(np.maximum(rz_new, 0.0) / rz0)))})
 
 
+METHODS = ("pam", "local", "beliefs")
+
+
+def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[str], seed: int = 0
+                     ) -> tuple[Marginals | None, str | None]:
+    """``(marginals, None)`` of ``stores`` by ``method`` ("local" or "pam"), ``(None, None)`` for
+    "beliefs", ``(None, why)`` where the method's system is singular (a forged but well-formed state,
+    say: the caller keeps the beliefs)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown covariance method {method!r}; expected 'pam', 'local' or 'beliefs'")
+    if method == "beliefs":
+        return None, None
+    try:
+        return (local_marginals(graph, stores) if method == "local" else
+                perturb_and_map(graph, stores=stores, seed=seed)), None
+    except (np.linalg.LinAlgError, RuntimeError) as exc:
+        return None, f"{method} failed ({exc}); the beliefs' covariances are written"
+
+
 def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = "pam", seed: int = 0,
                     output: str = "smoothed") -> dict:
     """Fill ``est``'s full covariances (``pose_cov``, ``bs_cov``, ``bm_cov``, spec frames) and sigmas for a
     :class:`~swarmcal.team.graph.TeamGraph` ``team`` by ``method``.
 
-    ``pose_cov (n_local, K, d, d)``: the right-tangent covariances the solve recorded (its beliefs);
-    with "local" or "pam" those of the steps still in the graph (for the ``"filter"`` output only the
-    newest step, the only one whose filter value is the graph's), and the calibration's, are
-    replaced by the method's. Returns the method's cost per owner (``seconds``, ``extra_bytes`` means and
+    ``pose_cov (n_local, K, d, d)``: the right-tangent covariances the solve recorded
+    (:class:`~swarmcal.team.solve.Recorder`: the method's own for every step when steps leave a window
+    or the filter output is written, else the beliefs); with "local" or "pam" those of the steps
+    still in the graph (for the ``"filter"`` output only the newest step, the only one whose filter
+    value is the graph's), and the calibration's, are replaced by the method's at the final point. Returns the method's cost per owner (``seconds``, ``extra_bytes`` means and
     maxima) and its ``info``.
     """
     from swarmcal.consistency import spec_covariance
@@ -423,15 +443,7 @@ def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = 
     pose_cov = np.array(pose_cov, dtype=float)
     calibrated = team.config.calibrate
     s = g.stores
-    if method not in ("beliefs", "local", "pam"):
-        raise ValueError(f"unknown covariance method {method!r}; expected 'pam', 'local' or 'beliefs'")
-    res, fallback = None, None
-    if method != "beliefs":
-        names = ["T_WB", "T_BS", "t_BM"]
-        try:
-            res = local_marginals(g, names) if method == "local" else perturb_and_map(g, stores=names, seed=seed)
-        except (np.linalg.LinAlgError, RuntimeError) as exc:   # a singular system: keep the beliefs
-            fallback = f"{method} failed ({exc}); the beliefs' covariances are written"
+    res, fallback = method_marginals(g, method, ["T_WB", "T_BS", "t_BM"], seed)
     if res is None:
         bs, bm = (s["T_BS"].covariance()[team.bs[m]], s["t_BM"].covariance()[team.bm[m]])
         cost = {"method": "beliefs"} | ({"fallback": fallback} if fallback else {})

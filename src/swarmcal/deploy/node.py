@@ -215,7 +215,9 @@ class RobotNode:
         #: which inter-robot messages arrive (as in-process: each record is lost with
         #: ``comm_failure``; none from a sender further than ``comm_range`` by the positions)
         self.comm = CommunicationModel(config.comm_failure, config.comm_range, np.random.default_rng(seed + 11))
-        self.recorder = Recorder(self.team, self.steps, config)
+        #: the covariances it writes: Perturb-and-MAP needs CG rounds over the links, so "local" for "pam"
+        self.covariance = "local" if config.covariance == "pam" else config.covariance
+        self.recorder = Recorder(self.team, self.steps, config, self.covariance)
         self.last_stamp: dict[tuple[str, int], int] = {}
         self.blocked: set[str] = set()
         self.last_move = float("inf")
@@ -491,9 +493,8 @@ class RobotNode:
             poses[t] = SE3.compose(poses[t - 1], ds.odometry[i, t - 1])
         T_BS, t_BM = self.team.calibration()
         est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM)
-        if self.steps_added == ds.steps + 1:   # Perturb-and-MAP needs CG rounds over the links: local here
-            method = "local" if self.config.covariance == "pam" else self.config.covariance
-            self.covariance_cost = team_covariance(est, self.team, cov[None], method, self.config.seed,
+        if self.steps_added == ds.steps + 1:
+            self.covariance_cost = team_covariance(est, self.team, cov[None], self.covariance, self.config.seed,
                                                    output or self.config.output)
         return est
 

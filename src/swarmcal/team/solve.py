@@ -11,6 +11,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from swarmcal.gbp import spd_inverse
+from swarmcal.marginals import method_marginals
 from swarmcal.team.config import Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
 
@@ -35,8 +36,9 @@ class Run:
     """What a solve recorded, per local robot and step: ``T_WB`` ``(n, K, *G)`` right after the
     step's iterations (``filter``), when it left the window or at the end (``lagged``), and the
     whole log smoothed at the end (``smoothed``; None where the window kept no conditionals),
-    with the belief covariances ``(n, K, dof, dof)`` (right tangent) of the first two; per step:
-    ``iterations``, ``step_time_s``, ``rss_mib``."""
+    with the covariances ``(n, K, dof, dof)`` (right tangent) of the first two (:class:`Recorder`: the
+    configured method's or the beliefs); per step: ``iterations``, ``step_time_s``, ``rss_mib``;
+    ``covariance_s``: CPU time of the recorded covariances."""
 
     filter: np.ndarray
     lagged: np.ndarray
@@ -47,6 +49,7 @@ class Run:
     step_time_s: np.ndarray
     rss_mib: np.ndarray
     wall_time_s: float
+    covariance_s: float = 0.0
 
     def poses(self, output: Output) -> np.ndarray:
         """The trajectory ``(n, K, *G)`` of ``output``."""
@@ -64,10 +67,20 @@ class Run:
 
 class Recorder:
     """Steps a team through its log and records the outputs: :meth:`enter` each step (the oldest
-    leaves the window first), iterate, :meth:`done` it; :meth:`result` at any time."""
+    leaves the window first), iterate, :meth:`done` it; :meth:`result` at any time.
 
-    def __init__(self, team: TeamGraph, steps: int, config: SolverConfig) -> None:
+    The recorded covariances are ``covariance``'s (default ``config.covariance``,
+    :mod:`swarmcal.marginals`) of the graph as it is when a step is recorded, wherever a recorded
+    step is no longer the graph's at the end (a window, or the filter output); otherwise, and for
+    "beliefs", the GBP beliefs (the final covariances then come from
+    :func:`~swarmcal.marginals.team_covariance`). ``covariance_s``: CPU time spent on them."""
+
+    def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None) -> None:
         self.team, self.config, self.steps = team, config, steps
+        method = config.covariance if covariance is None else covariance
+        self.method = method if config.window is not None or config.output == "filter" else "beliefs"
+        self.covariance_s = 0.0
+        self._memo: tuple = (None, None)
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
         self.filter, self.lagged = np.full((n, steps) + shape, np.nan), np.full((n, steps) + shape, np.nan)
         self.filter_cov, self.lagged_cov = np.full((n, steps, D, D), np.nan), np.full((n, steps, D, D), np.nan)
@@ -80,7 +93,22 @@ class Recorder:
         team = self.team
         poses[:, k] = team.T_WB(k)
         st = team.graph.stores["T_WB"]
-        cov[:, k] = spd_inverse(st.belief_lam[team.wb[team.mine, k]], jitter=1e-12)
+        rows = team.wb[team.mine, k]
+        method = self._method_covariance() if self.method != "beliefs" else None
+        cov[:, k] = spd_inverse(st.belief_lam[rows], jitter=1e-12) if method is None else method[rows]
+
+    def _method_covariance(self) -> np.ndarray | None:
+        """``T_WB`` covariances ``(n_store, dof, dof)`` of the graph now by :attr:`method` (None where its
+        system is singular: the beliefs are recorded), once per graph state (a step's filter record and
+        the oldest step's leaving record share one)."""
+        team = self.team
+        key = (team.graph.iterations, team.steps_added, team.oldest)
+        if self._memo[0] != key:
+            t0 = time.process_time()
+            res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed)
+            self._memo = (key, None if res is None else res.cov["T_WB"])
+            self.covariance_s += time.process_time() - t0
+        return self._memo[1]
 
     def enter(self, k: int) -> None:
         """Step ``k`` enters: with a window of ``W`` steps, step ``k - W`` leaves first."""
@@ -126,7 +154,8 @@ class Recorder:
             smoothed[:, : team.steps_added] = team.smoothed()
         return Run(filter=self.filter.copy(), lagged=lagged, smoothed=smoothed, filter_cov=self.filter_cov.copy(),
                    lagged_cov=lagged_cov, iterations=self.iterations.copy(), step_time_s=self.step_time_s.copy(),
-                   rss_mib=self.rss_mib.copy(), wall_time_s=time.perf_counter() - self.start)
+                   rss_mib=self.rss_mib.copy(), wall_time_s=time.perf_counter() - self.start,
+                   covariance_s=self.covariance_s)
 
 
 def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | None = None,
