@@ -1,8 +1,10 @@
-"""Tests of swarmcal.messages: exact round trips, sizes, every rejection and drop, fuzzing."""
+"""Tests of swarmcal.messages: round trips (exact in F8, float32 in F4), sizes, every rejection and drop,
+compression, fuzzing."""
 
 from __future__ import annotations
 
 import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -10,8 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmcal.lie import SE2, SE3
-from swarmcal.deploy.messages import (RECORD_SIZE, TANGENT_DIM, EdgeRecords, InvalidMessage, MessageKind, VarKind,
-                                      decode_batch, encode_batch)
+from swarmcal.deploy.messages import (COMPRESSED, MAX_BODY_BYTES, RECORD_SIZE, TANGENT_DIM, EdgeRecords, Encoding,
+                                      InvalidMessage, MessageKind, VarKind, cholesky, cholesky_solve, decode_batch,
+                                      encode_batch)
 
 POS = np.array([1.5, -2.0, 0.25])
 
@@ -30,8 +33,9 @@ def records(vk: VarKind, k: int, seed: int = 0, first_id: int = 0) -> EdgeRecord
     return EdgeRecords(vk, ids, point, rng.normal(size=(k, d)), lam)
 
 
-def encode(blocks, sender="robot_1", receiver="robot-2.b", iteration=7, kind=MessageKind.F2V) -> bytes:
-    return encode_batch(kind, sender, receiver, iteration, POS, blocks)
+def encode(blocks, sender="robot_1", receiver="robot-2.b", iteration=7, kind=MessageKind.F2V,
+           encoding=Encoding.F8, compressed=False) -> bytes:
+    return encode_batch(kind, sender, receiver, iteration, POS, blocks, encoding, compressed)
 
 
 def assert_same(a: EdgeRecords, b: EdgeRecords) -> None:
@@ -77,13 +81,64 @@ def test_one_kind_and_empty_batches():
 
 
 def test_sizes():
-    assert RECORD_SIZE == {VarKind.SE3: 8 + 96 + 48 + 168, VarKind.R3: 8 + 24 + 24 + 48,
-                           VarKind.SE2: 8 + 48 + 24 + 48, VarKind.R2: 8 + 16 + 16 + 24}
-    assert RECORD_SIZE[VarKind.SE3] == 320 and RECORD_SIZE[VarKind.R3] == 104
-    header = 41 + len("robot_1") + len("robot-2.b")
+    assert RECORD_SIZE[Encoding.F8] == {VarKind.SE3: 8 + 96 + 48 + 168, VarKind.R3: 8 + 24 + 24 + 48,
+                                        VarKind.SE2: 8 + 48 + 24 + 48, VarKind.R2: 8 + 16 + 16 + 24}
+    assert RECORD_SIZE[Encoding.F4] == {VarKind.SE3: 8 + 48 + 24 + 84, VarKind.R3: 8 + 12 + 12 + 24,
+                                        VarKind.SE2: 8 + 24 + 12 + 24, VarKind.R2: 8 + 8 + 8 + 12}
+    header = 30 + len("robot_1") + len("robot-2.b")
     assert len(encode([])) == header
-    data = encode([records(VarKind.SE3, 10), records(VarKind.R3, 4, first_id=50)])
-    assert len(data) == header + 2 * 5 + 10 * 320 + 4 * 104
+    for enc in Encoding:
+        data = encode([records(VarKind.SE3, 10), records(VarKind.R3, 4, first_id=50)], encoding=enc)
+        assert len(data) == header + 2 * 5 + 10 * RECORD_SIZE[enc][VarKind.SE3] + 4 * RECORD_SIZE[enc][VarKind.R3]
+
+
+@pytest.mark.parametrize("vk", list(VarKind))
+def test_float32_round_trip_keeps_lambda_psd(vk):
+    """F4 keeps ~7 digits of every number, and Lambda (sent as a Cholesky factor) PSD, singular ones too."""
+    rec = records(vk, 30, 7)
+    d = TANGENT_DIM[vk]
+    lam = rec.lam.copy()
+    lam[1] = np.outer(np.arange(1, d + 1), np.arange(1, d + 1)) * 1e6   # rank one, large
+    lam[2] *= 1e-4                                                       # weak
+    rec = EdgeRecords(vk, rec.edge_id, rec.point, rec.eta, lam)
+    for compressed in (False, True):
+        batch = decode_batch(encode([rec], encoding=Encoding.F4, compressed=compressed))
+        assert batch.dropped == 0 and batch.encoding == Encoding.F4
+        got = batch.records[vk]
+        np.testing.assert_array_equal(got.edge_id, rec.edge_id)
+        np.testing.assert_allclose(got.point, rec.point, rtol=0, atol=3e-7)
+        np.testing.assert_allclose(got.eta, rec.eta, rtol=1e-7, atol=1e-12)
+        scale = np.abs(lam).max(axis=(1, 2))[:, None, None]
+        assert (np.abs(got.lam - lam) <= 5e-7 * scale).all()
+        np.testing.assert_array_equal(got.lam, np.swapaxes(got.lam, 1, 2))
+        assert (np.linalg.eigvalsh(got.lam)[:, 0] >= -1e-12 * scale[:, 0, 0]).all()
+    np.testing.assert_array_equal(decode_batch(encode([rec], compressed=True)).records[vk].lam, lam)  # F8 + zlib
+
+
+def test_cholesky_and_solve():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(20, 3, 3))
+    lam = a @ np.swapaxes(a, 1, 2)
+    lam[0] = 0.0
+    lam[1] = np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
+    lam[2] = np.diag([1.0, 1.0, -1e-12])   # indefinite by round-off
+    c = cholesky(lam)
+    np.testing.assert_array_equal(np.triu(c, 1), 0.0)
+    np.testing.assert_allclose(c @ np.swapaxes(c, 1, 2), lam, atol=1e-8)
+    b = rng.normal(size=(20, 3))
+    x = cholesky_solve(c[3:], b[3:])
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", lam[3:], x), b[3:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(cholesky_solve(c[:1], b[:1]), 0.0)   # no information: no step
+
+
+def test_compressed_bodies_are_bounded_and_whole():
+    good = encode([records(VarKind.R3, 5)], compressed=True)
+    at = header_offsets(good)["encoding"] + 1
+    assert decode_batch(good).records[VarKind.R3].edge_id.size == 5
+    for bad, reason in [(good[:-3], "inflate|whole"), (good + b"\x00", "whole"), (good[:at] + b"junk", "inflate"),
+                        (good[:at] + zlib.compress(b"\x00" * (MAX_BODY_BYTES + 1)), "beyond")]:
+        with pytest.raises(InvalidMessage, match=reason):
+            decode_batch(bad)
 
 
 def test_encode_rejects_bad_arguments():
@@ -105,7 +160,8 @@ def header_offsets(data: bytes) -> dict[str, int]:
     n = data[6]
     m = data[7 + n]
     stamp = 8 + n + m
-    return {"version": 4, "kind": 5, "stamp": stamp, "sections": stamp + 32, "first": stamp + 33}
+    return {"version": 4, "kind": 5, "stamp": stamp, "encoding": stamp + 20, "sections": stamp + 21,
+            "first": stamp + 22}
 
 
 def patched(data: bytes, offset: int, raw: bytes) -> bytes:
@@ -120,6 +176,7 @@ def good() -> bytes:
 @pytest.mark.parametrize("mutate, reason", [
     (lambda d: b"XXXX" + d[4:], "bad magic"),
     (lambda d: patched(d, 4, b"\x01"), "unsupported schema version 1"),   # the schema before SE(2)
+    (lambda d: patched(d, 4, b"\x02"), "unsupported schema version 2"),   # float64 only, f8 position
     (lambda d: patched(d, 5, b"\x03"), "unknown batch kind 3"),
     (lambda d: patched(d, 8, b"/"), "bad sender id"),
     (lambda d: patched(d, 6, b"\x00"), "bad sender id"),
@@ -127,12 +184,14 @@ def good() -> bytes:
     (lambda d: d[:20], "truncated"),
     (lambda d: b"", "truncated"),
     (lambda d: d + b"\x00", "trailing bytes"),
-    (lambda d: patched(d, header_offsets(d)["stamp"] + 8, struct.pack("<d", np.nan)), "position"),
+    (lambda d: patched(d, header_offsets(d)["stamp"] + 8, struct.pack("<f", np.nan)), "position"),
+    (lambda d: patched(d, header_offsets(d)["encoding"], b"\x02"), "unknown encoding"),
+    (lambda d: patched(d, header_offsets(d)["encoding"], bytes([COMPRESSED])), "inflate"),
     (lambda d: patched(d, header_offsets(d)["first"], b"\x07"), "unknown variable kind"),
     (lambda d: patched(d, header_offsets(d)["first"] + 1, struct.pack("<I", 2**32 - 1)), "truncated"),
     (lambda d: patched(d, header_offsets(d)["sections"], b"\x03"), "truncated"),
-], ids=["magic", "version", "kind", "sender-char", "sender-empty", "truncated-1", "truncated-header",
-        "empty", "trailing", "nan-position", "var-kind", "huge-K", "extra-section"])
+], ids=["magic", "version", "version-2", "kind", "sender-char", "sender-empty", "truncated-1", "truncated-header",
+        "empty", "trailing", "nan-position", "encoding", "not-compressed", "var-kind", "huge-K", "extra-section"])
 def test_header_errors_reject_the_batch(good, mutate, reason):
     with pytest.raises(InvalidMessage, match=reason):
         decode_batch(mutate(good))
@@ -220,7 +279,8 @@ def test_fuzz_random_bytes(data):
 @settings(max_examples=300, deadline=None)
 @given(st.data())
 def test_fuzz_corrupted_valid_batches(data):
-    good = encode([records(VarKind.SE3, 2), records(VarKind.R3, 2, first_id=5)])
+    good = encode([records(VarKind.SE3, 2), records(VarKind.R3, 2, first_id=5)],
+                  encoding=data.draw(st.sampled_from(list(Encoding))), compressed=data.draw(st.booleans()))
     flips = data.draw(st.lists(st.tuples(st.integers(0, len(good) - 1), st.integers(0, 255)), max_size=8))
     raw = bytearray(good)
     for i, v in flips:

@@ -238,13 +238,13 @@ def pack_records(vk: VarKind, edge_id: np.ndarray, point: np.ndarray, eta: np.nd
 
 def cholesky(lam: np.ndarray, jitter: float = CHOLESKY_JITTER) -> np.ndarray:
     """Lower factors ``C (K, d, d)``, ``C C^T = lam + jitter * (largest diagonal entry) I``, of PSD
-    ``lam (K, d, d)`` (a pivot that round-off made negative is taken as 0). Loops over ``d`` on a
+    ``lam (K, d, d)`` (a pivot that round-off made negative is taken as 0; no information, ``C = 0``). Loops over ``d`` on a
     batch-last copy, each step one operation over the batch (numpy's batched LAPACK calls cost
     several times as much per small matrix)."""
     d = lam.shape[-1]
     a = lam.transpose(1, 2, 0).copy()
     diag = np.arange(d)
-    a[diag, diag] += jitter * np.abs(a[diag, diag]).max(axis=0, initial=0.0) + 1e-300
+    a[diag, diag] += jitter * np.abs(a[diag, diag]).max(axis=0, initial=0.0)
     c = np.zeros_like(a)
     for j in range(d):
         pivot = np.sqrt(np.maximum(a[j, j] - np.square(c[j, :j]).sum(axis=0), 0.0))
