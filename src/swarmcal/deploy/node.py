@@ -580,12 +580,13 @@ class InProcessTeam:
     """All robots of a dataset as :class:`RobotNode` s exchanging bytes over an in-process network.
 
     Lock-step: after each step every node iterates, then every node's outgoing batches
-    are delivered before the next iteration.
+    are delivered before the next iteration. ``wire``: how every node sends (:class:`WireConfig`).
     """
 
-    def __init__(self, dataset: Dataset, config: SolverConfig | None = None, drop_probability: float = 0.0) -> None:
+    def __init__(self, dataset: Dataset, config: SolverConfig | None = None, drop_probability: float = 0.0,
+                 wire: WireConfig | None = None) -> None:
         self.network = InProcessNetwork(drop_probability=drop_probability, seed=(config or SolverConfig()).seed)
-        self.nodes = [RobotNode(dataset, r, config) for r in dataset.robots]
+        self.nodes = [RobotNode(dataset, r, config, wire=wire) for r in dataset.robots]
         self.links: list[Transport] = [self.network.endpoint(r) for r in dataset.robots]
         self.ds = dataset
 
