@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from swarmcal.deploy.node import InProcessTeam, RobotNode, four_variable_bytes, gather
+from swarmcal.deploy.node import InProcessTeam, RobotNode, WireConfig, four_variable_bytes, gather
 from swarmcal.deploy.swarm import _read_robot_estimate, free_tcp_ports, launch_swarm, robot_command
 from swarmcal.evaluation import evaluate
 from swarmcal.io import write_dataset
-from swarmcal.deploy.messages import EdgeRecords, MessageKind, VarKind, encode_batch
+from swarmcal.deploy.messages import EdgeRecords, Encoding, MessageKind, VarKind, decode_batch, encode_batch
 from swarmcal.team import SolverConfig, solve
 from swarmcal.sim import SimConfig, simulate
 
@@ -43,11 +43,85 @@ def positions(est):
     return est.poses[..., :3, 3]
 
 
+FULL = WireConfig(encoding=Encoding.F8, threshold=0.0)   # every record every iteration, float64
+
+
 def test_nodes_over_bytes_equal_the_union_graph(ds, in_process):
-    """Separate nodes exchanging encoded boundary messages reach the union graph's GBP solution."""
+    """Separate nodes exchanging encoded boundary messages reach the union graph's GBP solution: exactly
+    with float64 records sent every iteration, to float32's resolution with the default wire (float32,
+    a record only when it changed), which sends a fraction of the bytes."""
     union = solve(ds, SolverConfig(iters_per_step=10, batch=True, batch_iterations=200)).estimate
-    np.testing.assert_allclose(positions(in_process), positions(union), atol=1e-6)
-    np.testing.assert_allclose(in_process.t_BM, union.t_BM, atol=1e-6)
+    full_team = InProcessTeam(ds, CFG, wire=FULL)
+    full = full_team.run(settle=150)
+    np.testing.assert_allclose(positions(full), positions(union), atol=1e-6)
+    np.testing.assert_allclose(full.t_BM, union.t_BM, atol=1e-6)
+    np.testing.assert_allclose(positions(in_process), positions(union), atol=2e-5)
+    np.testing.assert_allclose(in_process.t_BM, union.t_BM, atol=2e-5)
+    default = InProcessTeam(ds, CFG)
+    default.run(settle=150)
+    sent = [sum(n.stats.bytes_received for n in team.nodes) for team in (full_team, default)]
+    assert sent[1] < sent[0] / 4
+
+
+def _warm(ds, wire=None, iterations=5) -> InProcessTeam:
+    team = InProcessTeam(ds, CFG, wire=wire)
+    for t in range(ds.steps + 1):
+        for node in team.nodes:
+            node.add_step(t)
+    team.iterate(iterations)
+    return team
+
+
+def test_receive_many_equals_one_batch_at_a_time(ds):
+    """The batches of an iteration applied together, or one receive at a time with the stats read after
+    each (which applies them), leave the same node bit for bit."""
+    teams = [_warm(ds), _warm(ds)]
+    stamp = time.time_ns()
+    for k, team in enumerate(teams):
+        victim = team.nodes[0]
+        batches = [(n.id, p) for n in team.nodes[1:] for r, p in n.outgoing(stamp) if r == victim.id]
+        assert len(batches) >= 2
+        if k == 0:
+            victim.receive_many(batches)
+        else:
+            for sender, payload in batches:
+                victim.receive(sender, payload)
+                assert victim.stats.records_applied > 0
+    a, b = (t.nodes[0] for t in teams)
+    assert a.stats.__dict__ == b.stats.__dict__
+    for name in a.graph.batches:
+        for ea, eb in zip(a.graph.batches[name].edges, b.graph.batches[name].edges):
+            np.testing.assert_array_equal(ea.f2v_eta, eb.f2v_eta)
+            np.testing.assert_array_equal(ea.v2f_lam, eb.v2f_lam)
+
+
+def test_changed_records_only_refreshed_and_held_for_blocked_peers(ds):
+    """With a threshold a record goes out when it changed, at least every ``refresh`` iterations, once per
+    iteration however often outgoing is called; none to a blocked peer, which gets them once unblocked."""
+    wire = WireConfig(threshold=0.05, refresh=7)
+    team = _warm(ds, wire, iterations=60)
+    node = team.nodes[1]
+    every = {e for batch in ("range_bearing", "observed_by") for e in node.graph.batches[batch].tag[
+        : node.graph.batches[batch].n].tolist()}
+    seen, counts = set(), []
+    for _ in range(wire.refresh):
+        team.iterate(1)
+        out = node.outgoing(time.time_ns())
+        assert [r for r, _ in out] == [r for r, _ in node.outgoing(time.time_ns())]   # same choice again
+        ids = [decode_batch(p).records[VarKind.R3].edge_id.tolist() for _, p in out]
+        seen |= {e for batch in ids for e in batch}
+        counts.append(sum(map(len, ids)))
+    assert seen == every                        # all refreshed within `refresh` iterations
+    assert min(counts) < len(every)             # while most iterations send a part only
+    peer = ds.robots[0]
+    node.blocked = {peer}
+    team.iterate(wire.refresh)
+    assert all(r != peer for r, _ in node.outgoing(time.time_ns()))
+    node.blocked = set()
+    team.iterate(1)
+    back = [decode_batch(p) for r, p in node.outgoing(time.time_ns()) if r == peer]
+    owed = {e for e in every if int(e) >> 16 & 0xFFFF == 0 or int(e) & 0xFFFF == 0}
+    assert {e for b in back for e in b.records[VarKind.R3].edge_id.tolist()} == owed
 
 
 def test_garbage_changes_nothing(ds):
