@@ -10,11 +10,12 @@ import json
 import importlib.util
 import math
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from swarmcal.lie import SE2, wrap_angle
+from swarmcal.lie import SE2, SE3, wrap_angle
 from swarmcal.mrclam.reader import GroundTruth, Landmarks, Measurements, MrclamLog, Odometry, RobotLog, read_mrclam
 from swarmcal.mrclam.config import CALIBRATION_NOISE, FITTED_SIGMA_CEILING, PlanarConfig
 from swarmcal.mrclam.problem import Detections, PlanarProblem, calibration_guess, fit_pose_2d, landmark_start, motion_between, odometry_at, prepare, shift_to_step
@@ -23,6 +24,7 @@ from swarmcal.mrclam.team import PlanarTeam
 from swarmcal.mrclam.solve import batch_reference, solve_mrclam
 from swarmcal.mrclam.table2 import table2_summary
 from swarmcal.mrclam.output import write_mrclam_estimate
+from swarmcal.team.graph import TeamGraph
 
 from conftest import MRCLAM as DATA  # noqa: E402
 DATASET6 = DATA / "MRCLAM_Dataset6"
@@ -345,6 +347,25 @@ def test_iterations_continue_until_converged():
     n = res.stats["iterations_per_step"]
     assert n.sum() == res.stats["iterations"] and n.min() >= 2 and n.max() <= 60
     assert n.max() > 2 and n.min() < 60
+
+
+@pytest.mark.parametrize("group", [SE2, SE3])
+def test_convergence_check_measures_the_move_in_standard_deviations(group):
+    """The convergence check's ``max d^T Lambda d`` (translation to first order) agrees with the exact
+    ``Group.minus``'s to a relative error below the size of the move (0.01 and 0.1 rad / m)."""
+    rng = np.random.default_rng(4)
+    n, D = 40, group.tangent_dim
+    A = rng.normal(size=(n, D, D))
+    st = SimpleNamespace(n=n, belief_lam=A @ np.swapaxes(A, 1, 2) + np.eye(D))
+    team = SimpleNamespace(d=group.dim, group=group, graph=SimpleNamespace(stores={"T_WB": st}))
+    before = group.random(rng, (n,))
+    for scale in (0.01, 0.1):
+        st.values = group.plus(before, scale * rng.normal(size=(n, D)))
+        d = group.minus(st.values, before)
+        exact = np.einsum("ni,nij,nj->n", d, st.belief_lam, d).max()
+        assert TeamGraph._largest_move(team, before) == pytest.approx(exact, rel=scale)
+    st.n = 0
+    assert TeamGraph._largest_move(team, before) == 0.0
 
 
 def test_write_estimate(tmp_path):

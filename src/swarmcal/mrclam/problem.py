@@ -251,15 +251,23 @@ def merge_detections(det: Detections, n_robots: int) -> Detections:
     det = det.select(order)
     key = key[order]
     first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    bounds = np.r_[first, len(key)]
     out = det.select(first)
-    out.time = np.array([np.median(det.time[a:b]) for a, b in zip(bounds[:-1], bounds[1:])])
-    for name in ("z", "z_raw"):
-        v = getattr(det, name)
-        setattr(out, name, np.array([np.median(v[a:b], axis=0) for a, b in zip(bounds[:-1], bounds[1:])]))
+    out.time = group_median(det.time, first)
+    out.z, out.z_raw = (np.column_stack([group_median(v[:, c], first) for c in range(v.shape[1])])
+                        for v in (det.z, det.z_raw))
     out.delta_target = np.zeros((len(first), 3))
     resort = np.lexsort((out.time, out.observer, out.step))
     return out.select(resort)
+
+
+def group_median(v: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Medians ``(G,)`` of the runs of ``v (M,)`` that start at ``first (G,)`` (ascending, ``first[0] = 0``),
+    as ``np.median`` of each run (the mean of the two middle values of an even run)."""
+    n = np.diff(np.r_[first, len(v)])
+    run = np.repeat(np.arange(len(first)), n)
+    s = v[np.lexsort((v, run))]                      # sorted within each run
+    lo, hi = first + (n - 1) // 2, first + n // 2
+    return (s[lo] + s[hi]) / 2.0
 
 
 def fit_pose_2d(local: np.ndarray, world: np.ndarray) -> np.ndarray:

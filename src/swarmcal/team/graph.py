@@ -281,10 +281,23 @@ class TeamGraph:
             before = st.values[: st.n].copy()
             self.graph.iterate(mask)
             done += 1
-            d = self.group.minus(st.values[: st.n], before)
-            if np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d).max(initial=0.0) < tol * tol:
+            if self._largest_move(before) < tol * tol:
                 break
         return done
+
+    def _largest_move(self, before: np.ndarray) -> float:
+        """``max d^T Lambda d`` over the ``T_WB`` beliefs, ``d`` each pose's move from ``before (n, *G)``:
+        the rotation's log and the translation ``R_0^T (t_1 - t_0)``, :meth:`Group.minus` to first order
+        (its error is second order in ``d``, negligible against a tolerance on ``d``)."""
+        st, k = self.graph.stores["T_WB"], self.d
+        n = st.n
+        if not n:
+            return 0.0
+        X = st.values[:n]
+        d = np.empty((n, self.group.tangent_dim))
+        np.matmul((X[:, :k, k] - before[:, :k, k])[:, None, :], before[:, :k, :k], out=d[:, None, :k])
+        d[:, k:] = self.group.rotation_group.minus(X[:, :k, :k], before[:, :k, :k]).reshape(n, -1)
+        return float(np.max(np.einsum("ni,ni->n", d, np.matmul(st.belief_lam[:n], d[..., None])[..., 0])))
 
     # -- queries --------------------------------------------------------------------------
     def T_WB(self, k: int) -> np.ndarray:
