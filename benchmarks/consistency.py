@@ -1,21 +1,27 @@
 """Consistency of the written covariances: GBP beliefs, exact local marginals, Perturb-and-MAP and the
 centralised LM's exact marginals, with the paper's protocol, seed by seed (one JSON line each).
 
-    .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 0-9 --lm --out docs/results/consistency/n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 100-109 --lm --out docs/results/consistency/table_n16.jsonl
     .venv/bin/python benchmarks/consistency.py --summary docs/results/consistency/n16*.jsonl
     .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 0 --plot docs/results/consistency/zscores_n16.png
-    .venv/bin/python benchmarks/consistency.py --mrclam /work/shared/data/mrclam/MRCLAM_Dataset6 \
+    .venv/bin/python benchmarks/consistency.py --mrclam /work/shared/data/mrclam/MRCLAM_Dataset6 --exact \
         --out docs/results/consistency/mrclam6.json
+    .venv/bin/python benchmarks/consistency.py --mrclam-table docs/results/consistency/mrclam6.json
+
+``--summary``: a later row of the same (N, seed) replaces an earlier one; seeds 0-99 and seeds from 100
+on (held out: never used while the methods were developed) are summarised apart.
 
 ``--variants``: the diagnosis of the beliefs' overconfidence on one seed (``--robots``, first of
 ``--seeds``): the beliefs' mean z^2 and the ratio of their translation sigma to the exact marginals
 of the same union graph at the same point (one owner's exact local solve), by quarter of the
 trajectory, for settings that remove one candidate cause each.
 
-``--mrclam DIR``: ``swarmcal mrclam``'s defaults (fitted noise, window 30, the smoothed output kept), the
-consistency of the filter, lagged and smoothed trajectories (GBP beliefs: the filter's at its step,
-the others' when the step left the window) against the Vicon ground truth, and on the steps still in
-the final window each covariance method on the same graph.
+``--mrclam DIR``: ``swarmcal mrclam``'s defaults (fitted noise, window 30, the smoothed output kept), one
+solve per covariance method (``--methods``; the same trajectories), each recording the method's
+covariance of every step (:class:`swarmcal.team.Recorder`: the filter's after its iterations, the
+lagged one's when it leaves the window; the smoothed output takes the lagged one's), against the
+Vicon ground truth; ``--exact`` adds the union graph's exact marginals at the same points
+(``local_marginals(..., merged=True)`` on every step, a reference no robot can compute alone).
 
 Per seed: ``swarmcal.team.solve(simulate(SimConfig(robots=N, steps=50, seed=s)), SolverConfig(seed=s,
 covariance="beliefs"))``, then every method on the same converged graph; ``--lm`` adds
@@ -98,9 +104,12 @@ def planar_consistency(poses: np.ndarray, cov: np.ndarray, gt: np.ndarray) -> di
             "rotation": consistency(e[:, 2:], W[:, 2:, 2:]).summary()}
 
 
-def mrclam(directory: str, steps: int | None = None) -> dict:
+def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = ("beliefs", "local", "pam"),
+           exact: bool = False) -> dict:
     """The MR.CLAM run of ``--mrclam`` (see the module docstring), on the first ``steps`` steps (all)."""
-    from swarmcal.marginals import local_marginals, perturb_and_map
+    from dataclasses import replace
+
+    from swarmcal.marginals import local_marginals
     from swarmcal.mrclam.config import PlanarConfig
     from swarmcal.mrclam.problem import prepare
     from swarmcal.mrclam.reader import read_mrclam
@@ -110,30 +119,101 @@ def mrclam(directory: str, steps: int | None = None) -> dict:
 
     config = PlanarConfig()
     problem = prepare(read_mrclam(directory, allow_missing_robots=True), config)
-    team = PlanarTeam(problem, config, noise_model(problem, config))
+    t0 = time.process_time()
+    noise = noise_model(problem, config)
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
-    t0 = time.perf_counter()
-    run = run_team(team, K, config)
-    out = {"dataset": directory, "steps": K, "window": config.window, "solve_wall_s": time.perf_counter() - t0}
-    gt = problem.groundtruth[team.mine, :K]
-    for name, poses, cov in (("filter", run.filter, run.filter_cov), ("lagged", run.lagged, run.lagged_cov),
-                             ("smoothed", run.smoothed, run.lagged_cov)):
-        out[name] = planar_consistency(poses, cov, gt)
-    last = np.arange(team.oldest, K)
-    window = {"steps": [int(last[0]), int(last[-1])]}
-    m = team.mine
-    for method in ("beliefs", "local", "pam"):
-        t0 = time.perf_counter()
-        if method == "beliefs":
-            cov = team.graph.stores["T_WB"].covariance()
-        elif method == "local":
-            cov = local_marginals(team.graph, ["T_WB"]).cov["T_WB"]
+    out = {"dataset": directory, "steps": K, "window": config.window, "noise": noise.source,
+           "noise_fit_cpu_s": time.process_time() - t0}
+    gt = problem.groundtruth[:, :K]
+    for method in methods + (("exact",) if exact else ()):
+        cfg = replace(config, covariance="beliefs" if method == "exact" else method)
+        team = PlanarTeam(problem, cfg, noise)
+        W, m = cfg.window, team.mine
+        cov = {"filter": np.full((len(m), K, 3, 3), np.nan), "lagged": np.full((len(m), K, 3, 3), np.nan)}
+        spent = [0.0]
+
+        def union(team: PlanarTeam, k: int | None) -> None:   # "exact": the union graph's exact marginals
+            c0 = time.process_time()
+            c = local_marginals(team.graph, ["T_WB"], merged=True).cov["T_WB"]
+            spent[0] += time.process_time() - c0
+            leaving = [k + 1 - W] if k is not None and k + 1 >= W else list(range(team.oldest, K)) if k is None else []
+            if k is not None:
+                cov["filter"][:, k] = c[team.wb[m, k]]
+            for j in leaving:
+                cov["lagged"][:, j] = c[team.wb[m, j]]
+
+        c0 = time.process_time()
+        run = run_team(team, K, cfg, on_step=union if method == "exact" else None)
+        if method == "exact":
+            union(team, None)
         else:
-            cov = perturb_and_map(team.graph, stores=["T_WB"]).cov["T_WB"]
-        window[method] = {"lagged": planar_consistency(run.lagged[:, last], cov[team.wb[m][:, last]], gt[:, last]),
-                          "wall_s": time.perf_counter() - t0}
-    out["final_window"] = window
+            cov = {"filter": run.filter_cov, "lagged": run.lagged_cov}
+            spent[0] = run.covariance_s
+        row = {name: planar_consistency(poses, cov["filter" if name == "filter" else "lagged"], gt[m])
+               for name, poses in (("filter", run.filter), ("lagged", run.lagged), ("smoothed", run.smoothed))}
+        row["cost"] = {"robots": len(m), "solve_cpu_s": time.process_time() - c0 - spent[0],
+                       "covariance_cpu_s": spent[0], "covariance_cpu_s_per_robot_step": spent[0] / (len(m) * K)}
+        out[method] = row
+        print(method, {k: (round(v["translation"]["mean_z2"], 2), round(v["rotation"]["mean_z2"], 2))
+                       for k, v in row.items() if k != "cost"}, row["cost"], file=sys.stderr, flush=True)
     return out
+
+
+def mrclam_table(path: str) -> str:
+    """The markdown table of a ``--mrclam`` JSON: per output and method, mean z^2 (ANEES [95% bounds],
+    beyond 3 sigma) of translation and rotation, and the method's CPU time per robot and step."""
+    doc = json.load(open(path))
+    lines = ["| output | covariance | samples | translation (x, y, world) | rotation (theta) | CPU s per robot-step |",
+             "|---|---|---|---|---|---|"]
+    for output in ("filter", "lagged", "smoothed"):
+        for method in ("beliefs", "local", "pam", "exact"):
+            if method not in doc:
+                continue
+            r = doc[method]
+            cells = []
+            for q in ("translation", "rotation"):
+                s = r[output][q]
+                lo, hi = s["anees_bounds"]
+                cells.append(f"{s['mean_z2']:.2f} ({s['anees']:.2f} [{lo:.2f}, {hi:.2f}], {100 * s['beyond_3sigma']:.1f}%)")
+            cost = r["cost"]["covariance_cpu_s_per_robot_step"]
+            lines.append(f"| {output} | {method} | {r[output]['translation']['samples']} | " + " | ".join(cells) +
+                         f" | {cost:.4f} |")
+    return "\n".join(lines)
+
+
+def nodes(robots: int, steps: int, seed: int) -> dict:
+    """``--nodes``: the robot node's covariances on one seed. The team of
+    :class:`swarmcal.deploy.node.RobotNode` s over the in-process byte network (the code of ``swarmcal
+    robot`` / ``swarm``, lock-step) runs the paper's protocol, then each node computes "beliefs" and
+    "local" (its default: Perturb-and-MAP would need CG rounds over the links) on its own graph. Per
+    robot: CPU time, and the GBP bytes it received (in-process: what its peers sent it)."""
+    from swarmcal.deploy.node import InProcessTeam
+    from swarmcal.io import Estimate
+
+    ds = simulate(SimConfig(robots=robots, steps=steps, seed=seed))
+    team = InProcessTeam(ds, SolverConfig(seed=seed))
+    c0, t0 = time.process_time(), time.perf_counter()
+    team.run()
+    row = {"robots": robots, "steps": steps, "seed": seed, "protocol_cpu_s_per_robot": (time.process_time() - c0) / robots,
+           "protocol_wall_s": time.perf_counter() - t0,
+           "protocol_bytes_per_robot": float(np.mean([n.stats.bytes_received for n in team.nodes]))}
+    for method in ("beliefs", "local"):
+        parts, cost = [], []
+        for node in team.nodes:
+            run = node.result()
+            T_BS, t_BM = node.team.calibration()
+            est = Estimate(robots=[node.id], poses=run.smoothed[:1].copy(), T_BS=T_BS, t_BM=t_BM)
+            cost.append(team_covariance(est, node.team, run.lagged_cov, method, seed))
+            parts.append(est)
+        est = Estimate(robots=list(ds.robots), poses=np.concatenate([p.poses for p in parts]),
+                       T_BS=np.concatenate([p.T_BS for p in parts]), t_BM=np.concatenate([p.t_BM for p in parts]),
+                       pose_cov=np.concatenate([p.pose_cov for p in parts]),
+                       bs_cov=np.concatenate([p.bs_cov for p in parts]), bm_cov=np.concatenate([p.bm_cov for p in parts]))
+        row[method] = {"consistency": summarise(evaluate_consistency(est, ds.groundtruth)),
+                       "cost": {"seconds_per_robot_mean": float(np.mean([c.get("seconds_per_robot_mean", 0.0)
+                                                                         for c in cost])),
+                                "extra_bytes_per_robot_mean": 0.0}}
+    return row
 
 
 VARIANTS = {
@@ -178,32 +258,49 @@ def variants(robots: int, steps: int, seed: int, extra: int = 300) -> list[dict]
     return rows
 
 
+#: The must-show interval of each quantity's mean z^2 (issue 16).
+TARGET = (0.7, 1.5)
+
+
 def summary(paths: list[str]) -> str:
-    """A markdown table over the rows of ``paths``: per size and method, the mean (min-max over seeds) of
-    each quantity's mean z^2, then the cost per robot."""
-    rows = [json.loads(line) for p in paths for line in open(p)]
+    """A markdown table over the rows of ``paths`` (a later row of the same size and seed replaces an
+    earlier one): per size, seed group (0-99, held out from 100) and method, the mean (min-max over
+    seeds) of each quantity's mean z^2, then the cost per robot; and the seeds whose mean z^2 leaves
+    :data:`TARGET`, with LM's there."""
+    rows = {}
+    for p in paths:
+        for line in open(p):
+            r = json.loads(line)
+            rows[(r["robots"], r["seed"])] = r
     out = []
-    for n in sorted({r["robots"] for r in rows}):
-        rs = [r for r in rows if r["robots"] == n]
-        seeds = sorted(r["seed"] for r in rs)
-        out.append(f"N = {n}, seeds {', '.join(map(str, seeds))}\n")
-        out.append("| method | seeds | " + " | ".join(QUANTITIES) + " | s per robot | MB sent per robot |")
-        out.append("|---" * (len(QUANTITIES) + 4) + "|")
-        for m in ("beliefs", "local", "pam", "lm"):
-            have = [r for r in rs if m in r]
-            if not have:
+    for n in sorted({k[0] for k in rows}):
+        for label, held in (("seeds used while developing the methods (0-9)", False), ("held-out seeds", True)):
+            rs = [rows[k] for k in sorted(rows) if k[0] == n and (k[1] >= 100) == held]
+            if not rs:
                 continue
-            cells = []
-            for q in QUANTITIES:
-                v = np.array([r[m]["consistency"][q]["mean_z2"] for r in have])
-                cells.append(f"{v.mean():.2f} ({v.min():.2f}-{v.max():.2f})")
-            sec = [r[m]["cost"]["seconds_per_robot_mean"] for r in have if "seconds_per_robot_mean" in r[m]["cost"]]
-            mb = [r[m]["cost"]["extra_bytes_per_robot_mean"] / 1e6 for r in have
-                  if "extra_bytes_per_robot_mean" in r[m]["cost"]]
-            cost = f" | {np.mean(sec):.3f} | {np.mean(mb):.1f} |" if sec else " | - | - |"
-            out.append(f"| {m} | {len(have)} | " + " | ".join(cells) + cost)
-        proto = np.array([r["protocol_s_per_robot"] for r in rs])
-        out.append(f"| protocol (GBP solve, wall / N) | {len(rs)} | | | | | {proto.mean():.3f} | |\n")
+            out.append(f"N = {n}, {label}: {', '.join(str(r['seed']) for r in rs)}\n")
+            out.append("| method | seeds | " + " | ".join(QUANTITIES) + " | s per robot | MB sent per robot |")
+            out.append("|---" * (len(QUANTITIES) + 4) + "|")
+            for m in ("beliefs", "local", "pam", "lm"):
+                have = [r for r in rs if m in r]
+                if not have:
+                    continue
+                cells = []
+                for q in QUANTITIES:
+                    v = np.array([r[m]["consistency"][q]["mean_z2"] for r in have])
+                    cells.append(f"{v.mean():.2f} ({v.min():.2f}-{v.max():.2f})")
+                sec = [r[m]["cost"]["seconds_per_robot_mean"] for r in have if "seconds_per_robot_mean" in r[m]["cost"]]
+                mb = [r[m]["cost"]["extra_bytes_per_robot_mean"] / 1e6 for r in have
+                      if "extra_bytes_per_robot_mean" in r[m]["cost"]]
+                cost = f" | {np.mean(sec):.3f} | {np.mean(mb):.1f} |" if sec else " | - | - |"
+                out.append(f"| {m} | {len(have)} | " + " | ".join(cells) + cost)
+            proto = np.array([r["protocol_s_per_robot"] for r in rs])
+            out.append(f"| protocol (GBP solve, wall / N) | {len(rs)} | | | | | {proto.mean():.3f} | |\n")
+            outside = [f"seed {r['seed']} {q} {r['pam']['consistency'][q]['mean_z2']:.2f}"
+                       + (f" (LM {r['lm']['consistency'][q]['mean_z2']:.2f})" if "lm" in r else "")
+                       for r in rs for q in QUANTITIES
+                       if not TARGET[0] <= r["pam"]["consistency"][q]["mean_z2"] <= TARGET[1]]
+            out.append(f"pam seeds outside [{TARGET[0]}, {TARGET[1]}]: {'; '.join(outside) or 'none'}\n")
     return "\n".join(out)
 
 
@@ -247,12 +344,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--variants", action="store_true", help="the diagnosis of the beliefs (see the docstring)")
     p.add_argument("--mrclam", metavar="DIR", help="a MR.CLAM log instead (see the docstring); --out: JSON")
     p.add_argument("--mrclam-steps", type=int, default=None, help="only the first steps of the log")
+    p.add_argument("--nodes", action="store_true", help="the robot node's covariances (see nodes()); --out: JSONL")
+    p.add_argument("--exact", action="store_true", help="--mrclam: also the union graph's exact marginals")
+    p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
     a = p.parse_args(argv)
     if a.variants:
         variants(a.robots, a.steps, a.seeds[0])
         return
+    if a.nodes:
+        out = open(a.out, "a") if a.out else sys.stdout
+        for s in a.seeds:
+            out.write(json.dumps(nodes(a.robots, a.steps, s)) + "\n")
+            out.flush()
+        return
+    if a.mrclam_table:
+        print(mrclam_table(a.mrclam_table))
+        return
     if a.mrclam:
-        text = json.dumps(mrclam(a.mrclam, a.mrclam_steps), indent=1)
+        text = json.dumps(mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact), indent=1)
         if a.out:
             open(a.out, "w").write(text + "\n")
         print(text)

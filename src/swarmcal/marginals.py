@@ -247,16 +247,18 @@ def _jittered(H: sp.csr_matrix) -> sp.csc_matrix:
     return (H + sp.diags(JITTER * np.abs(d) + floor)).tocsc()
 
 
-def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust: bool = True) -> Marginals:
+def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust: bool = True,
+                    merged: bool = False) -> Marginals:
     """Exact local marginals (see the module docstring) of the variables of ``stores`` (default: all),
-    each owner solving its own system of :func:`local_system`.
+    each owner solving its own system of :func:`local_system` (``merged``: the whole graph as one
+    owner's, i.e. the exact marginals of the union graph at the current values, a reference).
 
     Returns covariances of the tangent steps at the current values: exact for a single owner's graph
     (linear-Gaussian factors); with several owners, the loops through other owners and the
     boundary messages (computed by loopy BP) are approximations.
     """
     start = time.perf_counter()
-    cols, H, _ = local_system(graph, robust)
+    cols, H, _ = local_system(graph, robust, merged=merged)
     assembly = time.perf_counter() - start
     names = stores if stores is not None else list(graph.stores)
     cov = {name: np.zeros((graph.stores[name].n, graph.stores[name].dim, graph.stores[name].dim)) for name in names}
@@ -271,7 +273,7 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
             w = cols.names.index(name)
             st = graph.stores[name]
             sel = keys[cols.which_of[keys] == w]
-            sel = sel[_owned(st, cols.var_of[sel]) & (st.owner[cols.var_of[sel]] == cols.owners[k])]
+            sel = sel[_owned(st, cols.var_of[sel]) & (_owner(st.owner[cols.var_of[sel]], merged) == cols.owners[k])]
             lu_cols.append((name, sel))
         firsts = np.concatenate([cols.start[sel] - lo for _, sel in lu_cols]) if lu_cols else np.zeros(0, int)
         if len(firsts):
