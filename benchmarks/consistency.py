@@ -1,7 +1,8 @@
 """Consistency of the written covariances: GBP beliefs, exact local marginals, Perturb-and-MAP and the
 centralised LM's exact marginals, with the paper's protocol, seed by seed (one JSON line each).
 
-    .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 100-109 --lm --out docs/results/consistency/table_n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 100-109 --lm \
+        --out docs/results/consistency/table_n16.jsonl
     .venv/bin/python benchmarks/consistency.py --summary docs/results/consistency/n16*.jsonl
     .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 0 --plot docs/results/consistency/zscores_n16.png
     .venv/bin/python benchmarks/consistency.py --mrclam /work/shared/data/mrclam/MRCLAM_Dataset6 --exact \
@@ -163,8 +164,8 @@ def mrclam_table(path: str) -> str:
     """The markdown table of a ``--mrclam`` JSON: per output and method, mean z^2 (ANEES [95% bounds],
     beyond 3 sigma) of translation and rotation, and the method's CPU time per robot and step."""
     doc = json.load(open(path))
-    lines = ["| output | covariance | samples | translation (x, y, world) | rotation (theta) | CPU s per robot-step |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| output | covariance | samples | translation (x, y, world) | rotation (theta) "
+             "| CPU s per robot-step |", "|---|---|---|---|---|---|"]
     for output in ("filter", "lagged", "smoothed"):
         for method in ("beliefs", "local", "pam", "exact"):
             if method not in doc:
@@ -174,7 +175,8 @@ def mrclam_table(path: str) -> str:
             for q in ("translation", "rotation"):
                 s = r[output][q]
                 lo, hi = s["anees_bounds"]
-                cells.append(f"{s['mean_z2']:.2f} ({s['anees']:.2f} [{lo:.2f}, {hi:.2f}], {100 * s['beyond_3sigma']:.1f}%)")
+                cells.append(f"{s['mean_z2']:.2f} ({s['anees']:.2f} [{lo:.2f}, {hi:.2f}], "
+                             f"{100 * s['beyond_3sigma']:.1f}%)")
             cost = r["cost"]["covariance_cpu_s_per_robot_step"]
             lines.append(f"| {output} | {method} | {r[output]['translation']['samples']} | " + " | ".join(cells) +
                          f" | {cost:.4f} |")
@@ -194,8 +196,8 @@ def nodes(robots: int, steps: int, seed: int) -> dict:
     team = InProcessTeam(ds, SolverConfig(seed=seed))
     c0, t0 = time.process_time(), time.perf_counter()
     team.run()
-    row = {"robots": robots, "steps": steps, "seed": seed, "protocol_cpu_s_per_robot": (time.process_time() - c0) / robots,
-           "protocol_wall_s": time.perf_counter() - t0,
+    row = {"robots": robots, "steps": steps, "seed": seed,
+           "protocol_cpu_s_per_robot": (time.process_time() - c0) / robots, "protocol_wall_s": time.perf_counter() - t0,
            "protocol_bytes_per_robot": float(np.mean([n.stats.bytes_received for n in team.nodes]))}
     for method in ("beliefs", "local"):
         parts, cost = [], []

@@ -436,8 +436,8 @@ def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = 
     (:class:`~swarmcal.team.solve.Recorder`: the method's own for every step when steps leave a window
     or the filter output is written, else the beliefs); with "local" or "pam" those of the steps
     still in the graph (for the ``"filter"`` output only the newest step, the only one whose filter
-    value is the graph's), and the calibration's, are replaced by the method's at the final point. Returns the method's cost per owner (``seconds``, ``extra_bytes`` means and
-    maxima) and its ``info``.
+    value is the graph's), and the calibration's, are replaced by the method's at the final point.
+    Returns the method's cost per owner (``seconds``, ``extra_bytes`` means and maxima) and its ``info``.
     """
     from swarmcal.consistency import spec_covariance
 
