@@ -453,7 +453,8 @@ def unpack_records(vk: VarKind, encoding: Encoding, a: np.ndarray, known: np.nda
     eta (K, d), lam (K, d, d))``, ``ok`` False for a record that is dropped, counted in ``reasons``
     (unknown edge, non-finite, not a rigid transform, Lambda not PSD). Vectorised over K."""
     k, d = len(a), TANGENT_DIM[vk]
-    tri = a["lam"].astype(np.float64)
+    with np.errstate(invalid="ignore"):   # a signalling NaN in float32 (dropped below as non-finite)
+        tri, wire_point, eta = (a[name].astype(np.float64) for name in ("lam", "point", "eta"))
     if encoding == Encoding.F8:
         lam = np.zeros((k, d, d))
         iu, ju = _TRIU[vk]
@@ -462,7 +463,6 @@ def unpack_records(vk: VarKind, encoding: Encoding, a: np.ndarray, known: np.nda
     else:
         with np.errstate(all="ignore"):
             lam = _gram(tri, vk)   # C C^T: PSD by construction
-    wire_point = a["point"].astype(np.float64)
     n = _POSE_SIZE.get(vk)
     if n is not None:
         point = np.zeros((k, n, n))
@@ -470,7 +470,6 @@ def unpack_records(vk: VarKind, encoding: Encoding, a: np.ndarray, known: np.nda
         point[:, n - 1, n - 1] = 1.0
     else:
         point = wire_point
-    eta = a["eta"].astype(np.float64)
     ok = np.ones(k, dtype=bool)
 
     def drop(bad: np.ndarray, reason: str) -> None:
