@@ -104,3 +104,94 @@ def test_covariance_csv_is_validated(team_run, tmp_path: Path, change, message):
     path.write_text("".join(",".join(r) + "\n" for r in rows))
     with pytest.raises(DatasetError, match=message):
         read_estimate(tmp_path / "est", ds)
+
+
+def _empirical(e: np.ndarray) -> np.ndarray:
+    return e.T @ e / len(e)
+
+
+def test_ros_pose_covariance_is_the_position_and_fixed_axis_rotation_covariance():
+    """ROS's PoseWithCovariance order (x, y, z, rotation about the parent's X, Y, Z): poses drawn as
+    ``X Exp(tau)``, ``tau ~ N(0, P)`` in the body tangent, far from the origin; the covariance of
+    ``(t - t_bar, Log(R R_bar^T))`` (position error, rotation about the world axes) is
+    ``se3_covariance_ros`` of the spec block, to the Monte-Carlo error (atol 2% of the largest
+    variance, about 4 sampling sigmas at 1e5 draws). The SE(3) adjoint (the left tangent, whose
+    translation is not the position error) is not: it is off by ``[t]x`` of the rotation."""
+    from swarmcal.lie import SO3
+    from swarmcal.ros.write import se3_covariance_ros
+
+    rng = np.random.default_rng(7)
+    X = SE3.exp(np.concatenate([[4.0, -3.0, 2.0], rng.normal(size=3)]))
+    A = rng.normal(size=(6, 6))
+    P = 1e-5 * (A @ A.T + 0.5 * np.eye(6))
+    n = 100_000
+    tau = (np.linalg.cholesky(P) @ rng.standard_normal((n, 6, 1)))[..., 0]
+    T = SE3.plus(np.broadcast_to(X, (n, 4, 4)), tau)
+    e = np.concatenate([SE3.translation(T) - SE3.translation(X),
+                        SO3.log(SE3.rotation(T) @ SE3.rotation(X).T)], axis=1)
+    C = se3_covariance_ros(X, spec_covariance(X, P))
+    np.testing.assert_allclose(_empirical(e), C, atol=0.02 * np.abs(C).max())
+    Ad = SE3.adjoint(X)
+    assert np.abs(_empirical(e) - Ad @ P @ Ad.T).max() > 0.5 * np.abs(C).max()
+
+
+def test_ros_planar_pose_covariance_by_monte_carlo():
+    """The same for SE(2) right-tangent covariances (x, y in the body frame, heading): position and
+    heading errors in the world frame on ROS's x, y and rotation-about-Z rows."""
+    from swarmcal.lie import SE2, wrap_angle
+    from swarmcal.ros.write import planar_covariance_ros
+
+    rng = np.random.default_rng(8)
+    pose = np.array([3.0, -2.0, 2.1])
+    A = rng.normal(size=(3, 3))
+    P = 1e-4 * (A @ A.T + 0.5 * np.eye(3))
+    n = 100_000
+    tau = (np.linalg.cholesky(P) @ rng.standard_normal((n, 3, 1)))[..., 0]
+    xy = SE2.as_xytheta(SE2.plus(np.broadcast_to(SE2.from_xytheta(pose), (n, 3, 3)), tau))
+    e = np.column_stack([xy[:, :2] - pose[:2], wrap_angle(xy[:, 2] - pose[2])])
+    C = planar_covariance_ros(pose, P)
+    rows = [0, 1, 5]
+    np.testing.assert_allclose(_empirical(e), C[np.ix_(rows, rows)], atol=0.02 * np.abs(C).max())
+    assert not C[[2, 3, 4]].any() and not C[:, [2, 3, 4]].any()
+
+
+def test_ros_pose_messages_carry_the_full_covariance_csv_blocks(team_run, tmp_path: Path):
+    """The written estimate's covariance.csv blocks, converted, are what estimate.mcap's
+    PoseWithCovarianceStamped messages carry (full 6x6, correlations included)."""
+    pytest.importorskip("rosbags")
+    from rosbags.highlevel import AnyReader
+
+    from swarmcal.ros.write import estimate_trajectories, se3_covariance_ros, write_ros_estimate
+
+    ds, runs = team_run
+    write_dataset(ds, tmp_path / "ds")
+    write_estimate(runs["pam"].estimate, tmp_path / "est")
+    est = read_estimate(tmp_path / "est", ds)             # the blocks as covariance.csv holds them
+    write_ros_estimate(tmp_path / "est", estimate_trajectories(est))
+    with AnyReader([tmp_path / "est" / "estimate.mcap"]) as reader:
+        got = {}
+        for c, _, raw in reader.messages():
+            if c.topic.endswith("/pose"):
+                got.setdefault(c.topic.split("/")[1], []).append(
+                    reader.deserialize(raw, c.msgtype).pose.covariance.reshape(6, 6))
+    for i, r in enumerate(est.robots):
+        want = se3_covariance_ros(est.poses[i], est.pose_cov[i])
+        np.testing.assert_allclose(np.array(got[r]), want, rtol=1e-12, atol=1e-18)
+        assert np.abs(want[:, :3, 3:]).max() > 0   # translation-rotation correlations are kept
+
+
+def test_gathered_robot_estimates_keep_their_covariance_blocks(team_run):
+    """A swarm gathers its robots' estimates: the full blocks (what the ROS output converts) come along."""
+    from dataclasses import replace
+
+    from swarmcal.deploy.node import gather
+
+    ds, runs = team_run
+    est = runs["pam"].estimate
+    parts = [replace(est, robots=[r], poses=est.poses[i:i + 1], T_BS=est.T_BS[i:i + 1], t_BM=est.t_BM[i:i + 1],
+                     pose_sigma=est.pose_sigma[i:i + 1], bs_sigma=est.bs_sigma[i:i + 1], bm_sigma=est.bm_sigma[i:i + 1],
+                     pose_cov=est.pose_cov[i:i + 1], bs_cov=est.bs_cov[i:i + 1], bm_cov=est.bm_cov[i:i + 1])
+             for i, r in enumerate(est.robots)]
+    back = gather(parts[::-1], ds)
+    for attr in ("pose_cov", "bs_cov", "bm_cov"):
+        np.testing.assert_array_equal(getattr(back, attr), getattr(est, attr))

@@ -614,7 +614,8 @@ class InProcessTeam:
 
 
 def gather(parts: list[Estimate], dataset: Dataset) -> Estimate:
-    """One estimate of the whole team from per-robot estimates (in the dataset's robot order)."""
+    """One estimate of the whole team from per-robot estimates (in the dataset's robot order), full
+    covariances (covariance.csv) included where every robot has them."""
     by_id = {p.robots[0]: p for p in parts}
     missing = [r for r in dataset.robots if r not in by_id]
     if missing:
@@ -626,4 +627,5 @@ def gather(parts: list[Estimate], dataset: Dataset) -> Estimate:
         return None if any(v is None for v in vals) else np.concatenate(vals)
 
     return Estimate(robots=list(dataset.robots), poses=cat("poses"), T_BS=cat("T_BS"), t_BM=cat("t_BM"),
-                    pose_sigma=cat("pose_sigma"), bs_sigma=cat("bs_sigma"), bm_sigma=cat("bm_sigma"))
+                    pose_sigma=cat("pose_sigma"), bs_sigma=cat("bs_sigma"), bm_sigma=cat("bm_sigma"),
+                    pose_cov=cat("pose_cov"), bs_cov=cat("bs_cov"), bm_cov=cat("bm_cov"))
