@@ -106,8 +106,9 @@ def planar_consistency(poses: np.ndarray, cov: np.ndarray, gt: np.ndarray) -> di
 
 
 def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = ("beliefs", "local", "pam"),
-           exact: bool = False) -> dict:
-    """The MR.CLAM run of ``--mrclam`` (see the module docstring), on the first ``steps`` steps (all)."""
+           exact: bool = False, settings: dict | None = None) -> dict:
+    """The MR.CLAM run of ``--mrclam`` (see the module docstring), on the first ``steps`` steps (all),
+    with ``settings`` (:class:`~swarmcal.mrclam.config.PlanarConfig` fields) changed from the defaults."""
     from dataclasses import replace
 
     from swarmcal.marginals import local_marginals
@@ -118,12 +119,12 @@ def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = 
     from swarmcal.mrclam.team import PlanarTeam
     from swarmcal.team import run as run_team
 
-    config = PlanarConfig()
+    config = replace(PlanarConfig(), **(settings or {}))
     problem = prepare(read_mrclam(directory, allow_missing_robots=True), config)
     t0 = time.process_time()
     noise = noise_model(problem, config)
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
-    out = {"dataset": directory, "steps": K, "window": config.window, "noise": noise.source,
+    out = {"dataset": directory, "steps": K, "window": config.window, "noise": noise.source, "settings": settings or {},
            "noise_fit_cpu_s": time.process_time() - t0}
     gt = problem.groundtruth[:, :K]
     for method in methods + (("exact",) if exact else ()):
@@ -207,10 +208,8 @@ def nodes(robots: int, steps: int, seed: int) -> dict:
             est = Estimate(robots=[node.id], poses=run.smoothed[:1].copy(), T_BS=T_BS, t_BM=t_BM)
             cost.append(team_covariance(est, node.team, run.lagged_cov, method, seed))
             parts.append(est)
-        est = Estimate(robots=list(ds.robots), poses=np.concatenate([p.poses for p in parts]),
-                       T_BS=np.concatenate([p.T_BS for p in parts]), t_BM=np.concatenate([p.t_BM for p in parts]),
-                       pose_cov=np.concatenate([p.pose_cov for p in parts]),
-                       bs_cov=np.concatenate([p.bs_cov for p in parts]), bm_cov=np.concatenate([p.bm_cov for p in parts]))
+        est = Estimate(robots=list(ds.robots), **{k: np.concatenate([getattr(p, k) for p in parts])
+                                                   for k in ("poses", "T_BS", "t_BM", "pose_cov", "bs_cov", "bm_cov")})
         row[method] = {"consistency": summarise(evaluate_consistency(est, ds.groundtruth)),
                        "cost": {"seconds_per_robot_mean": float(np.mean([c.get("seconds_per_robot_mean", 0.0)
                                                                          for c in cost])),
@@ -348,6 +347,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--mrclam-steps", type=int, default=None, help="only the first steps of the log")
     p.add_argument("--nodes", action="store_true", help="the robot node's covariances (see nodes()); --out: JSONL")
     p.add_argument("--exact", action="store_true", help="--mrclam: also the union graph's exact marginals")
+    p.add_argument("--mrclam-settings", type=json.loads, default=None, metavar="JSON",
+                   help='--mrclam: PlanarConfig fields changed from the defaults, e.g. \'{"fit_correlation": false}\'')
     p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
     a = p.parse_args(argv)
     if a.variants:
@@ -363,7 +364,8 @@ def main(argv: list[str] | None = None) -> None:
         print(mrclam_table(a.mrclam_table))
         return
     if a.mrclam:
-        text = json.dumps(mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact), indent=1)
+        text = json.dumps(mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact,
+                                 a.mrclam_settings), indent=1)
         if a.out:
             open(a.out, "w").write(text + "\n")
         print(text)
