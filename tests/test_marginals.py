@@ -1,5 +1,7 @@
 """Marginal covariances of converged GBP graphs (swarmcal.marginals) against exact ones."""
 
+from dataclasses import replace
+
 import numpy as np
 from test_gbp import build_graph, dense_solution
 
@@ -81,3 +83,33 @@ def test_a_singular_system_falls_back_to_the_beliefs(monkeypatch):
     cost = marginals.team_covariance(est, team, result.lagged_cov, "local")
     assert cost["method"] == "beliefs" and "singular" in cost["fallback"]
     assert np.isfinite(est.pose_sigma).all() and (est.pose_sigma > 0).all()
+
+
+def test_a_window_records_the_methods_covariance_of_every_step():
+    """With a window, each step's recorded covariances are the method's on the graph as it was: the
+    filter's right after the step's iterations, the lagged one's when the step left (here "local",
+    recomputed at those points by hand); without a method ("beliefs") they are the beliefs."""
+    from swarmcal.sim import SimConfig, simulate
+    from swarmcal.team import SolverConfig, Team, run
+
+    ds = simulate(SimConfig(robots=3, steps=6, seed=1))
+    cfg = SolverConfig(iters_per_step=3, window=3, covariance="local")
+    want = {"filter": {}, "lagged": {}, "beliefs": {}}
+
+    def by_hand(team, k):
+        cov = local_marginals(team.graph, ["T_WB"]).cov["T_WB"]
+        want["filter"][k] = cov[team.wb[team.mine, k]]
+        want["beliefs"][k] = team.T_WB_covariance(k)
+        if k + 1 >= cfg.window and k < ds.steps:   # the oldest step leaves when the next one enters
+            want["lagged"][k + 1 - cfg.window] = cov[team.wb[team.mine, k + 1 - cfg.window]]
+
+    got = run(Team(ds, cfg), ds.steps + 1, cfg, on_step=by_hand)
+    plain = run(Team(ds, replace(cfg, covariance="beliefs")), ds.steps + 1, replace(cfg, covariance="beliefs"))
+    for k, c in want["filter"].items():
+        np.testing.assert_allclose(got.filter_cov[:, k], c, rtol=1e-10)
+        np.testing.assert_allclose(plain.filter_cov[:, k], want["beliefs"][k], rtol=1e-10)
+    assert len(want["lagged"]) == ds.steps + 1 - cfg.window
+    for k, c in want["lagged"].items():
+        np.testing.assert_allclose(got.lagged_cov[:, k], c, rtol=1e-10)
+    assert got.covariance_s > 0 and plain.covariance_s == 0
+    assert np.abs(got.filter_cov - plain.filter_cov).max() > 1e-3 * np.abs(plain.filter_cov).max()
