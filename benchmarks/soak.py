@@ -1,14 +1,18 @@
 """Soak: a team of robot processes over Zenoh on loopback for a long log, memory and backlog over time.
 
-    python benchmarks/soak.py --robots 16 --steps 2000 --iters-per-step 1 --window 30 --out soak
+    python benchmarks/soak.py --robots 16 --steps 2000 --iters-per-step 1 --window 30 --output lagged --out soak
 
 Every robot runs the progress-driven replay (as fast as its iterations allow: the fastest
-rate this machine allows) and samples, once a second, its resident set size, the length
-of its receive queue (payloads waiting when it polled) and its step. Writes
+rate this machine allows), saves its state every ``--state-every`` steps and samples, once a
+second, its resident set size, the length of its receive queue (payloads waiting when it
+polled) and its step. The default output, lagged, keeps nothing per step beyond the
+recorded outputs, which are allocated for the whole log at the start; ``--output smoothed``
+also keeps each eliminated step's conditional (the memory grows by design). Writes
 ``OUT/soak.png`` (RSS and receive queue against time, one line per robot) and
 ``OUT/soak.json``; the last line printed is that JSON: RSS at the start and the end
 (median over robots of the first sample after step 50 and of the last), the growth
-from the first to the last quarter of the run, the largest queue, and the pace.
+from the first to the last quarter of the run and its least-squares slope per step, the
+largest queue, the state file's size, and the pace.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from swarmcal.team import SolverConfig
 def summarise(robots: list[dict], warmup_steps: int = 50) -> dict:
     """Figures of the robots' ``stats.json`` samples (columns t_s, rss_mib, receive_queue, steps_added)."""
     series = [np.array(r["samples"]["rows"], dtype=float) for r in robots]
-    start, end, growth, queue_first, queue_last = [], [], [], [], []
+    start, end, growth, slope, queue_first, queue_last = [], [], [], [], [], []
     for s in series:
         after = s[s[:, 3] >= warmup_steps]
         base = after if len(after) else s
@@ -37,6 +41,8 @@ def summarise(robots: list[dict], warmup_steps: int = 50) -> dict:
         start.append(base[0, 1])
         end.append(base[-1, 1])
         growth.append(np.median(base[-q:, 1]) - np.median(base[:q, 1]))
+        if np.ptp(base[:, 3]) > 0:   # least-squares RSS growth per step, KiB
+            slope.append(1024 * np.polyfit(base[:, 3], base[:, 1], 1)[0])
         queue_first.append(base[:q, 2].mean())
         queue_last.append(base[-q:, 2].mean())
     wall = max(r["wall_s"] for r in robots)
@@ -45,6 +51,7 @@ def summarise(robots: list[dict], warmup_steps: int = 50) -> dict:
             "rss_start_mib": round(float(np.median(start)), 1), "rss_end_mib": round(float(np.median(end)), 1),
             "rss_end_max_mib": round(float(np.max(end)), 1),
             "rss_growth_first_to_last_quarter_mib": round(float(np.median(growth)), 1),
+            "rss_slope_kib_per_step": round(float(np.median(slope)), 3) if slope else None,
             "receive_queue_max": int(max(s[:, 2].max() for s in series)),
             "receive_queue_mean_first_quarter": round(float(np.mean(queue_first)), 1),
             "receive_queue_mean_last_quarter": round(float(np.mean(queue_last)), 1),
@@ -78,19 +85,23 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--iters-per-step", type=int, default=1)
     p.add_argument("--window", type=int, default=30, help="sliding window of each robot (0: the whole log)")
+    p.add_argument("--output", choices=("filter", "lagged", "smoothed"), default="lagged")
+    p.add_argument("--state-every", type=int, default=500, help="steps between state saves")
     p.add_argument("--out", default="soak")
     p.add_argument("--timeout", type=float, default=7200.0)
     a = p.parse_args()
     out = Path(a.out)
     ds = simulate(SimConfig(robots=a.robots, steps=a.steps, seed=0))
     write_dataset(ds, out / "ds")
-    solver = SolverConfig(iters_per_step=a.iters_per_step, window=a.window or None,
-                          output="filter" if a.window else "smoothed")
+    solver = SolverConfig(iters_per_step=a.iters_per_step, window=a.window or None, output=a.output)
     t0 = time.time()
-    run = run_swarm(out / "ds", out / "swarm", solver, ["--settle", "1", "--state-every", "500"], timeout=a.timeout)
+    run = run_swarm(out / "ds", out / "swarm", solver, ["--settle", "1", "--state-every", str(a.state_every)],
+                    timeout=a.timeout)
+    state_bytes = [(out / "swarm" / "state" / r / "state.swst").stat().st_size for r in run.estimate.robots]
     summary = {"robots": a.robots, "steps": a.steps, "iters_per_step": a.iters_per_step, "window": a.window,
-               **summarise(run.robots), "total_s": round(time.time() - t0, 1)}
-    title = (f"{a.robots} robot processes, {a.steps} steps, window {a.window or 'none'}, "
+               "output": a.output, "state_every": a.state_every, **summarise(run.robots),
+               "state_file_bytes_median": int(np.median(state_bytes)), "total_s": round(time.time() - t0, 1)}
+    title = (f"{a.robots} robot processes, {a.steps} steps, window {a.window or 'none'}, {a.output} output, "
              f"{a.iters_per_step} iteration(s) per step")
     plot(run.robots, out / "soak.png", title)
     (out / "soak.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from swarmcal.deploy.node import InProcessTeam
-from swarmcal.deploy.process import read_solver_config, write_solver_config
+from swarmcal.deploy.process import MAX_SAMPLES, Samples, read_solver_config, write_solver_config
 from swarmcal.deploy.swarm import Fault, parse_fault, run_swarm
 from swarmcal.io import write_dataset
 from swarmcal.sim import SimConfig, simulate
@@ -30,6 +30,17 @@ def test_fault_flags_parse():
         with pytest.raises(ValueError, match="--fault"):
             parse_fault(bad)
 
+
+def test_samples_stay_bounded_and_span_the_run():
+    """A robot running for days keeps at most MAX_SAMPLES samples, thinned evenly over the whole run."""
+    s = Samples(start=0.0, period=1.0)
+    for t in np.arange(0.0, 3.0 * MAX_SAMPLES, 0.25):
+        s.take(float(t), queue=3, steps=int(t))
+    times = np.array([r[0] for r in s.rows])
+    assert len(s.rows) < MAX_SAMPLES and s.period == 4.0
+    assert times[0] == 0.0 and times[-1] >= 3.0 * MAX_SAMPLES - s.period
+    assert np.allclose(np.diff(times), s.period)
+    assert all(r[2] == 3 and r[3] == int(r[0]) for r in s.rows)
 
 def every_option_changed() -> SolverConfig:
     """A SolverConfig whose every field differs from the default (a new field must be added here)."""

@@ -37,21 +37,35 @@ def _stepped_team(ds) -> InProcessTeam:
     return team
 
 
+def watch_until(members: Membership, link, want, timeout: float = 5.0) -> bool:
+    """Apply ``link``'s presence events to ``members`` until ``want()`` holds (True) or ``timeout`` s pass."""
+    deadline = time.monotonic() + timeout
+    while True:
+        members.update(link.presence())
+        if want():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+
+
 def _batches_from(sender: RobotNode, receiver: RobotNode) -> list[bytes]:
     return [p for r, p in sender.outgoing(time.time_ns()) if r == receiver.id]
 
 
 def test_membership_events_without_a_fixed_team():
     m = Membership(start=100.0)
-    assert m.peers_finished()                                  # nobody seen: nobody waited for
+    assert m.peers_finished() and m.settled(3.0, now=103.0)   # nobody seen: nobody waited for
     m.update([Presence("alive", "b", False, 100.5)])           # never seen: not a leave
     assert m.left == set() and m.events == []
     m.update([Presence("alive", "b", True, 101.0), Presence("alive", "c", True, 101.5)])
-    assert m.alive == {"b", "c"} and not m.peers_finished()
+    assert m.alive == {"b", "c"} and not m.peers_finished() and not m.settled(0.0)
+    assert m.replaying("b") and not m.replaying("d")
     m.update([Presence("done", "b", True, 102.0), Presence("alive", "c", False, 103.0)])
-    assert m.left == {"c"} and m.peers_finished()
+    assert m.left == {"c"} and m.peers_finished() and not m.replaying("b")
+    assert not m.settled(3.0, now=105.9) and m.settled(3.0, now=106.0)   # settled since the last event
     m.update([Presence("alive", "c", True, 104.0)])
-    assert m.left == set() and not m.peers_finished()
+    assert m.left == set() and not m.peers_finished() and not m.settled(0.0)
     assert [(e["robot"], e["event"], e["t_s"]) for e in m.events] == [
         ("b", "join", 1.0), ("c", "join", 1.5), ("c", "leave", 3.0), ("c", "join", 4.0)]
 
@@ -68,13 +82,7 @@ def test_leave_and_return_cut_and_restore_edges(ds):
     members = Membership(time.time())
 
     def settle(want, timeout=5.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            members.update(a.presence())
-            if want():
-                return True
-            time.sleep(0.02)
-        return False
+        return watch_until(members, a, want, timeout)
 
     with ZenohTransport(a_node.id, listen=[ea]) as a:
         a.watch("alive")

@@ -138,6 +138,7 @@ def test_roster_round_trip_and_pins(keys, tmp_path):
 
 # --- processes: mutual TLS converges as plain TCP ----------------------------------------------
 
+@pytest.mark.timeout(180)   # two 3-process swarms; over a minute on a loaded machine
 def test_three_robots_over_mutual_tls_match_plain_tcp(ds, keys, tmp_path):
     write_dataset(ds, tmp_path / "ds")
     args = ["--team", TEAM, "--rate", "10", "--settle", "4", "--iters-per-step", "10"]
@@ -252,6 +253,41 @@ def test_access_control_refuses_a_member_publishing_under_another_prefix(ds, key
     poisoned.nodes[0].receive(PEER, forged)  # had it arrived, it would have moved the victim
     poisoned.iterate(20)
     assert not np.array_equal(stores(poisoned.nodes[0])["t_WM"], stores(clean.nodes[0])["t_WM"])
+
+
+def test_membership_over_mutual_tls_leave_and_return(ds, keys):
+    """Presence tokens pass the access control: VICTIM sees PEER join, leave (its session closes)
+    and return, and MEMBER's own token; a token MEMBER declares for PEER while PEER is away is refused."""
+    from swarmcal.deploy.process import Membership
+    from test_membership import watch_until
+
+    roster = list(ds.robots)
+    ev = free_endpoint("tls")
+    members = Membership(time.time())
+
+    def settle(want, timeout=10.0) -> bool:
+        return watch_until(members, victim, want, timeout)
+
+    with team_transport(keys, VICTIM, roster, listen=[ev]) as victim:
+        victim.watch("alive")
+        victim.announce("alive")
+        member = zenoh.open(zenoh_config(connect=[ev], tls=robot_tls(keys, MEMBER)))
+        try:
+            tokens = [member.liveliness().declare_token(f"swarmcal/{TEAM}/alive/{MEMBER}")]
+            peer = team_transport(keys, PEER, roster, connect=[ev])
+            peer.announce("alive")
+            assert settle(lambda: members.alive == {PEER, MEMBER}), members.events
+            peer.close()                                          # PEER leaves: its token goes with its session
+            assert settle(lambda: PEER in members.left)
+            tokens.append(member.liveliness().declare_token(f"swarmcal/{TEAM}/alive/{PEER}"))  # forged presence
+            assert not settle(lambda: PEER in members.alive, timeout=1.0)
+            with team_transport(keys, PEER, roster, connect=[ev]) as back:
+                back.announce("alive")
+                assert settle(lambda: PEER in members.alive and not members.left)
+        finally:
+            member.close()
+        assert settle(lambda: MEMBER in members.left)
+    assert [e["event"] for e in members.events if e["robot"] == PEER] == ["join", "leave", "join", "leave"]
 
 
 # --- the node: forged ids, replays, the roster, bit for bit ------------------------------------

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -139,3 +140,25 @@ def test_write_is_atomic_and_fsynced(saved, monkeypatch):
     assert synced == [False, True]          # the file, then its folder
     arrays, meta = S.read_state(folder)
     assert meta["team"]["steps_added"] == node.steps_added and meta["robot"] == node.id
+
+
+def test_a_save_copies_nothing_of_the_state(tmp_path):
+    """A save streams the arrays to the file (a strided one in small pieces): its allocations peak far
+    below the state's size (a copy of it per save stayed in the heap and stepped the RSS up)."""
+    rng = np.random.default_rng(0)
+    arrays = {"dense": rng.normal(size=(2000, 12, 12)),
+              "strided": rng.integers(-1, 9, size=(3, 16, 8192))[:, :, :5000], "flags": rng.random(999) < 0.5}
+    size = sum(a.nbytes for a in arrays.values())
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        S.write_state(tmp_path, arrays, {"robot": "r000"})
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    assert peak < size / 20, (peak, size)
+    back, meta = S.read_state(tmp_path)
+    assert meta == {"robot": "r000"} and back.keys() == arrays.keys()
+    for name, a in arrays.items():
+        np.testing.assert_array_equal(back[name], a)
+    assert (tmp_path / S.STATE_FILE).read_bytes() == S.encode_state(arrays, meta)

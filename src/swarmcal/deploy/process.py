@@ -10,8 +10,10 @@ Membership comes from Zenoh liveliness tokens (``swarmcal/<team>/alive/<id>``): 
 whose token vanishes has its inter-robot edges cut at once (its batches are dropped and
 none are sent to it; the last messages stand, as with a communication failure), and
 restored when it returns. A peer never seen is not waited for. After its replay a robot
-settles for ``settle_seconds``, then stays while a peer that is alive has not finished
-its replay (``swarmcal/<team>/done/<id>``), at most ``linger_seconds`` more.
+settles for ``settle_seconds``, then stays (iterating on news) while a peer that is alive has
+not finished its replay (``swarmcal/<team>/done/<id>``) and for ``settle_seconds`` after the
+last one has, so the team settles together; it gives up on a peer still replaying after
+``linger_seconds`` without a batch from one.
 
 With ``state_dir`` the robot writes its whole state (:mod:`swarmcal.deploy.state`)
 every ``state_every`` steps and at exit, and resumes from it on start: the replay
@@ -21,6 +23,7 @@ message on stderr, set aside, and the robot starts from its log.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -39,6 +42,9 @@ from swarmcal.deploy.node import RobotNode, four_variable_bytes
 from swarmcal.team import SolverConfig
 
 SAMPLE_PERIOD_S = 1.0
+#: a robot keeps at most this many samples (RSS, queue, step) and round times: a long run's
+#: samples are thinned to every other one (and the period doubled), the round times are the last ones
+MAX_SAMPLES = 4096
 #: pause of a settled robot waiting for news from peers still replaying (it iterates only on news)
 LINGER_PERIOD_S = 0.02
 
@@ -112,7 +118,9 @@ class Membership:
     """Who is on the team now, from the peers' ``alive`` and ``done`` tokens.
 
     ``left``: peers seen alive whose token has gone since (their edges are cut);
-    ``events``: joins and leaves, ``{"robot", "event", "t_s", "time"}`` (``t_s`` from ``start``).
+    ``events``: joins and leaves, ``{"robot", "event", "t_s", "time"}`` (``t_s`` from ``start``);
+    ``finished_since``: the time (Unix s) since which every peer alive has ended its replay, None
+    while one has not.
     """
 
     def __init__(self, start: float) -> None:
@@ -121,9 +129,18 @@ class Membership:
         self.left: set[str] = set()
         self.done: set[str] = set()
         self.events: list[dict] = []
+        self.finished_since: float | None = start
 
     def update(self, events) -> None:
         """Apply :class:`~swarmcal.deploy.transport.Presence` events."""
+        events = list(events)
+        self._apply(events)
+        if not self.peers_finished():
+            self.finished_since = None
+        elif self.finished_since is None:
+            self.finished_since = max((ev.time for ev in events), default=time.time())
+
+    def _apply(self, events: list) -> None:
         for ev in events:
             if ev.what == "done":
                 (self.done.add if ev.present else self.done.discard)(ev.robot)
@@ -142,6 +159,14 @@ class Membership:
     def peers_finished(self) -> bool:
         """Whether every peer alive now has ended its replay."""
         return self.alive <= self.done
+
+    def replaying(self, robot: str) -> bool:
+        """Whether ``robot`` is alive and has not ended its replay."""
+        return robot in self.alive and robot not in self.done
+
+    def settled(self, seconds: float, now: float | None = None) -> bool:
+        """Whether every peer alive has ended its replay at least ``seconds`` ago (``now``: Unix s)."""
+        return self.finished_since is not None and (time.time() if now is None else now) >= self.finished_since + seconds
 
 
 def newest_batches(received: list[tuple[str, bytes]]) -> tuple[list[tuple[str, bytes]], int]:
@@ -167,6 +192,25 @@ class Control:
         except (OSError, ValueError, KeyError, TypeError):
             pass  # absent or being written: the last cut stands
         return self.peers
+
+
+class Samples:
+    """The robot's resident set size, receive queue and step every ``period`` s, in bounded memory:
+    past :data:`MAX_SAMPLES` rows every other row is dropped and the period doubled."""
+
+    def __init__(self, start: float, period: float = SAMPLE_PERIOD_S) -> None:
+        self.start, self.period, self.next = start, period, start
+        self.rows: list[list] = []
+
+    def take(self, now: float, queue: int, steps: int) -> None:
+        """Sample now if a sample is due (``now``: monotonic s)."""
+        if now < self.next:
+            return
+        self.rows.append([round(now - self.start, 2), rss_mib(), queue, steps])
+        if len(self.rows) >= MAX_SAMPLES:
+            self.rows = self.rows[::2]
+            self.period *= 2
+        self.next = self.start + self.period * (int((now - self.start) / self.period) + 1)
 
 
 def rss_mib() -> float | None:
@@ -245,9 +289,9 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     control = Control(cfg.control)
     up = False
     cut_at = None  # without --control, the partition lasts partition_seconds from the first drop
-    replay_end = None
-    round_times, samples, superseded_batches, cuts = [], [], 0, []
-    next_sample = start
+    replay_end = news = None
+    round_times, superseded_batches, cuts = collections.deque(maxlen=MAX_SAMPLES), 0, []
+    samples = Samples(start)
     try:
         while not stop["now"]:
             now = time.monotonic()
@@ -262,16 +306,16 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             node.blocked = partitioned | members.left
             replay.advance(now, saver)
             if replay_end is None and replay.finished():
-                replay_end = now
+                replay_end = news = now
                 saver.save()
                 link.announce("done")
             lingering = replay_end is not None and now >= replay_end + cfg.settle_seconds
-            if lingering and (members.peers_finished() or now >= replay_end + cfg.settle_seconds
-                              + cfg.linger_seconds):
+            # stay while a peer is replaying and for settle_seconds after (the team settles together),
+            # giving up after linger_seconds without news from a peer still replaying
+            if lingering and (members.settled(cfg.settle_seconds)
+                              or now >= max(news, replay_end + cfg.settle_seconds) + cfg.linger_seconds):
                 break
-            if now >= next_sample:
-                samples.append([round(now - start, 2), rss_mib(), link.backlog, node.steps_added])
-                next_sample += SAMPLE_PERIOD_S
+            samples.take(now, link.backlog, node.steps_added)
             r0 = time.perf_counter()
             batches, superseded = newest_batches(link.receive())
             superseded_batches += superseded
@@ -281,6 +325,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             for sender, payload in batches:
                 if cut_at is None and sender in partitioned:
                     cut_at = time.monotonic()
+                if replay_end is not None and members.replaying(sender):
+                    news = time.monotonic()
                 node.receive(sender, payload)
             if node.steps_added:
                 node.iterate()
@@ -310,7 +356,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "transport": link.stats.__dict__, "superseded_batches": superseded_batches,
             "replay": replay.report(), "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
-            "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples},
+            "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples.rows,
+                        "period_s": samples.period},
         }
         (cfg.out / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
         link.close()

@@ -7,8 +7,9 @@
   SHA-256 fingerprint); a robot ignores senders that are not on it.
 * :func:`access_control` is a robot's Zenoh ``access_control`` config: default deny; a
   peer whose certificate common name is ``X`` may only put on
-  ``swarmcal/<team>/<me>/from/X`` and only subscribe to its own inbox, so an
-  authenticated robot cannot publish under another robot's prefix.
+  ``swarmcal/<team>/<me>/from/X``, only subscribe to its own inbox and only declare its own
+  presence tokens, so an authenticated robot cannot publish under another robot's prefix nor
+  announce (or withdraw) another robot's presence.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ CRYPTOGRAPHY_MISSING = "making keys needs the 'cryptography' package: pip instal
 CA_DAYS = 3650
 ROBOT_DAYS = 365
 LOOPBACK_HOSTS = ("localhost", "127.0.0.1")
+#: the presence tokens a robot declares, ``swarmcal/<team>/<what>/<id>`` (:mod:`swarmcal.deploy.process`)
+PRESENCE = ("alive", "done")
 
 
 def _crypto():
@@ -176,8 +179,11 @@ def read_roster(path: Path) -> Roster:
 def access_control(team: str, robot_id: str, roster: Iterable[str]) -> dict[str, Any]:
     """Zenoh ``access_control`` of ``robot_id``: default deny; each roster peer, identified by its
     certificate common name, may put only on ``swarmcal/<team>/<robot_id>/from/<its id>``,
-    subscribe only to its own inbox and serve / query estimates."""
+    subscribe only to its own inbox, serve / query estimates, declare only its own presence
+    tokens (``swarmcal/<team>/alive/<its id>``, ``.../done/<its id>``) and watch everyone's."""
     base = f"{KEY_PREFIX}/{team}"
+    presence = [f"{base}/{what}/*" for what in PRESENCE]
+    watch = ["declare_liveliness_subscriber", "liveliness_query"]
 
     def rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
         return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys}
@@ -189,6 +195,9 @@ def access_control(team: str, robot_id: str, roster: Iterable[str]) -> dict[str,
         rule("out-query", "egress", ["query"], [f"{base}/*/estimate"]),
         rule("in-query", "ingress", ["query"], [f"{base}/{robot_id}/estimate"]),
         rule("in-reply", "ingress", ["reply"], [f"{base}/*/estimate"]),
+        rule("out-token", "egress", ["liveliness_token"], [f"{base}/{what}/{robot_id}" for what in PRESENCE]),
+        rule("out-watch", "egress", watch, presence),
+        rule("in-watch", "ingress", watch, presence),
     ]
     subjects, policies = [], []
     for peer in dict.fromkeys(check_robot_id(r) for r in roster):
@@ -196,10 +205,12 @@ def access_control(team: str, robot_id: str, roster: Iterable[str]) -> dict[str,
             continue
         rules += [rule(f"in-put-{peer}", "ingress", ["put"], [f"{base}/{robot_id}/from/{peer}"]),
                   rule(f"in-subscriber-{peer}", "ingress", ["declare_subscriber"], [f"{base}/{peer}/from/*"]),
-                  rule(f"in-queryable-{peer}", "ingress", ["declare_queryable"], [f"{base}/{peer}/estimate"])]
+                  rule(f"in-queryable-{peer}", "ingress", ["declare_queryable"], [f"{base}/{peer}/estimate"]),
+                  rule(f"in-token-{peer}", "ingress", ["liveliness_token"], [f"{base}/{what}/{peer}" for what in PRESENCE])]
         subjects.append({"id": peer, "cert_common_names": [peer]})
         policies.append({"id": f"team-{peer}", "subjects": [peer],
                          "rules": ["out-put", "out-subscriber", "out-queryable", "out-query", "in-query", "in-reply",
-                                   f"in-put-{peer}", f"in-subscriber-{peer}", f"in-queryable-{peer}"]})
+                                   "out-token", "out-watch", "in-watch", f"in-put-{peer}", f"in-subscriber-{peer}",
+                                   f"in-queryable-{peer}", f"in-token-{peer}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

@@ -29,12 +29,13 @@ outside the body; :func:`load_graph` refuses one that does not fit the graph.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import struct
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -55,22 +56,58 @@ class StateError(ValueError):
 
 
 # -- the file ------------------------------------------------------------------------------
-def encode_state(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> bytes:
-    """The bytes of a state file holding ``arrays`` (name -> array) and ``meta`` (JSON-able)."""
-    entries, chunks, offset = [], [], 0
+def _stream(out: BinaryIO, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
+    """Write a state file holding ``arrays`` (name -> array) and ``meta`` (JSON-able) to ``out``.
+
+    The arrays' bytes go to ``out`` straight from the arrays (views; a strided view in pieces of at
+    most :data:`PIECE_BYTES`) and the checksum is taken as they pass, so a save allocates no
+    temporary of the state's size: a robot saving a few-MiB state every K steps keeps a flat
+    resident set (large freed temporaries raise glibc's mmap threshold and stay in the heap).
+    """
+    entries, offset = [], 0
     for name, a in arrays.items():
-        a = np.ascontiguousarray(a)
+        a = np.asarray(a)
         dt = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype
-        a = a.astype(dt, copy=False)
         if dt.str not in DTYPES:
             raise ValueError(f"state array {name!r} has dtype {dt.str}, not one of {sorted(DTYPES)}")
         entries.append({"name": name, "dtype": dt.str, "shape": list(a.shape), "offset": offset})
-        chunks.append(a.tobytes())
         offset += a.nbytes
     header = json.dumps({"meta": dict(meta), "arrays": entries}, separators=(",", ":")).encode()
-    head = _HEAD.pack(MAGIC, FORMAT_VERSION, 0, len(header), offset)
-    data = b"".join([head, header, *chunks])
-    return data + hashlib.sha256(data).digest()
+    digest = hashlib.sha256()
+
+    def put(chunk) -> None:
+        digest.update(chunk)
+        out.write(chunk)
+
+    put(_HEAD.pack(MAGIC, FORMAT_VERSION, 0, len(header), offset))
+    put(header)
+    for e, a in zip(entries, arrays.values()):
+        for piece in _pieces(np.asarray(a).astype(e["dtype"], copy=False)):
+            put(memoryview(piece.reshape(-1).view(np.uint8)))
+    out.write(digest.digest())
+
+
+#: the largest copy :func:`_stream` makes of a strided array (it writes one in pieces)
+PIECE_BYTES = 1 << 16
+
+
+def _pieces(a: np.ndarray):
+    """C-contiguous arrays whose bytes, one after the other, are ``a``'s in C order: ``a`` itself if it
+    is contiguous, else its sub-arrays along the first axis (copied once they are small)."""
+    if a.flags.c_contiguous:
+        yield a
+    elif a.nbytes <= PIECE_BYTES or a.ndim == 1:
+        yield np.ascontiguousarray(a)
+    else:
+        for sub in a:
+            yield from _pieces(sub)
+
+
+def encode_state(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> bytes:
+    """The bytes of a state file holding ``arrays`` (name -> array) and ``meta`` (JSON-able)."""
+    buf = io.BytesIO()
+    _stream(buf, arrays, meta)
+    return buf.getvalue()
 
 
 def decode_state(data: bytes, source: str = "state") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -88,7 +125,7 @@ def decode_state(data: bytes, source: str = "state") -> tuple[dict[str, np.ndarr
         raise bad(f"format version {version}, this swarmcal reads version {FORMAT_VERSION}")
     if len(data) != _HEAD.size + h + b + _DIGEST:
         raise bad(f"truncated or padded ({len(data)} bytes, the header says {_HEAD.size + h + b + _DIGEST})")
-    if hashlib.sha256(data[:-_DIGEST]).digest() != data[-_DIGEST:]:
+    if hashlib.sha256(memoryview(data)[:-_DIGEST]).digest() != data[-_DIGEST:]:
         raise bad("checksum mismatch (corrupt)")
     if h > MAX_HEADER_BYTES:
         raise bad(f"header of {h} bytes")
@@ -122,9 +159,8 @@ def write_state(directory: Path, arrays: Mapping[str, np.ndarray], meta: Mapping
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / STATE_FILE
     tmp = directory / f".{STATE_FILE}.tmp-{os.getpid()}"
-    data = encode_state(arrays, meta)
     with open(tmp, "wb") as f:
-        f.write(data)
+        _stream(f, arrays, meta)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
