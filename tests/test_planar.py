@@ -363,9 +363,9 @@ def test_convergence_check_measures_the_move_in_standard_deviations(group):
         st.values = group.plus(before, scale * rng.normal(size=(n, D)))
         d = group.minus(st.values, before)
         exact = np.einsum("ni,nij,nj->n", d, st.belief_lam, d).max()
-        assert TeamGraph._largest_move(team, before) == pytest.approx(exact, rel=scale)
+        assert TeamGraph.largest_move(team, before) == pytest.approx(exact, rel=scale)
     st.n = 0
-    assert TeamGraph._largest_move(team, before) == 0.0
+    assert TeamGraph.largest_move(team, before) == 0.0
 
 
 def test_write_estimate(tmp_path):

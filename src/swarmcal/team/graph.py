@@ -281,12 +281,13 @@ class TeamGraph:
             before = st.values[: st.n].copy()
             self.graph.iterate(mask)
             done += 1
-            if self._largest_move(before) < tol * tol:
+            if self.largest_move(before) < tol * tol:
                 break
         return done
 
-    def _largest_move(self, before: np.ndarray) -> float:
-        """``max d^T Lambda d`` over the ``T_WB`` beliefs, ``d`` each pose's move from ``before (n, *G)``:
+    def largest_move(self, before: np.ndarray) -> float:
+        """``max d^T Lambda d`` over the ``T_WB`` beliefs (the squared move in standard deviations of
+        :meth:`iterate`'s convergence test), ``d`` each pose's move from ``before (n, *G)``:
         the rotation's log and the translation ``R_0^T (t_1 - t_0)``, :meth:`Group.minus` to first order
         (its error is second order in ``d``, negligible against a tolerance on ``d``)."""
         st, k = self.graph.stores["T_WB"], self.d
