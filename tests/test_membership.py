@@ -70,6 +70,33 @@ def test_membership_events_without_a_fixed_team():
         ("b", "join", 1.0), ("c", "join", 1.5), ("c", "leave", 3.0), ("c", "join", 4.0)]
 
 
+def _records_to(sender: RobotNode, receiver: RobotNode) -> int:
+    from swarmcal.deploy.messages import decode_batch
+
+    return sum(len(decode_batch(p)) for p in _batches_from(sender, receiver))
+
+
+def test_a_returning_peer_is_sent_every_record_again(ds):
+    """A node sends only changed records; for a peer that came back (maybe restarted from an older
+    state, having lost what it got since) ``resend`` makes the next iteration send it all of them."""
+    from swarmcal.team import split_edge_id
+
+    team = _stepped_team(ds)
+    a, b, c = team.nodes
+
+    def edges(peer: RobotNode) -> int:   # a's boundary edges with peer, both directions
+        rb, ob = a.graph.batches["range_bearing"], a.graph.batches["observed_by"]
+        return int((split_edge_id(rb.tag[: rb.n])[2] == peer.i).sum() + (split_edge_id(ob.tag[: ob.n])[1] == peer.i).sum())
+
+    every_b, every_c = edges(b), edges(c)
+    team.iterate(40)                                               # converged: little changes
+    a.iterate()
+    assert _records_to(a, b) < every_b and _records_to(a, c) < every_c
+    a.resend({b.id})
+    a.iterate()
+    assert _records_to(a, b) == every_b and _records_to(a, c) < every_c
+
+
 def test_leave_and_return_cut_and_restore_edges(ds):
     """Over real Zenoh sessions: b's token goes with its session, a cuts b's edges; b returns, they are back."""
     pytest.importorskip("zenoh")

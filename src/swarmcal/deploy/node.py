@@ -498,6 +498,16 @@ class RobotNode:
                                                    output or self.config.output)
         return est
 
+    def resend(self, peers: Collection[str]) -> None:
+        """Forget what was sent to ``peers`` (robots that left and came back, maybe restarted from an
+        older state): the next :meth:`outgoing` sends them every record, not only the changed ones."""
+        gone = [self.robots.index(p) for p in peers if p in self.robots]
+        for (kind, _, _), sent in zip(self._DIRECTIONS, self.sent):
+            _, obs, tgt = split_edge_id(sent.ids)
+            keep = ~np.isin(tgt if kind == MessageKind.F2V else obs, gone)
+            sent.ids, sent.mean, sent.lam, sent.at = sent.ids[keep], sent.mean[keep], sent.lam[keep], sent.at[keep]
+        self._out = None
+
     # -- crash-safe state (:mod:`swarmcal.deploy.state`) -------------------------------------
     def state(self) -> tuple[dict[str, np.ndarray], dict]:
         """``(arrays, meta)``: everything needed to resume this node (:func:`state_file.write_state`):

@@ -9,11 +9,12 @@ before the previous one had its iterations).
 Membership comes from Zenoh liveliness tokens (``swarmcal/<team>/alive/<id>``): a peer
 whose token vanishes has its inter-robot edges cut at once (its batches are dropped and
 none are sent to it; the last messages stand, as with a communication failure), and
-restored when it returns. A peer never seen is not waited for. After its replay a robot
-settles for ``settle_seconds``, then stays (iterating on news) while a peer that is alive has
-not finished its replay (``swarmcal/<team>/done/<id>``) and for ``settle_seconds`` after the
-last one has, so the team settles together; it gives up on a peer still replaying after
-``linger_seconds`` without a batch from one.
+restored when it returns, when it is sent every record at once (it may have restarted
+from a state older than what it had received). A peer never seen is not waited for.
+After its replay a robot settles for ``settle_seconds``, then stays (iterating on news)
+while a peer that is alive has not finished its replay (``swarmcal/<team>/done/<id>``) and
+for ``settle_seconds`` after the last one has, so the team settles together; it gives up
+on a peer still replaying after ``linger_seconds`` without a batch from one.
 
 With ``state_dir`` the robot writes its whole state (:mod:`swarmcal.deploy.state`)
 every ``state_every`` steps and at exit, and resumes from it on start: the replay
@@ -295,7 +296,10 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     try:
         while not stop["now"]:
             now = time.monotonic()
+            away = set(members.left)
             members.update(link.presence())
+            if away - members.left:   # peers back (perhaps restarted from an older state): send them all
+                node.resend(away - members.left)
             if cfg.control is not None:
                 cut = control.cut()
                 if cut != partitioned:
