@@ -35,6 +35,7 @@ import statistics
 import struct
 import threading
 import time
+import zlib
 
 import numpy as np
 
@@ -72,7 +73,8 @@ def protocol(ds, config: SolverConfig, wire, robot: int, warmup: int | None) -> 
     K = config.iters_per_step
     schedule = [([t], K) for t in range(ds.steps + 1)] if warmup is None else \
         [(list(range(ds.steps + 1)), warmup), ([], K)]
-    out: dict = {"iterate_s": [], "iterate_wall_s": [], "rounds": [], "last_bytes": np.zeros(len(nodes))}
+    out: dict = {"iterate_s": [], "iterate_wall_s": [], "rounds": [], "last_bytes": np.zeros(len(nodes)),
+                 "last_zlib": np.zeros(len(nodes))}
     for s, (steps, iters) in enumerate(schedule):
         timed = s == len(schedule) - 1
         for t in steps:
@@ -98,12 +100,21 @@ def protocol(ds, config: SolverConfig, wire, robot: int, warmup: int | None) -> 
                     sent[i] += len(payload)
                     if timed:
                         out["last_bytes"][i] += len(payload)
+                        out["last_zlib"][i] += _zlib_size(payload)
             iterations += 1
         for t in steps:
             for n in nodes:
                 n.step_done(t, iters)
-    out |= {"nodes": nodes, "bytes_protocol": sent / iterations, "bytes_last": out["last_bytes"] / K}
+    out |= {"nodes": nodes, "bytes_protocol": sent / iterations, "bytes_last": out["last_bytes"] / K,
+            "zlib_last": out["last_zlib"] / K}
     return out
+
+
+def _zlib_size(payload: bytes) -> int:
+    """The size of ``payload`` with its body zlib-compressed (level 6; the header stays: 30 + ids bytes
+    in schema 3, 41 + ids in schema 2, whose position is float64)."""
+    head = (30 if payload[4] >= 3 else 41) + payload[6] + payload[7 + payload[6]]
+    return head + len(zlib.compress(payload[head:], 6))
 
 
 def _restamped(payload: bytes) -> bytes:
@@ -197,19 +208,17 @@ def wire_of(a: argparse.Namespace):
                 refresh=a.refresh)
 
 
-#: the wire candidates of ``--candidates``: name -> WireConfig fields
+#: the wire candidates of ``--candidates``: name -> WireConfig fields (zlib is lossless: every run also
+#: reports the bytes its batches would take with their bodies compressed)
 CANDIDATES = {
     "float64, every record (schema 2's records)": dict(encoding="F8", threshold=0.0),
-    "float64 + zlib": dict(encoding="F8", threshold=0.0, compressed=True),
-    "float32 + Cholesky": dict(encoding="F4", threshold=0.0),
-    "float32 + Cholesky + zlib": dict(encoding="F4", threshold=0.0, compressed=True),
+    "float32 + Cholesky, every record": dict(encoding="F4", threshold=0.0),
     "float64, changed > 0.01": dict(encoding="F8", threshold=0.01),
     "float32, changed > 0.003": dict(encoding="F4", threshold=0.003),
-    "float32, changed > 0.01 (default)": dict(encoding="F4", threshold=0.01),
-    "float32, changed > 0.03": dict(encoding="F4", threshold=0.03),
+    "float32, changed > 0.01": dict(encoding="F4", threshold=0.01),
+    "float32, changed > 0.03 (default)": dict(encoding="F4", threshold=0.03),
     "float32, changed > 0.1": dict(encoding="F4", threshold=0.1),
     "float32, changed > 0.01, refresh 100": dict(encoding="F4", threshold=0.01, refresh=100),
-    "float32, changed > 0.01 + zlib": dict(encoding="F4", threshold=0.01, compressed=True),
 }
 
 
@@ -225,13 +234,14 @@ def candidates(ds, config: SolverConfig, robot: int) -> None:
         est = gather([n.estimate() for n in run["nodes"]], ds)
         err = evaluate(est, ds.groundtruth)
         rows.append({"wire": name, "bytes_per_iteration": round(float(run["bytes_last"].mean()), 1),
+                     "bytes_per_iteration_zlib": round(float(run["zlib_last"].mean()), 1),
                      "bytes_per_iteration_protocol": round(float(run["bytes_protocol"].mean()), 1),
                      **{k: round(float(err[k]), 6) for k in ERRORS}, "cpu_s": round(time.process_time() - c0, 1)})
         print(json.dumps(rows[-1]), flush=True)
     base = rows[0]
     for r in rows:
         ratios = "  ".join(f"{k} x{r[k] / base[k]:.4f}" for k in ERRORS)
-        print(f"{r['wire']:40s} {r['bytes_per_iteration']:8.0f} B  {ratios}")
+        print(f"{r['wire']:40s} {r['bytes_per_iteration']:8.0f} B (zlib {r['bytes_per_iteration_zlib']:6.0f})  {ratios}")
     print(json.dumps({"robots": len(ds.robots), "steps": ds.steps, "candidates": rows}))
 
 
@@ -245,7 +255,7 @@ def main() -> None:
                    help="add every step at once, then this many iterations, instead of the protocol")
     p.add_argument("--passes", type=int, default=3, help="passes over the recorded iterations over Zenoh")
     p.add_argument("--encoding", choices=["f4", "f8"], default="f4")
-    p.add_argument("--threshold", type=float, default=0.01)
+    p.add_argument("--threshold", type=float, default=0.03)
     p.add_argument("--refresh", type=int, default=30)
     p.add_argument("--compressed", action="store_true")
     p.add_argument("--candidates", action="store_true", help="bytes and errors of every wire candidate")
@@ -269,6 +279,7 @@ def main() -> None:
            "factors": int(sum(b.n for b in g.batches.values())),
            "bytes_per_iteration": round(float(run["bytes_last"].mean()), 1),
            "bytes_per_iteration_max": round(float(run["bytes_last"].max()), 1),
+           "bytes_per_iteration_zlib": round(float(run["zlib_last"].mean()), 1),
            "bytes_per_iteration_protocol": round(float(run["bytes_protocol"].mean()), 1),
            "received_batches_per_iteration": round(float(np.mean([len(r) for r in run["rounds"]])), 2),
            "protocol_cpu_s": round(protocol_cpu, 1)}

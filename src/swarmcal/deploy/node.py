@@ -91,7 +91,7 @@ class WireConfig:
 
     encoding: Encoding = Encoding.F4
     compressed: bool = False
-    threshold: float = 0.01
+    threshold: float = 0.03
     refresh: int = 30
 
     def __post_init__(self) -> None:
