@@ -43,8 +43,9 @@ per-record Python code, no copy before the vectorised checks); it needs no schem
 generated code on the robots; the version byte lets a later schema change anything after it, and
 a decoder rejects versions it does not know. F4 halves the records: float32 keeps ~7 significant
 digits of the point (3 um at 50 m) and of eta, and a Cholesky factor keeps Lambda positive
-semi-definite through the rounding (the information spans 1e-2 .. 1e7 on the paper's graph, far
-inside float32's range; its entries rounded on their own could come out indefinite).
+semi-definite through the rounding (the boundary messages' eigenvalues span 0.2 .. 3.1e3, with
+condition numbers up to 1.3e3, on the simulator's 16-robot graph: far inside float32's range, but
+a singular Lambda's entries rounded on their own can come out indefinite).
 
 Validation (:func:`decode_batch`): a malformed header or framing (magic, version, kind,
 ids, receiver / sender mismatch, non-finite position, encoding, a body that does not inflate,
