@@ -106,8 +106,24 @@ def protocol(ds, config: SolverConfig, wire, robot: int, warmup: int | None) -> 
             for n in nodes:
                 n.step_done(t, iters)
     out |= {"nodes": nodes, "bytes_protocol": sent / iterations, "bytes_last": out["last_bytes"] / K,
-            "zlib_last": out["last_zlib"] / K}
+            "zlib_last": out["last_zlib"] / K, "lambda": _lambda_range(nodes)}
     return out
+
+
+def _lambda_range(nodes: list[RobotNode]) -> dict:
+    """The dynamic range of the boundary messages' information: eigenvalues of every inter-robot
+    message's Lambda (factor-to-variable at the observers, variable-to-factor at the targets)."""
+    ev = []
+    for n in nodes:
+        for name, slot, kind in (("range_bearing", 1, "f2v"), ("observed_by", 0, "v2f")):
+            b = n.graph.batches[name]
+            lam = getattr(b.edges[slot], f"{kind}_lam")[: b.n]
+            if b.n:
+                ev.append(np.linalg.eigvalsh(lam))
+    ev = np.concatenate(ev)
+    informed = ev[:, 0] > 0
+    return {"lambda_eigenvalue_min": float(ev.min()), "lambda_eigenvalue_max": float(ev.max()),
+            "lambda_condition_max": float((ev[informed, -1] / ev[informed, 0]).max(initial=0.0))}
 
 
 def _zlib_size(payload: bytes) -> int:
@@ -282,6 +298,7 @@ def main() -> None:
            "bytes_per_iteration_zlib": round(float(run["zlib_last"].mean()), 1),
            "bytes_per_iteration_protocol": round(float(run["bytes_protocol"].mean()), 1),
            "received_batches_per_iteration": round(float(np.mean([len(r) for r in run["rounds"]])), 2),
+           **{k: float(f"{v:.3g}") for k, v in run["lambda"].items()},
            "protocol_cpu_s": round(protocol_cpu, 1)}
     print(f"iterate: {out['iterate_ms']:.3f} ms (median over robots, CPU); bytes per iteration "
           f"{out['bytes_per_iteration']:.0f} (last step), {out['bytes_per_iteration_protocol']:.0f} (protocol)")
