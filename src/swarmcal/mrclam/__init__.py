@@ -111,15 +111,19 @@ output), ``poses_lagged``, its estimate when it leaves the window (fixed-lag smo
 ``W``), and ``poses_smoothed``, the whole log smoothed at the end.
 
 Each step gets ``iters_per_step`` iterations, then more until converged: until an iteration
-moves no pose ``T_WB`` by ``converge_tol`` (0.03) of its standard deviation or more, at most
+moves no pose ``T_WB`` by ``converge_tol`` (0.1) of its standard deviation or more, at most
 ``max_iters_per_step`` in all. A fixed count leaves the window short of its fixed point
 where it matters most: when a robot that has seen few landmarks for a while sees them
 again, the whole window must move by tens of cm, which takes many iterations, and its
 oldest steps leave the window (their messages folded into the priors) before they get
 there. On dataset 6 (seed 0) 10 iterations a step left the oldest pose 1.3 cm (median),
 up to 30 cm, from the fixed point of its window, and the fixed-lag ATE 3% above iterating
-to convergence; the convergence test takes 30 iterations a step on average there
-(median 26, 1% of the steps at the cap of 100).
+to convergence. A new step's correction travels back along the window's odometry chain
+by one step per iteration (the largest move of an iteration is at the newest step, then
+at the next older one, and so on), so a correction reaches the oldest step after about
+``window`` iterations. The tolerance was 0.03 (30 iterations a step on average on dataset 6);
+0.1 halves them (14.7 a step) and moves the filter, fixed-lag and smoothed ATE by +0.9%,
++1.7% and +0.2% (``docs/performance.md``, "MR.CLAM against GTSAM fixed-lag").
 """
 
 from swarmcal.mrclam.config import PlanarConfig

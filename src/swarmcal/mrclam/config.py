@@ -67,7 +67,7 @@ class PlanarConfig(SolverConfig):
 
     iters_per_step: int = 10
     max_iters_per_step: int = 100
-    converge_tol: float = 0.03
+    converge_tol: float = 0.1
     robust: RobustKernel = "huber"
     window: int | None = 30
     subsample: float = 1.0

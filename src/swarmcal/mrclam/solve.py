@@ -162,7 +162,8 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
                 local: np.ndarray | None = None) -> NoiseModel:
     """The noise model of ``config.noise``: the paper's, or fitted on a pilot solve (:func:`fit_noise`)
     of the first ``config.fit_seconds`` (of the first ``steps`` steps when given) of the robots
-    ``local`` (default all), on the schedule of :data:`PILOT_MAX_ITERS_PER_STEP`."""
+    ``local`` (default all), on the schedule of :data:`PILOT_MAX_ITERS_PER_STEP`, with the lagged
+    output and the beliefs' covariances (the fit uses neither the smoothed poses nor covariances)."""
     paper = NoiseModel.paper(len(problem.robots), config.subsample)
     if config.range_sigma is not None:
         paper.range_bearing[:, 0] = config.range_sigma
@@ -188,7 +189,9 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     hold = (rng.random(len(groups)) < config.fit_holdout)[member] & ~det.is_robot
     used = replace(problem, detections=det.select(~hold))
     most = PILOT_MAX_ITERS_PER_STEP
-    schedule = config if most is None else replace(config, max_iters_per_step=most)
+    # the fit reads the fixed-lag poses only: no conditionals, the beliefs' covariances
+    schedule = replace(config, output="lagged", covariance="beliefs",
+                       max_iters_per_step=config.max_iters_per_step if most is None else most)
     pilot = solve_problem(used, schedule, paper, steps=pilot_steps, local=local)
     steps_fit = np.arange(pilot_steps)
     tau = correlation_time(used, pilot, steps_fit) if config.fit_correlation else None
