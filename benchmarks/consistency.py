@@ -8,6 +8,8 @@ centralised LM's exact marginals, with the paper's protocol, seed by seed (one J
     .venv/bin/python benchmarks/consistency.py --mrclam /work/shared/data/mrclam/MRCLAM_Dataset6 --exact \
         --out docs/results/consistency/mrclam6.json
     .venv/bin/python benchmarks/consistency.py --mrclam-table docs/results/consistency/mrclam6.json
+    .venv/bin/python benchmarks/consistency.py --nodes --robots 16 --seeds 0-2 --out docs/results/consistency/nodes_n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --nodes-table docs/results/consistency/nodes_n16.jsonl
 
 ``--summary``: a later row of the same (N, seed) replaces an earlier one; seeds 0-99 and seeds from 100
 on (held out: never used while the methods were developed) are summarised apart.
@@ -305,6 +307,21 @@ def summary(paths: list[str]) -> str:
     return "\n".join(out)
 
 
+def nodes_table(path: str) -> str:
+    """The markdown table of ``--nodes`` rows: per seed and method each quantity's mean z^2, the method's
+    and the protocol's CPU seconds per robot, and the protocol's MB received per robot."""
+    lines = ["| seed | covariance | " + " | ".join(QUANTITIES) + " | s per robot | protocol s per robot "
+             "| protocol MB per robot |", "|---" * (len(QUANTITIES) + 5) + "|"]
+    for line in open(path):
+        r = json.loads(line)
+        for m in ("beliefs", "local"):
+            z = " | ".join(f"{r[m]['consistency'][q]['mean_z2']:.2f}" for q in QUANTITIES)
+            sec = f"{r[m]['cost']['seconds_per_robot_mean']:.3f}" if m == "local" else "-"
+            lines.append(f"| {r['seed']} | {m} | {z} | {sec} | {r['protocol_cpu_s_per_robot']:.2f} "
+                         f"| {r['protocol_bytes_per_robot'] / 1e6:.1f} |")
+    return "\n".join(lines)
+
+
 def plot(stats: dict, path: str, title: str) -> None:
     """QQ plot and histogram of the T_WB translation z-scores of each method against N(0, 1)."""
     import matplotlib
@@ -349,6 +366,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--exact", action="store_true", help="--mrclam: also the union graph's exact marginals")
     p.add_argument("--mrclam-settings", type=json.loads, default=None, metavar="JSON",
                    help='--mrclam: PlanarConfig fields changed from the defaults, e.g. \'{"fit_correlation": false}\'')
+    p.add_argument("--nodes-table", metavar="JSONL", help="print the markdown table of --nodes rows")
     p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
     a = p.parse_args(argv)
     if a.variants:
@@ -359,6 +377,9 @@ def main(argv: list[str] | None = None) -> None:
         for s in a.seeds:
             out.write(json.dumps(nodes(a.robots, a.steps, s)) + "\n")
             out.flush()
+        return
+    if a.nodes_table:
+        print(nodes_table(a.nodes_table))
         return
     if a.mrclam_table:
         print(mrclam_table(a.mrclam_table))
