@@ -278,16 +278,26 @@ def _gram(tri: np.ndarray, vk: VarKind) -> np.ndarray:
     return np.einsum("imk,jmk->kij", c, c)
 
 
+def header_prefix(kind: MessageKind, sender: str, receiver: str) -> bytes:
+    """The first bytes of a batch's header (magic, version, kind, ids); ValueError on bad ids."""
+    ids = [check_robot_id(r).encode() for r in (sender, receiver)]
+    return b"".join([_FIXED.pack(MAGIC, SCHEMA_VERSION, MessageKind(kind)), bytes([len(ids[0])]), ids[0],
+                     bytes([len(ids[1])]), ids[1]])
+
+
+def header_rest(iteration: int, position: np.ndarray, encoding: Encoding = Encoding.F4,
+                compressed: bool = False) -> bytes:
+    """The rest of a batch's header after :func:`header_prefix`: stamp, position, encoding byte."""
+    if not 0 <= int(iteration) < 2**64:
+        raise ValueError(f"iteration {iteration} is outside uint64")
+    x, y, z = np.asarray(position, dtype=np.float64).reshape(3)
+    return _STAMP.pack(int(iteration), x, y, z, Encoding(encoding) | (COMPRESSED if compressed else 0))
+
+
 def batch_header(kind: MessageKind, sender: str, receiver: str, iteration: int, position: np.ndarray,
                  encoding: Encoding = Encoding.F4, compressed: bool = False) -> bytes:
     """The header bytes of a batch (everything before the body); ValueError on bad ids or stamp."""
-    ids = [check_robot_id(r).encode() for r in (sender, receiver)]
-    if not 0 <= int(iteration) < 2**64:
-        raise ValueError(f"iteration {iteration} is outside uint64")
-    pos = np.asarray(position, dtype=np.float64).reshape(3)
-    return b"".join([_FIXED.pack(MAGIC, SCHEMA_VERSION, MessageKind(kind)), bytes([len(ids[0])]), ids[0],
-                     bytes([len(ids[1])]), ids[1],
-                     _STAMP.pack(int(iteration), *pos, Encoding(encoding) | (COMPRESSED if compressed else 0))])
+    return header_prefix(kind, sender, receiver) + header_rest(iteration, position, encoding, compressed)
 
 
 def batch_body(sections: Iterable[tuple[VarKind, np.ndarray]], compressed: bool = False) -> bytes:

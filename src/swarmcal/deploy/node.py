@@ -37,8 +37,8 @@ import numpy as np
 
 from swarmcal.deploy import state as state_file
 from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, RawBatch, VarKind, batch_body,
-                                      batch_header, cholesky, cholesky_solve, encode_batch, pack_records, parse_batch,
-                                      unpack_records)
+                                      cholesky, cholesky_solve, encode_batch, header_prefix, header_rest, pack_records,
+                                      parse_batch, unpack_records)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
@@ -226,6 +226,7 @@ class RobotNode:
         self.sent = [Sent(self.team.d), Sent(self.team.d)]
         self._out: tuple[int, list] | None = None   # this iteration's chosen records (iteration, bodies)
         self._tag_index: dict[str, tuple] = {}
+        self._prefix: dict[tuple, bytes] = {}   # the header's first bytes per (kind, receiver)
 
     @property
     def steps_added(self) -> int:
@@ -330,9 +331,12 @@ class RobotNode:
                     chosen.append((kind, self.robots[p[lo]], batch_body([(self.var_kind, rec[lo:hi])],
                                                                         wire.compressed)))
             self._out = (self._stats.iterations, chosen)
-        pos = self.position()
-        return [(peer, batch_header(kind, self.id, peer, stamp, pos, wire.encoding, wire.compressed) + body)
-                for kind, peer, body in self._out[1]]
+        rest = header_rest(stamp, self.position(), wire.encoding, wire.compressed)
+        prefix = self._prefix
+        for kind, peer, _ in self._out[1]:
+            if (kind, peer) not in prefix:
+                prefix[(kind, peer)] = header_prefix(kind, self.id, peer)
+        return [(peer, prefix[(kind, peer)] + rest + body) for kind, peer, body in self._out[1]]
 
     #: received batches waiting to be applied at most (more are applied at once)
     MAX_PENDING = 256
