@@ -2,13 +2,16 @@
 
     python benchmarks/mrclam.py --plot docs/results/mrclam_time_memory.png
     python benchmarks/mrclam.py --smooth
+    python benchmarks/mrclam.py --smooth --noise-from EST/metrics.json --set converge_tol=0.07
 
 Runs ``swarmcal mrclam``'s default solve (window 30, fitted noise) on one whole log and
 prints, for every block of ``--every`` steps, the mean wall time per step (ms), the mean
 GBP iterations per step and the resident set size (MiB, ``/proc/self/statm``) at the
 block's end; then one JSON line with the totals, the first and last quarter's ms/step and
-RSS, and the peak RSS (``getrusage``). ``--plot`` writes step index against ms/step,
-iterations per step and RSS.
+RSS, the peak RSS (``getrusage``), the GBP iterations and the ATE of each output. ``--plot``
+writes step index against ms/step, iterations per step and RSS. ``--noise-from`` takes the
+range-bearing sigmas of a ``swarmcal mrclam`` run's ``metrics.json`` (``noise="given"``: no
+fit), ``--set NAME=VALUE`` sets any ``PlanarConfig`` field (a JSON value).
 """
 
 from __future__ import annotations
@@ -66,9 +69,15 @@ def main() -> None:
     p.add_argument("--every", type=int, default=100, help="steps per printed block (default %(default)s)")
     p.add_argument("--plot", type=Path, help="write the figure here (PNG)")
     p.add_argument("--smooth", action="store_true", help="PlanarConfig(output='smoothed'): keep the conditionals (default: the lagged output, flat memory)")
+    p.add_argument("--noise-from", type=Path, metavar="EST/metrics.json", help="the sigmas of a `swarmcal mrclam` run")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="a PlanarConfig field (JSON value)")
     a = p.parse_args()
     log = read_mrclam(a.dataset, allow_missing_robots=True)
-    res = solve_mrclam(log, PlanarConfig(window=a.window, seed=a.seed, output="smoothed" if a.smooth else "lagged"))
+    fields = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    if a.noise_from:
+        fields |= {"noise": "given", "range_bearing_sigma": json.loads(a.noise_from.read_text())["range_bearing_sigma"]}
+    res = solve_mrclam(log, PlanarConfig(window=a.window, seed=a.seed, output="smoothed" if a.smooth else "lagged",
+                                         **fields))
     s = res.stats
     ms, iters, rss = 1e3 * np.asarray(s["step_time_s"]), np.asarray(s["iterations_per_step"]), np.asarray(s["rss_mib"])
     K = len(ms)
@@ -86,7 +95,9 @@ def main() -> None:
                                                 round(float(ms[-q:].sum() / iters[-q:].sum()), 2)],
         "rss_mib_first_quarter_end": round(float(rss[q - 1]), 1), "rss_mib_last": round(float(rss[-1]), 1),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-        "lagged_T_WB_ate_m": None if res.metrics is None else round(res.metrics["lagged_T_WB_ate_m"], 4),
+        "iterations": s["iterations"], "settings": fields,
+        **{f"{o}T_WB_ate_m": None if res.metrics is None else round(res.metrics.get(f"{o}T_WB_ate_m", float("nan")), 5)
+           for o in ("", "lagged_", "smoothed_")},
     }))
     if a.plot:
         plot(res, a.plot, min(a.every, K))
