@@ -226,6 +226,7 @@ class RobotNode:
         self.sent = [Sent(self.team.d), Sent(self.team.d)]
         self._out: tuple[int, list] | None = None   # this iteration's chosen records (iteration, bodies)
         self._tag_index: dict[str, tuple] = {}
+        self._fingerprint: str | None = None
         self._prefix: dict[tuple, bytes] = {}   # the header's first bytes per (kind, receiver)
 
     @property
@@ -528,10 +529,12 @@ class RobotNode:
         return arrays, meta
 
     def fingerprint(self) -> str:
-        """SHA-256 of what this robot reads (its log and the team), so a state is never resumed on another."""
-        if self.ds is not None:
-            return state_file.dataset_fingerprint(self.ds, self.i)
-        return self.team.fingerprint()
+        """SHA-256 of what this robot reads (its log and the team), so a state is never resumed on another;
+        taken once (every state save names it)."""
+        if self._fingerprint is None:
+            self._fingerprint = (state_file.dataset_fingerprint(self.ds, self.i) if self.ds is not None
+                                 else self.team.fingerprint())
+        return self._fingerprint
 
     def restore(self, arrays: dict[str, np.ndarray], meta: dict, source: str = "state") -> None:
         """Resume from :meth:`state`'s output, all or nothing: :class:`state_file.StateError` if it

@@ -313,5 +313,5 @@ def dataset_fingerprint(dataset, robot: int) -> str:
     mine = dataset.meas_observer == robot
     for a in (dataset.prior[robot], dataset.odometry[robot], dataset.T_BS[robot], dataset.t_BM[robot],
               dataset.meas_t[mine], dataset.meas_target[mine], dataset.meas_z[mine]):
-        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(a, dtype=np.float64))
     return h.hexdigest()
