@@ -61,7 +61,8 @@ def _flags(kind) -> list[str]:
               "--robust": "huber" if d.robust != "huber" else "dcs", "--dropout": "0.2", "--comm-failure": "0.1",
               "--comm-range": "12.5", "--regulariser": "paper", "--damping": "0.25", "--calib-sigma": "0.002",
               "--window": "11", "--marginalisation": "messages", "--output": "lagged", "--backend": "numpy",
-              "--seed": "5", "--dcs-phi": "4", "--huber-k": "2", "--covariance": "beliefs"}
+              "--seed": "5", "--dcs-phi": "4", "--huber-k": "2", "--covariance": "beliefs",
+              "--final-iters": "17", "--final-tol": "0.2"}
     return [x for flag, v in values.items() for x in (flag, v)] + ["--no-calib", "--batch", "40"]
 
 

@@ -91,3 +91,24 @@ def test_calibration_factor_sigma_bias_is_below_a_millimetre():
     assert SolverConfig().calib_sigma == 1e-3
     assert np.abs(soft.poses[..., :3, 3] - hard.poses[..., :3, 3]).max() < 1e-3
     assert np.abs(soft.t_BM - hard.t_BM).max() < 1e-3
+
+
+def test_final_phase_reaches_the_centralised_solution():
+    """After the last step the solve iterates on until its extrapolated remaining move is small: the
+    team's drift, GBP's slowest mode, is then mostly gone, and the test stopped it well before its cap."""
+    from swarmcal.baselines import solve_with
+    from swarmcal.lie import SE3
+
+    ds = simulate(SimConfig(robots=4, steps=10, seed=3))
+    lm = solve_with(ds, "lm", SolverConfig(seed=3)).estimate
+
+    def distance(est):
+        d = SE3.translation(est.poses) - SE3.translation(lm.poses)
+        return float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
+
+    protocol = solve(ds, SolverConfig(seed=3, final_iters=0))
+    default = solve(ds, SolverConfig(seed=3))
+    extra = default.stats["iterations"] - protocol.stats["iterations"]
+    assert 0 < extra < 3000
+    assert distance(default.estimate) < 0.2 * distance(protocol.estimate)
+    assert default.stats["settings"]["final_iters"] == 3000

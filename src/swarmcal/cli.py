@@ -73,6 +73,12 @@ SOLVER_OPTIONS = {
         "... then more until converged (--converge-tol), at most this many in all (0: a fixed count)"))),
     "--converge-tol": ("converge_tol", dict(type=float, metavar="X", help=(
         "converged: no pose moved by X of its standard deviation or more in an iteration"))),
+    "--final-iters": ("final_iters", dict(type=int, metavar="K", help=(
+        "after the last step, iterate on until converged to the centralised fixed point (--final-tol), "
+        "at most K more iterations (0: stop with the last step, the paper's protocol)"))),
+    "--final-tol": ("final_tol", dict(type=float, metavar="X", help=(
+        "converged: the poses' remaining move, extrapolated from the decay of their moves, is below X "
+        "standard deviations"))),
     "--robust": ("robust", dict(choices=["dcs", "huber", "none"], help="robust kernel on range-bearing factors")),
     "--dropout": (("dropout_internal", "dropout_external"), dict(type=float, metavar="P", help=(
         "fraction of messages not updated per iteration"))),

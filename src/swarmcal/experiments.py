@@ -91,7 +91,7 @@ def _table1_task(job: dict) -> list[dict]:
     from swarmcal.baselines import solve_with
 
     ds = simulate(_sim(job, job["robots"], job["steps"]))
-    base = SolverConfig(robust="none", seed=job["seed"], iters_per_step=job["iters"])
+    base = SolverConfig(robust="none", seed=job["seed"], iters_per_step=job["iters"], final_iters=0)
     gt = ds.groundtruth
     runs = {
         "Initial": ds.initial_guess(),
@@ -203,7 +203,7 @@ def comm_failure(opts: Options) -> list[dict]:
 def _final_task(job: dict) -> list[dict]:
     ds = simulate(_sim(job, job["robots"], job["steps"], outlier_fraction=job.get("outliers", 0.0)))
     cfg = SolverConfig(seed=job["seed"], robust=job.get("robust", "dcs"), comm_range=job.get("radius", math.inf),
-                       iters_per_step=job["iters"])
+                       iters_per_step=job["iters"], final_iters=0)
     res = solve(ds, cfg)
     row = {k: job[k] for k in ("outliers", "robust", "radius") if k in job}
     if "radius" in job:

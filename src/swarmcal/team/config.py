@@ -27,6 +27,12 @@ class SolverConfig:
     * ``output``: the trajectory written: "filter" (each step right after its iterations),
       "lagged" (when it leaves the window) or "smoothed" (the whole log at the end; with a window
       each robot keeps the conditional of every step it eliminated, a few hundred bytes a step);
+    * ``final_iters``: after the last step, iterate on (at most this many more iterations) until the
+      remaining move of the poses, extrapolated from the geometric decay of successive blocks' moves,
+      is below ``final_tol`` standard deviations (:func:`~swarmcal.team.solve.converge`). Loopy GBP
+      reaches the fixed point of the centralised solution, but the team-wide drift along the
+      trajectories is its slowest mode (a time constant growing with the square of the log's
+      length); ``0`` stops with the last step's iterations (the paper's protocol);
     * ``batch``: the whole graph at once, ``batch_iterations`` iterations;
     * ``comm_failure`` / ``comm_range``: the communication model (:mod:`swarmcal.team.comm`).
     """
@@ -45,6 +51,8 @@ class SolverConfig:
     comm_failure: float = 0.0
     comm_range: float = float("inf")
     calib_sigma: float = 1e-3
+    final_iters: int = 3000
+    final_tol: float = 0.03
     window: int | None = None
     marginalisation: MarginalMode = "joint"
     output: Output = "smoothed"
@@ -65,14 +73,14 @@ class SolverConfig:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
         if self.window is not None and (type(self.window) is not int or self.window < 2):
             raise ValueError(f"window must be a whole number of steps, at least 2, got {self.window!r}")
-        for name in ("iters_per_step", "max_iters_per_step", "batch_iterations"):
+        for name in ("iters_per_step", "max_iters_per_step", "final_iters", "batch_iterations"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
         for name, top in (("dropout_internal", 1.0), ("dropout_external", 1.0), ("damping", 1.0),
                           ("comm_failure", 1.0 + 1e-12)):
             if not 0.0 <= getattr(self, name) < top:
                 raise ValueError(f"{name} must be in [0, 1{']' if top > 1 else ')'}, got {getattr(self, name)}")
-        for name in ("converge_tol", "calib_sigma", "dcs_phi", "huber_k"):
+        for name in ("converge_tol", "final_tol", "calib_sigma", "dcs_phi", "huber_k"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
 

@@ -192,4 +192,38 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
         rec.done(k, iterate(config.iters_per_step, config.max_iters_per_step, config.converge_tol))
         if on_step is not None:
             on_step(team, k)
+    if steps and config.final_iters:
+        rec.iterations[steps - 1] += converge(team, config.final_iters, config.final_tol,
+                                              lambda n: iterate(n, 0, 0.0))
     return rec.result()
+
+
+#: iterations between two measurements of :func:`converge`'s moves, and the blocks before its first test
+FINAL_BLOCK, FINAL_SETTLE = 50, 4
+
+
+def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], int] | None = None,
+             block: int = FINAL_BLOCK, settle: int = FINAL_SETTLE) -> int:
+    """Iterate ``team`` in blocks of ``block`` iterations, at most ``most``, until the poses' remaining
+    move is below ``tol`` standard deviations; returns the iterations run.
+
+    Near its fixed point GBP converges geometrically, so the moves ``m_j`` of successive blocks (the
+    RMS over the ``T_WB`` beliefs of ``sqrt(d^T Lambda d)``) fall by a ratio ``rho``, and what is left
+    to move is ``m_j rho / (1 - rho)``: the test that a move-per-iteration tolerance cannot make when
+    the slowest mode crawls. The first blocks carry the fast modes' transients, whose ratios are
+    small: the test starts at block ``settle``, with the larger of the last two ratios.
+    ``iterate(n)`` runs ``n`` iterations (default ``team.iterate``)."""
+    iterate = iterate or team.iterate
+    st, done, moves = team.graph.stores["T_WB"], 0, []
+    while done < most:
+        before = st.values[: st.n].copy()
+        done += iterate(min(block, most - done))
+        d = team.group.minus(st.values[: st.n], before)
+        moves.append(float(np.sqrt(np.mean(np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d)))))
+        if moves[-1] == 0.0:
+            break
+        if len(moves) >= settle:
+            rho = max(moves[-1] / moves[-2], moves[-2] / moves[-3])
+            if rho < 1.0 and moves[-1] * rho / (1.0 - rho) < tol:
+                break
+    return done
