@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not
 
 FLAGS = ["--duration", "20", "--window", "5", "--iters-per-step", "3", "--max-iters-per-step", "3", "--noise", "paper",
          "--range-sigma", "0.2", "--bearing-sigma-deg", "3", "--robust", "dcs", "--dropout", "0.1", "--no-calib",
-         "--no-plot", "--quiet"]
+         "--final-iters", "0", "--no-plot", "--quiet"]
 
 
 def test_mrclam_options_take_effect(tmp_path, capsys):

@@ -88,7 +88,7 @@ def synthetic_log(duration: float = 40.0, n_robots: int = 3, seed: int = 0, fov:
 
 
 def _fast(**kw) -> PlanarConfig:
-    base = dict(noise="paper", window=10, iters_per_step=10, dropout_internal=0.0, dropout_external=0.0)
+    base = dict(noise="paper", window=10, iters_per_step=10, dropout_internal=0.0, dropout_external=0.0, final_iters=0)
     base.update(kw)
     return PlanarConfig(**base)
 

@@ -162,8 +162,9 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
                 local: np.ndarray | None = None) -> NoiseModel:
     """The noise model of ``config.noise``: the paper's, or fitted on a pilot solve (:func:`fit_noise`)
     of the first ``config.fit_seconds`` (of the first ``steps`` steps when given) of the robots
-    ``local`` (default all), on the schedule of :data:`PILOT_MAX_ITERS_PER_STEP`, with the lagged
-    output and the beliefs' covariances (the fit uses neither the smoothed poses nor covariances)."""
+    ``local`` (default all), on the schedule of :data:`PILOT_MAX_ITERS_PER_STEP` without final
+    iterations, with the lagged output and the beliefs' covariances (the fit uses neither the
+    smoothed poses nor covariances)."""
     paper = NoiseModel.paper(len(problem.robots), config.subsample)
     if config.range_sigma is not None:
         paper.range_bearing[:, 0] = config.range_sigma
@@ -189,8 +190,8 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     hold = (rng.random(len(groups)) < config.fit_holdout)[member] & ~det.is_robot
     used = replace(problem, detections=det.select(~hold))
     most = PILOT_MAX_ITERS_PER_STEP
-    # the fit reads the fixed-lag poses only: no conditionals, the beliefs' covariances
-    schedule = replace(config, output="lagged", covariance="beliefs",
+    # the fit reads the fixed-lag poses only: no conditionals, the beliefs' covariances, no final iterations
+    schedule = replace(config, output="lagged", covariance="beliefs", final_iters=0,
                        max_iters_per_step=config.max_iters_per_step if most is None else most)
     pilot = solve_problem(used, schedule, paper, steps=pilot_steps, local=local)
     steps_fit = np.arange(pilot_steps)
