@@ -7,8 +7,8 @@ around a loop more than once (Weiss & Freeman, Neural Computation 13(10), 2001: 
 overconfident variances). ``docs/results.md`` (section "Consistency of the marginal
 covariances") has the measurements.
 
-* :func:`local_marginals` ("local", the default): each owner solves its own sub-graph exactly,
-  linearised at the current (converged) values, with the rest of the graph summarised by the
+* :func:`local_marginals` ("local"; what a robot process computes): each owner solves its own
+  sub-graph exactly, linearised at the current (converged) values, with the rest of the graph summarised by the
   GBP messages it already holds: the factor-to-variable messages of other owners' factors
   into its variables, and for its factors' variables owned by others (or mirrored remote
   ones) the messages those variables sent (their belief less this owner's factors, what GBP
@@ -25,6 +25,9 @@ covariances") has the measurements.
   loops through other robots included, and is Rao-Blackwellised per robot (exact within the
   robot, sampled only for what the others add).
 * ``"beliefs"``: the plain GBP beliefs (:meth:`swarmcal.gbp.VariableStore.covariance`).
+
+A windowed solve records the method's covariance of every step before it leaves the graph
+(:class:`swarmcal.team.solve.Recorder`); :func:`team_covariance` fills an estimate at the end.
 """
 
 from __future__ import annotations
