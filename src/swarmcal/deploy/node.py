@@ -113,16 +113,16 @@ class Sent:
         self.mean, self.lam = np.empty((0, d)), np.empty((0, d, d))
 
     def select(self, ids: np.ndarray, x: np.ndarray, eta: np.ndarray, lam: np.ndarray, iteration: int,
-               wire: WireConfig, allowed: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+               wire: WireConfig) -> tuple[np.ndarray, np.ndarray | None]:
         """Which of the messages ``(eta (k, d), lam (k, d, d))`` at points ``x (k, d)`` on edges ``ids (k,)``
-        go out now (``allowed (k,)``: to a peer not blocked), and remember them as sent. A message goes
+        go out now, and remember them as sent. A message goes
         if it was never sent, was sent ``wire.refresh`` iterations ago or more, or moved by more than
         ``wire.threshold``: its mean by that many of its own standard deviations
         (``sqrt(dm^T Lambda dm)``) or its information by that fraction (Frobenius norms). Returns that
         mask ``(k,)`` and the :func:`~swarmcal.deploy.messages.cholesky` factors of ``lam`` (None if not
         computed)."""
         if wire.threshold <= 0:
-            return allowed.copy(), None
+            return np.ones(len(ids), dtype=bool), None
         c = cholesky(lam)
         mean = x + cholesky_solve(c, eta)
         if len(self.ids):
@@ -137,8 +137,7 @@ class Sent:
         flat = (len(ids), self.d * self.d)
         informed = np.linalg.norm((lam - old_lam).reshape(flat), axis=1) / (
             np.linalg.norm(lam.reshape(flat), axis=1) + np.linalg.norm(old_lam.reshape(flat), axis=1) + 1e-300)
-        go = allowed & (~found | (iteration - old_at >= wire.refresh) | (moved > wire.threshold)
-                        | (informed > wire.threshold))
+        go = ~found | (iteration - old_at >= wire.refresh) | (moved > wire.threshold) | (informed > wire.threshold)
         kept = go | found
         order = np.argsort(ids[kept])
         self.ids = ids[kept][order]
@@ -309,17 +308,17 @@ class RobotNode:
 
         With ``wire.threshold > 0`` a record goes out only if its message changed by more than the
         threshold since it was last sent (:class:`Sent`), or was last sent ``wire.refresh``
-        iterations ago; a neighbour with nothing to send gets no batch, a blocked one none either.
+        iterations ago; a neighbour with nothing to send gets no batch. Blocked peers are the
+        caller's to skip (what they missed goes out again within ``wire.refresh`` iterations).
         The choice is made once per iteration: calling again before the next :meth:`iterate` gives
         the same records (with the new ``stamp``)."""
         self._flush()
         wire = self.wire
         if self._out is None or self._out[0] != self._stats.iterations:
-            blocked = np.array([r in self.blocked for r in self.robots])
             chosen = []
             for (kind, name, slot), sent in zip(self._DIRECTIONS, self.sent):
                 ids, peer, x, eta, lam = self._messages(kind, name, slot)
-                go, chol = sent.select(ids, x, eta, lam, self._stats.iterations, wire, ~blocked[peer])
+                go, chol = sent.select(ids, x, eta, lam, self._stats.iterations, wire)
                 order = np.argsort(peer[go], kind="stable")
                 idx = np.flatnonzero(go)[order]
                 if not len(idx):
