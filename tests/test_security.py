@@ -337,14 +337,29 @@ def test_forged_sender_and_replay_are_dropped_bit_for_bit(ds):
         assert_same(stores(a), stores(c))
 
 
+class Deaf(Tap):
+    """A transport that loses everything from ``sender`` on arrival (counted in ``lost``)."""
+
+    def __init__(self, link, sender: str) -> None:
+        super().__init__(link)
+        self.sender, self.lost = sender, 0
+
+    def receive(self) -> list[tuple[str, bytes]]:
+        got = self.link.receive()
+        kept = [(s, p) for s, p in got if s != self.sender]
+        self.lost += len(got) - len(kept)
+        return kept
+
+
 def test_robot_not_on_the_roster_is_ignored(ds):
-    """A victim whose roster leaves MEMBER out ends bit for bit where one cut off from MEMBER does."""
-    cut, rostered = InProcessTeam(ds, CFG), InProcessTeam(ds, CFG)
-    cut.nodes[0].blocked = {MEMBER}
+    """A victim whose roster leaves MEMBER out ends bit for bit where one whose link loses
+    everything MEMBER sends does (it still sends to MEMBER: the roster filters what it applies)."""
+    lossy, rostered = InProcessTeam(ds, CFG), InProcessTeam(ds, CFG)
+    lossy.links[0] = deaf = Deaf(lossy.links[0], MEMBER)
     rostered.nodes[0].roster = frozenset({VICTIM, PEER})
-    cut.run(settle=20)
+    lossy.run(settle=20)
     rostered.run(settle=20)
     assert rostered.nodes[0].stats.unknown_senders > 0
-    assert rostered.nodes[0].stats.unknown_senders == cut.nodes[0].stats.injected_drops
-    for a, b in zip(cut.nodes, rostered.nodes):
+    assert rostered.nodes[0].stats.unknown_senders == deaf.lost
+    for a, b in zip(lossy.nodes, rostered.nodes):
         assert_same(stores(a), stores(b))
