@@ -309,7 +309,8 @@ class RobotNode:
         With ``wire.threshold > 0`` a record goes out only if its message changed by more than the
         threshold since it was last sent (:class:`Sent`), or was last sent ``wire.refresh``
         iterations ago; a neighbour with nothing to send gets no batch. Blocked peers are the
-        caller's to skip (what they missed goes out again within ``wire.refresh`` iterations).
+        caller's to skip (what they missed goes out again within ``wire.refresh`` iterations, or at
+        once after :meth:`resend`).
         The choice is made once per iteration: calling again before the next :meth:`iterate` gives
         the same records (with the new ``stamp``)."""
         self._flush()
