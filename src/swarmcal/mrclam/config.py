@@ -50,7 +50,7 @@ FITTED_SIGMA_CEILING = np.array([0.5, 5.0 * DEG])
 @dataclass
 class PlanarConfig(SolverConfig):
     """Settings of the MR.CLAM solve: a :class:`~swarmcal.team.SolverConfig` (its fields mean what
-    they mean there) with MR.CLAM's defaults (fitted noise, Huber, W = 30, iterate to convergence,
+    they mean there) with MR.CLAM's defaults (fitted noise, Huber, W = 30, local covariances, iterate to convergence,
     the smoothed output) and the model's own settings:
 
     * ``subsample`` (s) step period;
@@ -70,6 +70,9 @@ class PlanarConfig(SolverConfig):
     converge_tol: float = 0.1
     robust: RobustKernel = "huber"
     window: int | None = 30
+    #: each robot's exact local marginals, what a robot process computes: on dataset 6 within 0.07 of
+    #: Perturb-and-MAP's mean z^2 at a fifth of its cost (docs/results.md, "MR.CLAM")
+    covariance: str = "local"
     subsample: float = 1.0
     noise: NoiseMode = "fitted"
     odometry_calibration: bool = False
