@@ -10,7 +10,7 @@ Membership comes from Zenoh liveliness tokens (``swarmcal/<team>/alive/<id>``): 
 whose token vanishes has its inter-robot edges cut at once (its batches are dropped and
 none are sent to it; the last messages stand, as with a communication failure), and
 restored when it returns, when it is sent every record at once (it may have restarted
-from a state older than what it had received). A peer never seen is not waited for.
+from a state older than what it had received; the same when a partition heals). A peer never seen is not waited for.
 After its replay a robot settles for ``settle_seconds``, then stays (iterating on news)
 while a peer that is alive has not finished its replay (``swarmcal/<team>/done/<id>``) and
 for ``settle_seconds`` after the last one has, so the team settles together; it gives up
@@ -296,10 +296,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     try:
         while not stop["now"]:
             now = time.monotonic()
-            away = set(members.left)
             members.update(link.presence())
-            if away - members.left:   # peers back (perhaps restarted from an older state): send them all
-                node.resend(away - members.left)
             if cfg.control is not None:
                 cut = control.cut()
                 if cut != partitioned:
@@ -307,7 +304,10 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                 partitioned = cut
             elif partitioned and cut_at is not None and now >= cut_at + cfg.partition_seconds:
                 partitioned = set()  # the partition heals
-            node.blocked = partitioned | members.left
+            blocked = partitioned | members.left
+            if node.blocked - blocked:   # peers back, or a cut healed: send them every record
+                node.resend(node.blocked - blocked)   # (it may have restarted from an older state)
+            node.blocked = blocked
             replay.advance(now, saver)
             if replay_end is None and replay.finished():
                 replay_end = news = now
