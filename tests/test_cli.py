@@ -17,7 +17,7 @@ def test_simulate_solve_evaluate(tmp_path, capsys):
     ds, est = tmp_path / "ds", tmp_path / "est"
     assert main(["simulate", "--robots", "4", "--steps", "3", "--seed", "2", "--out", str(ds), "--gzip"]) == 0
     assert (ds / "measurements.csv.gz").exists() and (ds / "groundtruth" / "poses.csv.gz").exists()
-    assert main(["solve", str(ds), "--out", str(est), "--iters-per-step", "5", "--quiet"]) == 0
+    assert main(["solve", str(ds), "--out", str(est), "--iters-per-step", "5", "--final-iters", "0", "--quiet"]) == 0
     stats = json.loads((est / "solver.json").read_text())
     assert stats["iterations"] == 4 * 5 and stats["settings"]["robust"] == "dcs"
     assert "sigma_x" in (est / "poses.csv").read_text().splitlines()[0]
