@@ -199,7 +199,7 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
 
 
 #: iterations between two measurements of :func:`converge`'s moves, and the blocks before its first test
-FINAL_BLOCK, FINAL_SETTLE = 50, 4
+FINAL_BLOCK, FINAL_SETTLE = 50, 8
 
 
 def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], int] | None = None,
