@@ -194,7 +194,7 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
             on_step(team, k)
     if steps and config.final_iters:
         rec.iterations[steps - 1] += converge(team, config.final_iters, config.final_tol,
-                                              lambda n: iterate(n, 0, 0.0))
+                                              lambda n: iterate(n, 0, 0.0), progress=progress)
     return rec.result()
 
 
@@ -203,7 +203,7 @@ FINAL_BLOCK, FINAL_SETTLE = 50, 8
 
 
 def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], int] | None = None,
-             block: int = FINAL_BLOCK, settle: int = FINAL_SETTLE) -> int:
+             block: int = FINAL_BLOCK, settle: int = FINAL_SETTLE, progress: Callable | None = None) -> int:
     """Iterate ``team`` in blocks of ``block`` iterations, at most ``most``, until the poses' remaining
     move is below ``tol`` standard deviations; returns the iterations run.
 
@@ -212,10 +212,12 @@ def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], in
     to move is ``m_j rho / (1 - rho)``: the test that a move-per-iteration tolerance cannot make when
     the slowest mode crawls. The first blocks carry the fast modes' transients, whose ratios are
     small: the test starts at block ``settle``, with the larger of the last two ratios.
-    ``iterate(n)`` runs ``n`` iterations (default ``team.iterate``)."""
+    ``iterate(n)`` runs ``n`` iterations (default ``team.iterate``); ``progress(iterable, total, desc)``
+    wraps the blocks (a progress bar that stops where the test does)."""
     iterate = iterate or team.iterate
     st, done, moves = team.graph.stores["T_WB"], 0, []
-    while done < most:
+    blocks = -(-most // block)
+    for _ in (progress or (lambda it, total, desc: it))(range(blocks), blocks, "converging"):
         before = st.values[: st.n].copy()
         done += iterate(min(block, most - done))
         d = team.group.minus(st.values[: st.n], before)
