@@ -265,8 +265,7 @@ class RobotNode:
         self.team.iterate(1, mask=self._mask)
         self._stats.iterations += 1
         if before is not None and len(before) == st.n:
-            d = self.team.group.minus(st.values[: st.n], before)
-            self.last_move = float(np.sqrt(np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d).max(initial=0.0)))
+            self.last_move = float(np.sqrt(self.team.largest_move(before)))
 
     def step_finished(self, iterations: int) -> bool:
         """Whether the current step has had its ``iterations``: at least ``iters_per_step``, then until

@@ -286,19 +286,23 @@ class TeamGraph:
         return done
 
     def largest_move(self, before: np.ndarray) -> float:
-        """``max d^T Lambda d`` over the ``T_WB`` beliefs (the squared move in standard deviations of
-        :meth:`iterate`'s convergence test), ``d`` each pose's move from ``before (n, *G)``:
+        """``max d^T Lambda d`` of :meth:`moves` (the squared move in standard deviations of
+        :meth:`iterate`'s convergence test)."""
+        return float(TeamGraph.moves(self, before).max(initial=0.0))
+
+    def moves(self, before: np.ndarray) -> np.ndarray:
+        """``d^T Lambda d`` ``(n,)`` over the ``T_WB`` beliefs, ``d`` each pose's move from ``before (n, *G)``:
         the rotation's log and the translation ``R_0^T (t_1 - t_0)``, :meth:`Group.minus` to first order
         (its error is second order in ``d``, negligible against a tolerance on ``d``)."""
         st, k = self.graph.stores["T_WB"], self.d
         n = st.n
         if not n:
-            return 0.0
+            return np.zeros(0)
         X = st.values[:n]
         d = np.empty((n, self.group.tangent_dim))
         np.matmul((X[:, :k, k] - before[:, :k, k])[:, None, :], before[:, :k, :k], out=d[:, None, :k])
         d[:, k:] = self.group.rotation_group.minus(X[:, :k, :k], before[:, :k, :k]).reshape(n, -1)
-        return float(np.max(np.einsum("ni,ni->n", d, np.matmul(st.belief_lam[:n], d[..., None])[..., 0])))
+        return np.einsum("ni,ni->n", d, np.matmul(st.belief_lam[:n], d[..., None])[..., 0])
 
     # -- queries --------------------------------------------------------------------------
     def T_WB(self, k: int) -> np.ndarray:

@@ -158,6 +158,10 @@ class Recorder:
                    covariance_s=self.covariance_s)
 
 
+def _no_progress(iterable, total: int, desc: str):
+    return iterable
+
+
 def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | None = None,
         desc: str = "solving", on_step: Callable[[TeamGraph, int], None] | None = None,
         on_iteration: Callable[[TeamGraph, int], None] | None = None) -> Run:
@@ -186,7 +190,7 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
         for k in range(steps):
             rec.done(k, n if k == steps - 1 else 0)
         return rec.result()
-    wrap = progress or (lambda it, total, desc: it)
+    wrap = progress or _no_progress
     for k in wrap(range(steps), steps, desc):
         rec.enter(k)
         rec.done(k, iterate(config.iters_per_step, config.max_iters_per_step, config.converge_tol))
@@ -194,7 +198,7 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
             on_step(team, k)
     if steps and config.final_iters:
         rec.iterations[steps - 1] += converge(team, config.final_iters, config.final_tol,
-                                              lambda n: iterate(n, 0, 0.0), progress=progress)
+                                              lambda n: iterate(n, 0, 0.0), progress=wrap)
     return rec.result()
 
 
@@ -217,11 +221,10 @@ def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], in
     iterate = iterate or team.iterate
     st, done, moves = team.graph.stores["T_WB"], 0, []
     blocks = -(-most // block)
-    for _ in (progress or (lambda it, total, desc: it))(range(blocks), blocks, "converging"):
+    for _ in (progress or _no_progress)(range(blocks), blocks, "converging"):
         before = st.values[: st.n].copy()
         done += iterate(min(block, most - done))
-        d = team.group.minus(st.values[: st.n], before)
-        moves.append(float(np.sqrt(np.mean(np.einsum("ni,nij,nj->n", d, st.belief_lam[: st.n], d)))))
+        moves.append(float(np.sqrt(np.mean(team.moves(before)))))
         if moves[-1] == 0.0:
             break
         if len(moves) >= settle:
