@@ -15,6 +15,7 @@ from swarmcal.evaluation import evaluate
 from swarmcal.io import write_dataset
 from swarmcal.deploy.messages import EdgeRecords, Encoding, MessageKind, VarKind, decode_batch, encode_batch
 from swarmcal.team import SolverConfig, solve
+from swarmcal.team.solve import FINAL_BLOCK, FINAL_SETTLE
 from swarmcal.sim import SimConfig, simulate
 
 pytest.importorskip("zenoh")
@@ -61,6 +62,27 @@ def test_nodes_over_bytes_equal_the_union_graph(ds, in_process):
     default.run(settle=150)
     sent = [sum(n.stats.bytes_received for n in team.nodes) for team in (full_team, default)]
     assert sent[1] < sent[0] / 4
+
+
+def test_final_phase_brings_the_nodes_to_the_in_process_solve(ds):
+    """Every node iterating on after its replay until the block test on its own poses passes
+    (``FinalPhase``, the robot process's rule), the team iterating until the last is done, ends at the
+    in-process solve with its final phase (``converge``), from which the replay alone is far; a node
+    stops at ``final_iters`` if the test has not passed by then."""
+    cfg = SolverConfig(iters_per_step=10)   # final_iters 3000, final_tol 0.03: the defaults
+    ref = positions(solve(ds, cfg).estimate)
+
+    def rms(est) -> float:
+        return float(np.sqrt(np.mean(np.sum((positions(est) - ref) ** 2, axis=-1))))
+
+    team = InProcessTeam(ds, cfg)
+    assert rms(team.run(final=True)) < 1e-6 and rms(InProcessTeam(ds, cfg).run()) > 1e-3
+    assert all(f.stopped == "converged" and FINAL_BLOCK * FINAL_SETTLE <= f.iterations < cfg.final_iters
+               for f in team.finals)
+    assert all(len(f.report()["block_moves"]) == f.iterations // FINAL_BLOCK for f in team.finals)
+    short = InProcessTeam(ds, SolverConfig(iters_per_step=10, final_iters=120))
+    short.run(final=True)
+    assert [(f.iterations, f.stopped, len(f.test.moves)) for f in short.finals] == [(120, "final_iters", 3)] * 4
 
 
 def _warm(ds, wire=None, iterations=5) -> InProcessTeam:

@@ -15,6 +15,7 @@ from swarmcal.deploy.swarm import Fault, parse_fault, run_swarm
 from swarmcal.io import write_dataset
 from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig
+from swarmcal.team.solve import FINAL_BLOCK
 
 #: another valid value of every string option of SolverConfig
 OTHER_CHOICE = {"robust": "huber", "regulariser": "paper", "marginalisation": "messages", "output": "filter",
@@ -98,6 +99,12 @@ def test_every_solver_option_reaches_the_robot(tiny, tmp_path):
             assert stats["solver"][f.name] == getattr(cfg, f.name), f.name
     assert sum(s["comm_failures"] for s in run.robots) > 0
     assert all(s["records_applied"] > 0 for s in run.robots)
+    for stats in run.robots:   # the final iterations after the replay (final_iters, final_tol) ran there
+        final = stats["final"]
+        assert (final["most"], final["tol"]) == (cfg.final_iters, cfg.final_tol)
+        assert final["stopped"] in ("converged", "still", "final_iters") and 0 < final["iterations"] <= cfg.final_iters
+        assert len(final["block_moves"]) == -(-final["iterations"] // FINAL_BLOCK)
+        assert stats["iterations"] >= final["iterations"] and stats["done_s"] <= stats["wall_s"]
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +119,7 @@ def test_kill_partition_and_leave_are_applied(team4, tmp_path):
     ds, path = team4
     r0, r1, r2, r3 = ds.robots
     faults = [parse_fault(f) for f in (f"kill:{r1}@1.5+1", f"partition:{r0},{r2}@0.5+2", f"leave:{r3}@2")]
-    cfg = SolverConfig(iters_per_step=10)
+    cfg = SolverConfig(iters_per_step=10, final_iters=0)   # the paper's protocol: done with the replay
     run = run_swarm(path, tmp_path / "out", cfg, ["--rate", "4", "--settle", "4", "--state-every", "1"], faults,
                     timeout=120)
     assert [s["fault"] for s in run.down[r1]] == ["kill"] and run.down[r1][0]["to_s"] >= 2.5

@@ -141,7 +141,7 @@ def test_roster_round_trip_and_pins(keys, tmp_path):
 @pytest.mark.timeout(180)   # two 3-process swarms; over a minute on a loaded machine
 def test_three_robots_over_mutual_tls_match_plain_tcp(ds, keys, tmp_path):
     write_dataset(ds, tmp_path / "ds")
-    args = ["--team", TEAM, "--rate", "10", "--settle", "4", "--iters-per-step", "10"]
+    args = ["--team", TEAM, "--rate", "10", "--settle", "4", "--iters-per-step", "10", "--final-iters", "0"]
     plain, _ = launch_swarm(tmp_path / "ds", tmp_path / "tcp", args, timeout=60, team=TEAM)
     tls, stats = launch_swarm(tmp_path / "ds", tmp_path / "tls", args, timeout=60, tls_dir=keys, team=TEAM)
     roster = read_roster(tmp_path / "tls" / "roster.json")

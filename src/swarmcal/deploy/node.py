@@ -43,6 +43,7 @@ from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
 from swarmcal.team import CommunicationModel, Recorder, Run, SolverConfig, Team, TeamGraph, split_edge_id
+from swarmcal.team.solve import FINAL_BLOCK, BlockTest
 from swarmcal.marginals import team_covariance
 
 
@@ -568,6 +569,42 @@ class RobotNode:
         state_file.apply(plan)
 
 
+class FinalPhase:
+    """A node's final iterations after its replay, the distributed ``SolverConfig.final_iters``: its
+    own iterations in blocks of :data:`~swarmcal.team.solve.FINAL_BLOCK`, :class:`~swarmcal.team.solve.BlockTest`
+    on its own poses with ``config.final_tol``, at most ``config.final_iters`` iterations. The node keeps
+    iterating after it (its peers may still be converging); :meth:`finished` only says when it is done.
+    ``stopped``: why ("converged", "still", "final_iters"), None while it goes on."""
+
+    def __init__(self, node: RobotNode) -> None:
+        self.node, self.most = node, node.config.final_iters
+        self.start = node.stats.iterations
+        self.test = BlockTest(node.team, node.config.final_tol)
+        self.stopped: str | None = None if self.most else "final_iters"
+        self._ran = 0
+
+    @property
+    def iterations(self) -> int:
+        """The node's iterations in the phase (since it began, until it stopped)."""
+        return self._ran if self.stopped is not None else self.node.stats.iterations - self.start
+
+    def finished(self) -> bool:
+        """Whether the phase is over (tests the block that has just ended, if one has)."""
+        if self.stopped is None:
+            n = self.iterations
+            if n >= min(self.most, (len(self.test.moves) + 1) * FINAL_BLOCK):
+                self.stopped = self.test.block_done()
+            if self.stopped is None and n >= self.most:
+                self.stopped = "final_iters"
+            self._ran = n
+        return self.stopped is not None
+
+    def report(self) -> dict:
+        """For ``stats.json``: the phase's iterations, why it stopped, the blocks' moves (standard deviations)."""
+        return {"iterations": self.iterations, "stopped": self.stopped, "most": self.most,
+                "tol": self.node.config.final_tol, "block_moves": [float(f"{m:.4g}") for m in self.test.moves]}
+
+
 def four_variable_bytes(node: RobotNode, stamp: int = 0) -> int:
     """Bytes per iteration this node would send with the four-variable factor (Fig. 4 left).
 
@@ -616,8 +653,10 @@ class InProcessTeam:
                 for receiver, payload in node.outgoing(stamp):
                     link.send(receiver, payload)
 
-    def run(self, settle: int = 0) -> Estimate:
-        """Incremental solve of the whole log, then ``settle`` more iterations; the team's estimate."""
+    def run(self, settle: int = 0, final: bool = False) -> Estimate:
+        """Incremental solve of the whole log, then with ``final`` every node's :class:`FinalPhase`
+        (all iterate until the last is done: :attr:`finals`), then ``settle`` more iterations; the
+        team's estimate."""
         k = self.nodes[0].config.iters_per_step
         for t in range(self.ds.steps + 1):
             for node in self.nodes:
@@ -625,6 +664,9 @@ class InProcessTeam:
             self.iterate(k)
             for node in self.nodes:
                 node.step_done(t, k)
+        self.finals = [FinalPhase(node) for node in self.nodes] if final else []
+        while not all([f.finished() for f in self.finals]):
+            self.iterate()
         self.iterate(settle)
         return gather([n.estimate() for n in self.nodes], self.ds)
 

@@ -11,10 +11,12 @@ whose token vanishes has its inter-robot edges cut at once (its batches are drop
 none are sent to it; the last messages stand, as with a communication failure), and
 restored when it returns, when it is sent every record at once (it may have restarted
 from a state older than what it had received; the same when a partition heals). A peer never seen is not waited for.
-After its replay a robot settles for ``settle_seconds``, then stays (iterating on news)
-while a peer that is alive has not finished its replay (``swarmcal/<team>/done/<id>``) and
-for ``settle_seconds`` after the last one has, so the team settles together; it gives up
-on a peer still replaying after ``linger_seconds`` without a batch from one.
+After its replay a robot iterates on (:class:`~swarmcal.deploy.node.FinalPhase`: blocks of
+its own iterations until the remaining move of its own poses is below ``SolverConfig.final_tol``,
+at most ``final_iters``), then it is done (``swarmcal/<team>/done/<id>``). It keeps iterating
+while a peer that is alive is not done, and for ``settle_seconds`` after the last one is (then
+only on news), so the team settles together; it gives up on a peer not done after
+``linger_seconds`` without a batch from one.
 
 With ``state_dir`` the robot writes its whole state (:mod:`swarmcal.deploy.state`)
 every ``state_every`` steps and at exit, and resumes from it on start: the replay
@@ -38,7 +40,7 @@ import numpy as np
 
 from swarmcal.deploy import source as source_io
 from swarmcal.deploy import state as state_file
-from swarmcal.deploy.node import RobotNode, four_variable_bytes
+from swarmcal.deploy.node import FinalPhase, RobotNode, four_variable_bytes
 
 from swarmcal.team import SolverConfig
 
@@ -46,7 +48,7 @@ SAMPLE_PERIOD_S = 1.0
 #: a robot keeps at most this many samples (RSS, queue, step) and round times: a long run's
 #: samples are thinned to every other one (and the period doubled), the round times are the last ones
 MAX_SAMPLES = 4096
-#: pause of a settled robot waiting for news from peers still replaying (it iterates only on news)
+#: pause of a settled robot, every peer done, waiting for late news (it iterates only on news)
 LINGER_PERIOD_S = 0.02
 
 
@@ -120,8 +122,8 @@ class Membership:
 
     ``left``: peers seen alive whose token has gone since (their edges are cut);
     ``events``: joins and leaves, ``{"robot", "event", "t_s", "time"}`` (``t_s`` from ``start``);
-    ``finished_since``: the time (Unix s) since which every peer alive has ended its replay, None
-    while one has not.
+    ``finished_since``: the time (Unix s) since which every peer alive is done (its replay and its final
+    iterations over), None while one is not.
     """
 
     def __init__(self, start: float) -> None:
@@ -158,15 +160,15 @@ class Membership:
                                 "t_s": round(ev.time - self.start, 3), "time": ev.time})
 
     def peers_finished(self) -> bool:
-        """Whether every peer alive now has ended its replay."""
+        """Whether every peer alive now is done."""
         return self.alive <= self.done
 
     def replaying(self, robot: str) -> bool:
-        """Whether ``robot`` is alive and has not ended its replay."""
+        """Whether ``robot`` is alive and not done (replaying or in its final iterations)."""
         return robot in self.alive and robot not in self.done
 
     def settled(self, seconds: float, now: float | None = None) -> bool:
-        """Whether every peer alive has ended its replay at least ``seconds`` ago (``now``: Unix s)."""
+        """Whether every peer alive has been done for ``seconds`` at least (``now``: Unix s)."""
         return self.finished_since is not None and (time.time() if now is None else now) >= self.finished_since + seconds
 
 
@@ -290,7 +292,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     control = Control(cfg.control)
     up = False
     cut_at = None  # without --control, the partition lasts partition_seconds from the first drop
-    replay_end = news = None
+    replay_end = done_at = news = final = None
     round_times, superseded_batches, cuts = collections.deque(maxlen=MAX_SAMPLES), 0, []
     samples = Samples(start)
     try:
@@ -310,26 +312,31 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             node.blocked = blocked
             replay.advance(now, saver)
             if replay_end is None and replay.finished():
-                replay_end = news = now
+                replay_end = now
                 saver.save()
+                final = FinalPhase(node)
+            if done_at is None and final is not None and final.finished():
+                done_at = news = now   # converged (or out of final iterations): done
                 link.announce("done")
-            lingering = replay_end is not None and now >= replay_end + cfg.settle_seconds
-            # stay while a peer is replaying and for settle_seconds after (the team settles together),
-            # giving up after linger_seconds without news from a peer still replaying
+            lingering = done_at is not None and now >= done_at + cfg.settle_seconds
+            # stay while a peer is replaying or converging and for settle_seconds after (the team
+            # settles together), giving up after linger_seconds without news from a peer not done
             if lingering and (members.settled(cfg.settle_seconds)
-                              or now >= max(news, replay_end + cfg.settle_seconds) + cfg.linger_seconds):
+                              or now >= max(news, done_at + cfg.settle_seconds) + cfg.linger_seconds):
                 break
             samples.take(now, link.backlog, node.steps_added)
             r0 = time.perf_counter()
             batches, superseded = newest_batches(link.receive())
             superseded_batches += superseded
-            if lingering and not batches:  # settled: answer peers that are still replaying, no more
+            # settled with every peer done: answer late batches, no more. While a peer is not done
+            # keep iterating: a robot that stops freezes its side of the messages, slowing the others
+            if lingering and not batches and members.peers_finished():
                 time.sleep(LINGER_PERIOD_S)
                 continue
             for sender, payload in batches:
                 if cut_at is None and sender in partitioned:
                     cut_at = time.monotonic()
-                if replay_end is not None and members.replaying(sender):
+                if done_at is not None and members.replaying(sender):
                     news = time.monotonic()
                 node.receive(sender, payload)
             if node.steps_added:
@@ -358,7 +365,9 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "bytes_per_iteration_restructured": node.stats.bytes_sent / max(node.stats.iterations, 1),
             "bytes_per_iteration_four_variable": four_variable_bytes(node),
             "transport": link.stats.__dict__, "superseded_batches": superseded_batches,
-            "replay": replay.report(), "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
+            "replay": replay.report(), "final": final.report() if final is not None else None,
+            "done_s": None if done_at is None else round(done_at - start, 3),
+            "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
             "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples.rows,
                         "period_s": samples.period},

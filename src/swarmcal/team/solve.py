@@ -80,7 +80,7 @@ class Recorder:
         method = config.covariance if covariance is None else covariance
         self.method = method if config.window is not None or config.output == "filter" else "beliefs"
         self.covariance_s = 0.0
-        self._memo: tuple = (None, None)
+        self._memo: tuple = (None, set(), None)
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
         self.filter, self.lagged = np.full((n, steps) + shape, np.nan), np.full((n, steps) + shape, np.nan)
         self.filter_cov, self.lagged_cov = np.full((n, steps, D, D), np.nan), np.full((n, steps, D, D), np.nan)
@@ -94,21 +94,26 @@ class Recorder:
         poses[:, k] = team.T_WB(k)
         st = team.graph.stores["T_WB"]
         rows = team.wb[team.mine, k]
-        method = self._method_covariance() if self.method != "beliefs" else None
+        method = self._method_covariance(k) if self.method != "beliefs" else None
         cov[:, k] = spd_inverse(st.belief_lam[rows], jitter=1e-12) if method is None else method[rows]
 
-    def _method_covariance(self) -> np.ndarray | None:
-        """``T_WB`` covariances ``(n_store, dof, dof)`` of the graph now by :attr:`method` (None where its
-        system is singular: the beliefs are recorded), once per graph state (a step's filter record and
-        the oldest step's leaving record share one)."""
+    def _method_covariance(self, k: int) -> np.ndarray | None:
+        """``T_WB`` covariances ``(n_store, dof, dof)`` of the graph now by :attr:`method`, valid at least
+        for step ``k``'s rows (None where its system is singular: the beliefs are recorded). Once per graph
+        state, for the steps recorded in it: ``k``, the newest (its filter record) and the oldest (its
+        leaving record, at the next step); asked for another step in the same state (the window's at
+        the end), for every step in the window."""
         team = self.team
         key = (team.graph.iterations, team.steps_added, team.oldest)
-        if self._memo[0] != key:
+        if self._memo[0] != key or k not in self._memo[1]:
             t0 = time.process_time()
-            res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed)
-            self._memo = (key, None if res is None else res.cov["T_WB"])
+            steps = ({k, team.oldest, team.steps_added - 1} if self._memo[0] != key
+                     else set(range(team.oldest, team.steps_added)) | {k})
+            rows = {"T_WB": team.wb[team.mine][:, sorted(steps)].ravel()}
+            res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
+            self._memo = (key, steps, None if res is None else res.cov["T_WB"])
             self.covariance_s += time.process_time() - t0
-        return self._memo[1]
+        return self._memo[2]
 
     def enter(self, k: int) -> None:
         """Step ``k`` enters: with a window of ``W`` steps, step ``k - W`` leaves first."""
@@ -206,29 +211,53 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
 FINAL_BLOCK, FINAL_SETTLE = 50, 8
 
 
+class BlockTest:
+    """:func:`converge`'s stopping test, one block at a time: call :meth:`block_done` after each block
+    of iterations of ``team``; it measures the block's move of the ``T_WB`` beliefs (the RMS of
+    ``sqrt(d^T Lambda d)``, :meth:`~swarmcal.team.graph.TeamGraph.moves`, over the poses the team
+    holds: all of them in-process, one robot's in a robot node) and says whether to stop.
+
+    Near its fixed point GBP converges geometrically, so the moves ``m_j`` of successive blocks fall
+    by a ratio ``rho``, and what is left to move is ``m_j rho / (1 - rho)``: the test that a
+    move-per-iteration tolerance cannot make when the slowest mode crawls. The first blocks carry the
+    fast modes' transients, whose ratios are small: the test starts at block ``settle`` (at least 3),
+    with the larger of the last two ratios. ``moves``: the blocks' moves so far."""
+
+    def __init__(self, team: TeamGraph, tol: float, settle: int = FINAL_SETTLE) -> None:
+        self.team, self.tol, self.settle = team, tol, settle
+        self.moves: list[float] = []
+        self._before = self._poses()
+
+    def _poses(self) -> np.ndarray:
+        st = self.team.graph.stores["T_WB"]
+        return st.values[: st.n].copy()
+
+    def block_done(self) -> str | None:
+        """A block has run: why to stop now ("converged": the remaining move is below ``tol``;
+        "still": nothing moved), or None to go on."""
+        m = self.moves
+        m.append(float(np.sqrt(np.mean(self.team.moves(self._before)))))
+        self._before = self._poses()
+        if m[-1] == 0.0:
+            return "still"
+        if len(m) >= self.settle:
+            rho = max(m[-1] / m[-2], m[-2] / m[-3])
+            if rho < 1.0 and m[-1] * rho / (1.0 - rho) < self.tol:
+                return "converged"
+        return None
+
+
 def converge(team: TeamGraph, most: int, tol: float, iterate: Callable[[int], int] | None = None,
              block: int = FINAL_BLOCK, settle: int = FINAL_SETTLE, progress: Callable | None = None) -> int:
     """Iterate ``team`` in blocks of ``block`` iterations, at most ``most``, until the poses' remaining
-    move is below ``tol`` standard deviations; returns the iterations run.
-
-    Near its fixed point GBP converges geometrically, so the moves ``m_j`` of successive blocks (the
-    RMS over the ``T_WB`` beliefs of ``sqrt(d^T Lambda d)``) fall by a ratio ``rho``, and what is left
-    to move is ``m_j rho / (1 - rho)``: the test that a move-per-iteration tolerance cannot make when
-    the slowest mode crawls. The first blocks carry the fast modes' transients, whose ratios are
-    small: the test starts at block ``settle``, with the larger of the last two ratios.
+    move is below ``tol`` standard deviations (:class:`BlockTest`); returns the iterations run.
     ``iterate(n)`` runs ``n`` iterations (default ``team.iterate``); ``progress(iterable, total, desc)``
     wraps the blocks (a progress bar that stops where the test does)."""
     iterate = iterate or team.iterate
-    st, done, moves = team.graph.stores["T_WB"], 0, []
+    test, done = BlockTest(team, tol, settle), 0
     blocks = -(-most // block)
     for _ in (progress or _no_progress)(range(blocks), blocks, "converging"):
-        before = st.values[: st.n].copy()
         done += iterate(min(block, most - done))
-        moves.append(float(np.sqrt(np.mean(team.moves(before)))))
-        if moves[-1] == 0.0:
+        if test.block_done() is not None:
             break
-        if len(moves) >= settle:
-            rho = max(moves[-1] / moves[-2], moves[-2] / moves[-3])
-            if rho < 1.0 and moves[-1] * rho / (1.0 - rho) < tol:
-                break
     return done
