@@ -251,10 +251,12 @@ def _jittered(H: sp.csr_matrix) -> sp.csc_matrix:
 
 
 def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust: bool = True,
-                    merged: bool = False) -> Marginals:
+                    merged: bool = False, rows: dict[str, np.ndarray] | None = None) -> Marginals:
     """Exact local marginals (see the module docstring) of the variables of ``stores`` (default: all),
     each owner solving its own system of :func:`local_system` (``merged``: the whole graph as one
     owner's, i.e. the exact marginals of the union graph at the current values, a reference).
+    ``rows``: only these variables ``(k,)`` of the stores it names (the others' blocks stay zero;
+    the solves cost in proportion to the columns asked for).
 
     Returns covariances of the tangent steps at the current values: exact for a single owner's graph
     (linear-Gaussian factors); with several owners, the loops through other owners and the
@@ -262,6 +264,7 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
     """
     start = time.perf_counter()
     cols, H, _ = local_system(graph, robust, merged=merged)
+    H = _jittered(H)
     assembly = time.perf_counter() - start
     names = stores if stores is not None else list(graph.stores)
     cov = {name: np.zeros((graph.stores[name].n, graph.stores[name].dim, graph.stores[name].dim)) for name in names}
@@ -269,23 +272,20 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
     for k in range(len(cols.owners)):
         t0 = time.perf_counter()
         lo, hi = cols.bounds[k], cols.bounds[k + 1]
-        Hk = _jittered(H[lo:hi, lo:hi])
         keys = np.arange(np.searchsorted(cols.start, lo), np.searchsorted(cols.start, hi))
-        lu_cols = []
+        wanted = []
         for name in names:
-            w = cols.names.index(name)
             st = graph.stores[name]
-            sel = keys[cols.which_of[keys] == w]
+            sel = keys[cols.which_of[keys] == cols.names.index(name)]
             sel = sel[_owned(st, cols.var_of[sel]) & (_owner(st.owner[cols.var_of[sel]], merged) == cols.owners[k])]
-            lu_cols.append((name, sel))
-        firsts = np.concatenate([cols.start[sel] - lo for _, sel in lu_cols]) if lu_cols else np.zeros(0, int)
-        if len(firsts):
-            lu = _factorise(Hk)
-            at = 0
-            for name, sel in lu_cols:
-                if len(sel):
-                    cov[name][cols.var_of[sel]] = _inverse_blocks(lu, firsts[at:at + len(sel)], graph.stores[name].dim)
-                at += len(sel)
+            if rows is not None and name in rows:
+                sel = sel[np.isin(cols.var_of[sel], rows[name])]
+            if len(sel):
+                wanted.append((name, sel))
+        if wanted:
+            lu = _factorise(H[lo:hi, lo:hi])
+            for name, sel in wanted:
+                cov[name][cols.var_of[sel]] = _inverse_blocks(lu, cols.start[sel] - lo, graph.stores[name].dim)
         seconds[k] = time.perf_counter() - t0
     seconds += assembly / max(len(cols.owners), 1)
     return Marginals(cov, cols.owners, seconds, np.diff(cols.bounds), np.zeros(len(cols.owners), dtype=np.int64),
@@ -300,19 +300,18 @@ def _factorise(H: sp.csc_matrix) -> spla.SuperLU:
 
 def _inverse_blocks(lu: spla.SuperLU, first: np.ndarray, dim: int) -> np.ndarray:
     """Diagonal blocks ``(k, dim, dim)`` of ``H^-1`` at columns ``first (k,) + arange(dim)`` from the
-    factorisation ``lu`` of :func:`_factorise`: with ``P H P^T = L D L^T``, column ``c``'s block is
-    ``Y^T D^-1 Y`` with ``Y = L^-1 P e_c``, one sparse unit-triangular solve per chunk of
-    :data:`CHUNK` columns."""
+    factorisation ``lu`` of :func:`_factorise`: the solves ``H X = E`` for those columns of the identity,
+    :data:`CHUNK` columns at a time."""
     n = lu.shape[0]
-    L, D = lu.L.tocsr(), lu.U.diagonal()
     out = np.empty((len(first), dim, dim))
     step = max(1, CHUNK // dim)
     for a in range(0, len(first), step):
         c = (first[a:a + step, None] + np.arange(dim)).ravel()
         E = np.zeros((n, len(c)))
-        E[lu.perm_r[c], np.arange(len(c))] = 1.0
-        Y = spla.spsolve_triangular(L, E, lower=True, unit_diagonal=True).reshape(n, -1, dim)
-        block = np.einsum("nkd,n,nke->kde", Y, 1.0 / D, Y)
+        E[c, np.arange(len(c))] = 1.0
+        X = lu.solve(E)
+        block = X[c].reshape(-1, dim, len(c) // dim, dim)
+        block = block[np.arange(block.shape[0]), :, np.arange(block.shape[0])]
         out[a:a + step] = 0.5 * (block + np.swapaxes(block, 1, 2))
     return out
 
@@ -414,17 +413,18 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
 METHODS = ("pam", "local", "beliefs")
 
 
-def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[str], seed: int = 0
-                     ) -> tuple[Marginals | None, str | None]:
+def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[str], seed: int = 0,
+                     rows: dict[str, np.ndarray] | None = None) -> tuple[Marginals | None, str | None]:
     """``(marginals, None)`` of ``stores`` by ``method`` ("local" or "pam"), ``(None, None)`` for
     "beliefs", ``(None, why)`` where the method's system is singular (a forged but well-formed state,
-    say: the caller keeps the beliefs)."""
+    say: the caller keeps the beliefs). ``rows``: the variables needed, per store (at least these
+    are computed; "local" computes only these)."""
     if method not in METHODS:
         raise ValueError(f"unknown covariance method {method!r}; expected 'pam', 'local' or 'beliefs'")
     if method == "beliefs":
         return None, None
     try:
-        return (local_marginals(graph, stores) if method == "local" else
+        return (local_marginals(graph, stores, rows=rows) if method == "local" else
                 perturb_and_map(graph, stores=stores, seed=seed)), None
     except (np.linalg.LinAlgError, RuntimeError) as exc:
         return None, f"{method} failed ({exc}); the beliefs' covariances are written"
