@@ -123,28 +123,31 @@ def _foreign(batch: FactorBatch, slot: int, merged: bool) -> tuple[np.ndarray, n
 
 
 class _Blocks:
-    """COO triplets of the stacked local systems, built block by block."""
+    """COO triplets of the stacked local systems, built block by block (positions as flat ``row * n + col``)."""
 
-    def __init__(self) -> None:
-        self.rows: list[np.ndarray] = []
-        self.cols: list[np.ndarray] = []
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.flat: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
 
     def add(self, ca: np.ndarray, cb: np.ndarray, blocks: np.ndarray) -> None:
         """Add ``blocks (k, da, db)`` at rows ``ca (k,) + arange(da)`` and columns ``cb + arange(db)``."""
         keep = (ca >= 0) & (cb >= 0)
-        if not keep.any():
+        if not keep.all():
+            ca, cb, blocks = ca[keep], cb[keep], blocks[keep]
+        if not len(ca):
             return
-        k, da, db = int(keep.sum()), blocks.shape[1], blocks.shape[2]
-        self.rows.append(np.broadcast_to((ca[keep, None] + np.arange(da))[:, :, None], (k, da, db)).ravel())
-        self.cols.append(np.broadcast_to((cb[keep, None] + np.arange(db))[:, None, :], (k, da, db)).ravel())
-        self.vals.append(blocks[keep].ravel())
+        da, db = blocks.shape[1], blocks.shape[2]
+        self.flat.append(((ca * self.n + cb)[:, None, None] + (np.arange(da) * self.n)[:, None]
+                          + np.arange(db)).ravel())
+        self.vals.append(blocks.ravel())
 
-    def matrix(self, n: int) -> sp.csr_matrix:
-        if not self.rows:
+    def matrix(self) -> sp.csr_matrix:
+        n = self.n
+        if not self.flat:
             return sp.csr_matrix((n, n))
-        return sp.csr_matrix((np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
-                             shape=(n, n))
+        flat = np.concatenate(self.flat)
+        return sp.csr_matrix((np.concatenate(self.vals), (flat // n, flat % n)), shape=(n, n))
 
 
 def _keys(graph: FactorGraph, merged: bool) -> list[tuple[np.ndarray, int, np.ndarray]]:
@@ -185,7 +188,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
     rng, K = noise if noise is not None else (None, 0)
     G = np.zeros((cols.total, K)) if noise is not None else None
     names = cols.names
-    blocks = _Blocks()
+    blocks = _Blocks(cols.total)
     cfg = graph.config
     for w, name in enumerate(names):   # unary priors (marginalised history)
         st = graph.stores[name]
@@ -202,7 +205,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             continue
         owner = _owner(batch.owner[:n], merged)
         if not batch.remote:   # this owner's factors, exactly
-            r, J, energy = batch.linearise([e.store.values[e.var[:n]] for e in batch.edges])
+            r, J, energy = batch.linearise([e.store.values[e.var[:n]] for e in batch.edges], compiled=graph.compiled)
             if robust and batch.robust != "none":
                 J = J * np.sqrt(robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k))[:, None, None]
             o = batch.offsets
@@ -234,7 +237,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 blocks.add(c, c, -e.f2v_lam[f])
                 first = np.unique(c, return_index=True)[1]
                 blocks.add(c[first], c[first], e.v2f_lam[f[first]] + e.f2v_lam[f[first]])
-    return cols, blocks.matrix(cols.total), G
+    return cols, blocks.matrix(), G
 
 
 def _scatter(G: np.ndarray, c: np.ndarray, g: np.ndarray) -> None:
