@@ -152,31 +152,35 @@ class Messages:
     def quaternion(self, q):
         return self._t("geometry_msgs/msg/Quaternion")(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
 
-    def pose(self, T: np.ndarray):
-        """geometry_msgs/Pose of a (4, 4) pose."""
-        t, q = SE3.translation(T), SO3.as_quaternion(SE3.rotation(T))
+    def pose(self, T: np.ndarray, q: np.ndarray | None = None):
+        """geometry_msgs/Pose of a (4, 4) pose (``q``: its quaternion x y z w, if already known)."""
+        t = SE3.translation(T)
+        q = SO3.as_quaternion(SE3.rotation(T)) if q is None else q
         point = self._t("geometry_msgs/msg/Point")(x=float(t[0]), y=float(t[1]), z=float(t[2]))
         return self._t("geometry_msgs/msg/Pose")(position=point, orientation=self.quaternion(q))
 
-    def transform(self, t: float, parent: str, child: str, T: np.ndarray):
+    def transform(self, t: float, parent: str, child: str, T: np.ndarray, q: np.ndarray | None = None):
+        q = SO3.as_quaternion(SE3.rotation(T)) if q is None else q
         tr = self._t("geometry_msgs/msg/Transform")(translation=self.vector3(SE3.translation(T)),
-                                                     rotation=self.quaternion(SO3.as_quaternion(SE3.rotation(T))))
+                                                     rotation=self.quaternion(q))
         return self._t("geometry_msgs/msg/TransformStamped")(header=self.header(t, parent), child_frame_id=child,
                                                               transform=tr)
 
     def tf(self, transforms: list):
         return self._t("tf2_msgs/msg/TFMessage")(transforms=transforms)
 
-    def pose_stamped(self, t: float, frame: str, T: np.ndarray):
-        return self._t("geometry_msgs/msg/PoseStamped")(header=self.header(t, frame), pose=self.pose(T))
+    def pose_stamped(self, t: float, frame: str, T: np.ndarray, q: np.ndarray | None = None):
+        return self._t("geometry_msgs/msg/PoseStamped")(header=self.header(t, frame), pose=self.pose(T, q))
 
-    def pose_covariance(self, t: float, frame: str, T: np.ndarray, cov: np.ndarray):
-        pc = self._t("geometry_msgs/msg/PoseWithCovariance")(pose=self.pose(T),
+    def pose_covariance(self, t: float, frame: str, T: np.ndarray, cov: np.ndarray, q: np.ndarray | None = None):
+        pc = self._t("geometry_msgs/msg/PoseWithCovariance")(pose=self.pose(T, q),
                                                              covariance=np.asarray(cov, dtype=np.float64).ravel())
         return self._t("geometry_msgs/msg/PoseWithCovarianceStamped")(header=self.header(t, frame), pose=pc)
 
-    def path(self, t: float, frame: str, stamps: np.ndarray, T: np.ndarray):
-        poses = [self.pose_stamped(float(s), frame, X) for s, X in zip(stamps, T)]
+    def path(self, t: float, frame: str, stamps: np.ndarray, T: np.ndarray, Q: np.ndarray | None = None):
+        """nav_msgs/Path of poses ``T (k, 4, 4)`` (``Q (k, 4)``: their quaternions, if already known)."""
+        Q = SO3.as_quaternion(T[:, :3, :3]) if Q is None else Q
+        poses = [self.pose_stamped(float(s), frame, X, q) for s, X, q in zip(stamps, T, Q)]
         return self._t("nav_msgs/msg/Path")(header=self.header(t, frame), poses=poses)
 
 
@@ -257,6 +261,8 @@ def write_estimate_mcap(path: str | os.PathLike, traj: Trajectories) -> Path:
     steps = np.flatnonzero(ok.any(axis=0))
     if not len(steps):
         raise ValueError(f"{path}: the estimate has no finite pose")
+    Q = np.zeros(ok.shape + (4,))
+    Q[ok] = SO3.as_quaternion(traj.T_WB[ok][:, :3, :3])     # all at once, not one per message
     with BagWriter(path, single_file=True) as bag:
         m = bag.msgs
         t0 = float(traj.times[steps[0]])
@@ -264,17 +270,17 @@ def write_estimate_mcap(path: str | os.PathLike, traj: Trajectories) -> Path:
         for k in steps:
             t = float(traj.times[k])
             bag.write(TF_TOPIC, "tf2_msgs/msg/TFMessage", t,
-                      m.tf([m.transform(t, MAP_FRAME, f"{rid}/base_link", traj.T_WB[i, k])
+                      m.tf([m.transform(t, MAP_FRAME, f"{rid}/base_link", traj.T_WB[i, k], Q[i, k])
                             for i, rid in enumerate(traj.names) if ok[i, k]]))
             for i, rid in enumerate(traj.names):
                 if ok[i, k]:
                     cov = np.zeros((6, 6)) if traj.covariance is None else traj.covariance[i, k]
                     bag.write(f"/{rid}/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", t,
-                              m.pose_covariance(t, MAP_FRAME, traj.T_WB[i, k], cov))
+                              m.pose_covariance(t, MAP_FRAME, traj.T_WB[i, k], cov, Q[i, k]))
         t_end = float(traj.times[steps[-1]])
         for i, rid in enumerate(traj.names):
             bag.write(f"/{rid}/path", "nav_msgs/msg/Path", t_end,
-                      m.path(t_end, MAP_FRAME, traj.times[ok[i]], traj.T_WB[i, ok[i]]))
+                      m.path(t_end, MAP_FRAME, traj.times[ok[i]], traj.T_WB[i, ok[i]], Q[i, ok[i]]))
     return path
 
 

@@ -40,8 +40,11 @@ class CommunicationModel:
         external = edge.external[:n]
         if not external.any():
             return None
+        self.sent += int(np.count_nonzero(external))
+        if self.failure <= 0.0 and (self.positions is None or not np.isfinite(self.radius)):
+            self.delivered += int(np.count_nonzero(external))   # a perfect network: every message arrives
+            return None
         ok = self.arrives(batch.owner[:n], edge.store.owner[edge.var[:n]])
-        self.sent += int(external.sum())
         self.delivered += int((ok & external).sum())
         return ok
 
