@@ -174,8 +174,11 @@ class Membership:
 
 def newest_batches(received: list[tuple[str, bytes]]) -> tuple[list[tuple[str, bytes]], int]:
     """The newest payload per sender and header (schema version and kind bytes), and how many older
-    ones it supersedes: a batch carries every edge of its pair and direction, so a robot that fell
-    behind applies only the newest (its receive cost stays bounded however far behind it is)."""
+    ones it supersedes. A robot applies every batch it received (with the changed-only wire an older
+    batch holds records a newer one lacks; of an edge's messages the newest stands,
+    :meth:`RobotNode.receive_many`) and counts the superseded ones (``superseded_batches``: how far
+    behind it fell); applying the newest only, as robots did, lost those records until their next
+    change or refresh."""
     newest = {(sender, bytes(payload[4:6])): (sender, payload) for sender, payload in received}
     return list(newest.values()), len(received) - len(newest)
 
@@ -326,8 +329,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                 break
             samples.take(now, link.backlog, node.steps_added)
             r0 = time.perf_counter()
-            batches, superseded = newest_batches(link.receive())
-            superseded_batches += superseded
+            batches = link.receive()   # every one: a changed-only batch may hold records a later one lacks
+            superseded_batches += newest_batches(batches)[1]
             # settled with every peer done: answer late batches, no more. While a peer is not done
             # keep iterating: a robot that stops freezes its side of the messages, slowing the others
             if lingering and not batches and members.peers_finished():
