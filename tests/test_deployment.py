@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from swarmcal.deploy.node import InProcessTeam, RobotNode, WireConfig, four_variable_bytes, gather
+from swarmcal.deploy.node import FinalPhase, InProcessTeam, RobotNode, WireConfig, four_variable_bytes, gather
 from swarmcal.deploy.swarm import _read_robot_estimate, free_tcp_ports, launch_swarm, robot_command
 from swarmcal.evaluation import evaluate
 from swarmcal.io import write_dataset
@@ -79,10 +79,38 @@ def test_final_phase_brings_the_nodes_to_the_in_process_solve(ds):
     assert rms(team.run(final=True)) < 1e-6 and rms(InProcessTeam(ds, cfg).run()) > 1e-3
     assert all(f.stopped == "converged" and FINAL_BLOCK * FINAL_SETTLE <= f.iterations < cfg.final_iters
                for f in team.finals)
-    assert all(len(f.report()["block_moves"]) == f.iterations // FINAL_BLOCK for f in team.finals)
+    assert all(len(f.report()["block_moves"]) == f.iterations // FINAL_BLOCK and not f.restarts for f in team.finals)
     short = InProcessTeam(ds, SolverConfig(iters_per_step=10, final_iters=120))
     short.run(final=True)
     assert [(f.iterations, f.stopped, len(f.test.moves)) for f in short.finals] == [(120, "final_iters", 3)] * 4
+
+
+def test_final_phase_tests_again_while_a_peer_replays(ds):
+    """A node whose graph still grows in its final phase (a peer replaying late: new remote factors,
+    first messages from a target) starts its test again from the block that brought the news, so it is
+    not done before the graph it tests is whole; one that hears nothing new never restarts."""
+    team = InProcessTeam(ds, SolverConfig(iters_per_step=10))
+    late = team.nodes[-1]
+    late.add_step(0)
+    for t in range(ds.steps + 1):
+        for node in team.nodes[:-1]:
+            node.add_step(t)
+        team.iterate(10)
+    finals = [FinalPhase(node) for node in team.nodes[:-1]]
+    for t in range(1, ds.steps + 1):   # the late robot replays while the others are in their final phase
+        late.add_step(t)
+        team.iterate(FINAL_BLOCK)
+        assert not any([f.finished() for f in finals])
+    restarts = [f.restarts for f in finals]
+    assert max(restarts) > 0
+    while not all([f.finished() for f in finals]):
+        team.iterate()
+    assert all(f.stopped == "converged" and f.iterations >= FINAL_BLOCK * (r + FINAL_SETTLE)
+               for f, r in zip(finals, restarts))
+    quiet = FinalPhase(late)
+    while not quiet.finished():
+        team.iterate()
+    assert quiet.restarts == 0 and quiet.stopped == "converged"
 
 
 def _warm(ds, wire=None, iterations=5) -> InProcessTeam:

@@ -103,7 +103,7 @@ def test_every_solver_option_reaches_the_robot(tiny, tmp_path):
         final = stats["final"]
         assert (final["most"], final["tol"]) == (cfg.final_iters, cfg.final_tol)
         assert final["stopped"] in ("converged", "still", "final_iters") and 0 < final["iterations"] <= cfg.final_iters
-        assert len(final["block_moves"]) == -(-final["iterations"] // FINAL_BLOCK)
+        assert len(final["block_moves"]) + final["restarts"] <= -(-final["iterations"] // FINAL_BLOCK)
         assert stats["iterations"] >= final["iterations"] and stats["done_s"] <= stats["wall_s"]
 
 

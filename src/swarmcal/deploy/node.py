@@ -572,16 +572,28 @@ class RobotNode:
 class FinalPhase:
     """A node's final iterations after its replay, the distributed ``SolverConfig.final_iters``: its
     own iterations in blocks of :data:`~swarmcal.team.solve.FINAL_BLOCK`, :class:`~swarmcal.team.solve.BlockTest`
-    on its own poses with ``config.final_tol``, at most ``config.final_iters`` iterations. The node keeps
-    iterating after it (its peers may still be converging); :meth:`finished` only says when it is done.
-    ``stopped``: why ("converged", "still", "final_iters"), None while it goes on."""
+    on its own poses with ``config.final_tol``, at most ``config.final_iters`` iterations. In-process the
+    test runs once the whole team's graph is there; a node's graph still grows after its replay while a
+    peer replays (a robot restarted late, say): the remote factors on its markers and the first messages
+    from its targets. Such news at a block's end starts the test again from there (``restarts``).
+    The node keeps iterating after the phase (its peers may still be converging); :meth:`finished` only
+    says when it is done. ``stopped``: why ("converged", "still", "final_iters"), None while it goes on."""
 
     def __init__(self, node: RobotNode) -> None:
         self.node, self.most = node, node.config.final_iters
         self.start = node.stats.iterations
         self.test = BlockTest(node.team, node.config.final_tol)
+        self.heard, self.restarts = self._heard(), 0
         self.stopped: str | None = None if self.most else "final_iters"
-        self._ran = 0
+        self._ran, self._next = 0, FINAL_BLOCK
+
+    def _heard(self) -> tuple[int, int]:
+        """``(remote factors on my markers, my range-bearing factors that have had their target's
+        message)``: both only grow, while a peer adds the steps we share."""
+        g = self.node.graph
+        rb = g.batches["range_bearing"]
+        lam = rb.edges[1].v2f_lam[: rb.n].reshape(rb.n, -1)
+        return g.batches["observed_by"].n, int(np.count_nonzero(lam.any(axis=1)))
 
     @property
     def iterations(self) -> int:
@@ -592,17 +604,25 @@ class FinalPhase:
         """Whether the phase is over (tests the block that has just ended, if one has)."""
         if self.stopped is None:
             n = self.iterations
-            if n >= min(self.most, (len(self.test.moves) + 1) * FINAL_BLOCK):
-                self.stopped = self.test.block_done()
+            if n >= min(self.most, self._next):
+                self._next = n + FINAL_BLOCK
+                heard = self._heard()
+                if heard != self.heard:   # the graph grew: test it from here
+                    self.heard, self.restarts = heard, self.restarts + 1
+                    self.test = BlockTest(self.node.team, self.node.config.final_tol)
+                else:
+                    self.stopped = self.test.block_done()
             if self.stopped is None and n >= self.most:
                 self.stopped = "final_iters"
             self._ran = n
         return self.stopped is not None
 
     def report(self) -> dict:
-        """For ``stats.json``: the phase's iterations, why it stopped, the blocks' moves (standard deviations)."""
+        """For ``stats.json``: the phase's iterations, why it stopped, the restarts of its test and the
+        moves (standard deviations) of the blocks since the last one."""
         return {"iterations": self.iterations, "stopped": self.stopped, "most": self.most,
-                "tol": self.node.config.final_tol, "block_moves": [float(f"{m:.4g}") for m in self.test.moves]}
+                "tol": self.node.config.final_tol, "restarts": self.restarts,
+                "block_moves": [float(f"{m:.4g}") for m in self.test.moves]}
 
 
 def four_variable_bytes(node: RobotNode, stamp: int = 0) -> int:
