@@ -2,9 +2,10 @@
 
 import csv
 
+import numpy as np
 import pytest
 
-from swarmcal.experiments import EXPERIMENTS, Options, pairs_in_range, run
+from swarmcal.experiments import EXPERIMENTS, Options, measurements_in_range, pairs_in_range, run
 from swarmcal.sim import SimConfig, simulate
 
 FILES = {"table1": "table1", "solvers": "solvers", "comm-failure": "comm_failure", "outliers": "outliers",
@@ -32,6 +33,15 @@ def test_pairs_in_range():
     ds = simulate(SimConfig(robots=5, steps=2, seed=0))
     assert pairs_in_range(ds.groundtruth.poses, 0.0) == 0.0
     assert pairs_in_range(ds.groundtruth.poses, float("inf")) == 1.0
+
+
+def test_measurements_in_range():
+    ds = simulate(SimConfig(robots=6, steps=3, seed=1))
+    p = ds.groundtruth.poses[..., :3, 3]
+    d = np.linalg.norm(p[ds.meas_observer, ds.meas_t] - p[ds.meas_target, ds.meas_t], axis=-1)
+    r = float(np.median(d))
+    assert measurements_in_range(ds, 0.0) == 0.0 and measurements_in_range(ds, float("inf")) == 1.0
+    assert measurements_in_range(ds, r) == pytest.approx(np.mean(d <= r)) and 0.0 < measurements_in_range(ds, r) < 1.0
 
 
 def test_quick_mrclam_table2(tmp_path):

@@ -208,6 +208,7 @@ def _final_task(job: dict) -> list[dict]:
     row = {k: job[k] for k in ("outliers", "robust", "radius") if k in job}
     if "radius" in job:
         row["pairs_in_range"] = pairs_in_range(ds.groundtruth.poses, job["radius"])
+        row["measurements_in_range"] = measurements_in_range(ds, job["radius"])
     return [dict(row, seed=job["seed"], **evaluate(res.estimate, ds.groundtruth))]
 
 
@@ -216,6 +217,14 @@ def pairs_in_range(poses: np.ndarray, radius: float) -> float:
     p = poses[..., :3, 3]
     i, j = np.triu_indices(p.shape[0], 1)
     return float((np.linalg.norm(p[i] - p[j], axis=-1) <= radius).mean())
+
+
+def measurements_in_range(ds, radius: float) -> float:
+    """Fraction of the inter-robot measurements of dataset ``ds`` taken between robots within ``radius``
+    of each other (true positions at the measurement's step): the others' messages never travel."""
+    p = ds.groundtruth.poses[..., :3, 3]
+    d = np.linalg.norm(p[ds.meas_observer, ds.meas_t] - p[ds.meas_target, ds.meas_t], axis=-1)
+    return float((d <= radius).mean()) if len(d) else 1.0
 
 
 def _final_settings(opts: Options, extra: list[dict]) -> list[dict]:
@@ -246,7 +255,7 @@ def comm_range(opts: Options) -> list[dict]:
     mean = _mean_by(rows, ("radius",))
     _write_csv(opts.out / "comm_range.csv", mean)
     _plot_final(mean, "radius", None, opts.out / "comm_range.png", "communication radius [m]")
-    _print_table(mean, ("radius",), METRICS + ("pairs_in_range",))
+    _print_table(mean, ("radius",), METRICS + ("pairs_in_range", "measurements_in_range"))
     return mean
 
 
