@@ -151,9 +151,9 @@ def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = 
         if method == "exact":
             union(team, None)
         else:
-            cov = {"filter": run.filter_cov, "lagged": run.lagged_cov}
+            cov = {name: run.covariance(name) for name in ("filter", "lagged", "smoothed")}
             spent[0] = run.covariance_s
-        row = {name: planar_consistency(poses, cov["filter" if name == "filter" else "lagged"], gt[m])
+        row = {name: planar_consistency(poses, cov.get(name, cov["lagged"]), gt[m])
                for name, poses in (("filter", run.filter), ("lagged", run.lagged), ("smoothed", run.smoothed))}
         row["cost"] = {"robots": len(m), "solve_cpu_s": time.process_time() - c0 - spent[0],
                        "covariance_cpu_s": spent[0], "covariance_cpu_s_per_robot_step": spent[0] / (len(m) * K)}

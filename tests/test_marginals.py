@@ -113,3 +113,71 @@ def test_a_window_records_the_methods_covariance_of_every_step():
         np.testing.assert_allclose(got.lagged_cov[:, k], c, rtol=1e-10)
     assert got.covariance_s > 0 and plain.covariance_s == 0
     assert np.abs(got.filter_cov - plain.filter_cov).max() > 1e-3 * np.abs(plain.filter_cov).max()
+
+
+def test_smoothed_covariance_is_the_rauch_tung_striebel_recursion_of_a_gaussian_chain():
+    """Steps 0, 1 eliminated, step 2 in the window, statics s: with the conditionals of a Markov chain
+    ``x0 - x1 - x2`` (each pose also tied to s) and the joint of ``(x2, s)``, the recursion gives the
+    exact marginals of ``x0`` and ``x1``."""
+    from swarmcal.sim import SimConfig, simulate
+    from swarmcal.team import SolverConfig, Team
+
+    team = Team(simulate(SimConfig(robots=2, steps=2, seed=0)), SolverConfig(), local=np.array([True, False]))
+    d, ds_ = 6, 9                                      # a pose, the statics (T_BS, t_BM)
+    rng = np.random.default_rng(3)
+    n = 3 * d + ds_
+    Lam = np.zeros((n, n))
+    blocks = [slice(0, d), slice(d, 2 * d), slice(2 * d, 3 * d), slice(3 * d, n)]
+    for a, b in ((0, 1), (1, 2), (0, 3), (1, 3), (2, 3)):   # the chain's and the statics' factors
+        J = np.zeros((d + ds_, n))
+        idx = np.r_[np.arange(n)[blocks[a]], np.arange(n)[blocks[b]]]
+        J[:, idx] = rng.standard_normal((d + ds_, len(idx)))
+        Lam += J.T @ J
+    Lam += np.eye(n)
+    Sigma = np.linalg.inv(Lam)
+
+    def conditional(L, r, kept):   # x_r | x_kept from the precision L (x_r's Markov blanket = kept)
+        P = np.linalg.inv(L[np.ix_(r, r)])
+        return -P @ L[np.ix_(r, kept)], P
+
+    x0, x1, x2, s = (np.arange(n)[b] for b in blocks)
+    G0, P0 = conditional(Lam, x0, np.r_[x1, s])
+    rest = np.r_[x1, x2, s]   # eliminate x0: the precision of (x1, x2, s)
+    L1 = Lam[np.ix_(rest, rest)] - Lam[np.ix_(rest, x0)] @ np.linalg.solve(Lam[np.ix_(x0, x0)], Lam[np.ix_(x0, rest)])
+    G1, P1 = conditional(L1, np.arange(d), np.r_[np.arange(d, 2 * d), np.arange(2 * d, 2 * d + ds_)])
+    team.conditionals = [(0, None, None, G0[None], None, P0[None]), (1, None, None, G1[None], None, P1[None])]
+    team.oldest, team.steps_added = 2, 3
+    window = Sigma[np.ix_(x2, x2)][None, None]
+    out = team.smoothed_covariance(Sigma[np.ix_(np.r_[x2, s], np.r_[x2, s])][None], window)
+    np.testing.assert_allclose(out[0, 0], Sigma[np.ix_(x0, x0)], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(out[0, 1], Sigma[np.ix_(x1, x1)], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(out[0, 2], Sigma[np.ix_(x2, x2)])
+
+
+def test_a_windows_smoothed_covariances_are_closer_to_the_exact_ones_than_the_lagged():
+    """On a 3-robot team with a 4-step window and the local covariances, the smoothed output's
+    covariances of the eliminated steps (carried back through the conditionals) are closer to the
+    exact marginals of the whole log's graph than the lagged ones (|log det| ratio), and never larger."""
+    from swarmcal.sim import SimConfig, simulate
+    from swarmcal.team import SolverConfig, Team, run
+
+    ds = simulate(SimConfig(robots=3, steps=12, seed=2))
+    cfg = SolverConfig(iters_per_step=20, window=4, output="smoothed", covariance="local", final_iters=0, seed=1)
+    team = Team(ds, cfg)
+    got = run(team, ds.steps + 1, cfg)
+    whole_cfg = replace(cfg, window=None)
+    whole = Team(ds, whole_cfg)
+    run(whole, ds.steps + 1, whole_cfg)
+    whole.iterate(200)
+    exact = local_marginals(whole.graph, ["T_WB"], merged=True).cov["T_WB"][whole.wb[whole.mine]]
+    K = team.oldest
+    assert K == ds.steps + 1 - cfg.window and got.covariance("smoothed") is got.smoothed_cov
+
+    def logdet(a):
+        return np.linalg.slogdet(a)[1]
+
+    smoothed, lagged = (np.abs(logdet(c[:, :K]) - logdet(exact[:, :K])).mean()
+                        for c in (got.smoothed_cov, got.lagged_cov))
+    assert smoothed < 0.75 * lagged
+    assert (logdet(got.smoothed_cov[:, :K]) <= logdet(got.lagged_cov[:, :K]) + 1e-9).all()
+    np.testing.assert_allclose(got.smoothed_cov[:, K:], got.lagged_cov[:, K:])

@@ -468,12 +468,14 @@ def _outgoing(store: VariableStore, var: np.ndarray, f2v_eta: np.ndarray, f2v_la
 class Conditional:
     """``d_R = offset + gain d_K``: the eliminated variables' steps ``d_R (G, D_R)`` from their values
     ``x_removed`` (per position ``(G, *param_shape)``) given the kept ones' ``d_K (G, D_K)`` from
-    ``x_kept`` (per slot), to first order: what back-substitution (smoothing) needs."""
+    ``x_kept`` (per slot), to first order, with covariance ``covariance (G, D_R, D_R)`` about that
+    mean: what back-substitution (smoothing) and its covariances need."""
 
     x_removed: list[np.ndarray]
     x_kept: list[np.ndarray]
     gain: np.ndarray
     offset: np.ndarray
+    covariance: np.ndarray
 
 
 @dataclass
@@ -600,10 +602,11 @@ class _Elimination:
         Dr, A, b = self.removed_dim, self.A, self.b
         Ark = A[:, :Dr, Dr:]
         # pseudo-inverses: a direction without information is eliminated without a say in the rest
-        X = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True) @ np.concatenate([Ark, b[:, :Dr, None]], axis=-1)
+        inverse = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True)
+        X = inverse @ np.concatenate([Ark, b[:, :Dr, None]], axis=-1)
         self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
         self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]
-        return Conditional(self.x_removed, self.x_kept, -X[..., :-1], -X[..., -1])
+        return Conditional(self.x_removed, self.x_kept, -X[..., :-1], -X[..., -1], _symmetrise(inverse))
 
     def add_marginals(self, remaps: dict[str, np.ndarray]) -> None:
         """Add the dense factors ``|R d + c|^2`` (``R^T R = H_K``, ``R^T c = h_K``) on the kept

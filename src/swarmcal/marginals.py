@@ -295,6 +295,37 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
                      {"assembly_s": assembly})
 
 
+def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], robust: bool = True) -> np.ndarray:
+    """Joint covariances ``(G, D, D)`` of groups of variables, each group one owner's, by the exact local
+    solve of :func:`local_marginals`: ``variables`` per slot ``(store name, indices (G,))``, group ``g``
+    the slots' ``g``-th variables (``D`` the sum of their dimensions, in slot order). What a windowed
+    smoother needs of the window's oldest step and the static variables to carry the covariances back
+    through the conditionals (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`)."""
+    cols, H, _ = local_system(graph, robust)
+    H = _jittered(H)
+    dims = [graph.stores[name].dim for name, _ in variables]
+    G, D = len(variables[0][1]), int(sum(dims))
+    out = np.zeros((G, D, D))
+    first_store, first_var = variables[0]
+    owners = graph.stores[first_store].owner[first_var]
+    starts = np.stack([cols.col(owners, cols.names.index(name), var) for name, var in variables], axis=1)  # (G, S)
+    if (starts < 0).any():
+        raise ValueError("a variable of a group is not its owner's own")
+    for k, owner in enumerate(cols.owners):
+        lo, hi = cols.bounds[k], cols.bounds[k + 1]
+        groups = np.flatnonzero(owners == owner)
+        if not len(groups):
+            continue
+        lu = _factorise(H[lo:hi, lo:hi])
+        c = np.concatenate([starts[groups, j, None] - lo + np.arange(d) for j, d in enumerate(dims)], axis=1)  # (g, D)
+        E = np.zeros((hi - lo, c.size))
+        E[c.ravel(), np.arange(c.size)] = 1.0
+        X = lu.solve(E).reshape(hi - lo, len(groups), D)
+        block = X[c, np.arange(len(groups))[:, None]]            # (g, D rows, D cols)
+        out[groups] = 0.5 * (block + np.swapaxes(block, 1, 2))
+    return out
+
+
 def _factorise(H: sp.csc_matrix) -> spla.SuperLU:
     """Sparse ``L D L^T`` of a symmetric positive definite ``H`` as SuperLU's symmetric-mode LU (minimum
     degree on ``H^T + H``, diagonal pivots: the same permutation on both sides, ``U = D L^T``)."""

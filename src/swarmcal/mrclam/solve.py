@@ -32,8 +32,8 @@ class PlanarResult:
     delay (s) and turn-rate scale, NaN without ``odometry_calibration``. ``poses_smoothed``: the
     whole log smoothed at the end by back-substitution (:meth:`~swarmcal.team.TeamGraph.smoothed`;
     None when the window kept no conditionals). ``pose_covariance``: per output ("filter",
-    "lagged"; the smoothed output uses the lagged one) the belief covariances ``(N, K, 3, 3)`` of
-    ``T_WB`` in its right tangent (x, y, theta).
+    "lagged", "smoothed" where it was smoothed) the recorded covariances ``(N, K, 3, 3)`` of
+    ``T_WB`` in its right tangent (x, y, theta) (:class:`~swarmcal.team.Run`).
     """
 
     name: str
@@ -141,7 +141,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         noise=noise, config=config, stats=stats,
                         metrics=mrclam_metrics(sub, poses, lagged, T_BS, t_BM, dr, smoothed),
                         odometry_calibration=_scatter(team.odometry_calibration(), team.mine, N),
-                        pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov})
+                        pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov}
+                        | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}))
 
 
 def _scatter(rows: np.ndarray, mine: np.ndarray, N: int) -> np.ndarray:

@@ -96,11 +96,12 @@ def se3_covariance_ros(T_WB: np.ndarray, cov: np.ndarray) -> np.ndarray:
 def planar_trajectories(result, trajectory: str | None = None, names: list[str] | None = None) -> Trajectories:
     """:class:`Trajectories` of a :class:`~swarmcal.mrclam.PlanarResult`: the written ``trajectory``
     ("filter", "lagged", "smoothed"; default: the result's configured output), the filter poses
-    as ``online``, the covariances of ``pose_covariance`` (the smoothed output takes the lagged
-    ones, as the result documents), ``names`` default ``Robot<k>``."""
+    as ``online``, the covariances of ``pose_covariance`` (the smoothed output's where the result
+    has them, else the lagged ones), ``names`` default ``Robot<k>``."""
     trajectory = trajectory or result.config.output
     poses = {"filter": result.poses, "lagged": result.poses_lagged, "smoothed": result.poses_smoothed}[trajectory]
-    cov = (result.pose_covariance or {}).get("filter" if trajectory == "filter" else "lagged")
+    covs = result.pose_covariance or {}
+    cov = covs.get(trajectory, covs.get("lagged"))
     gt = result.groundtruth
     lm = result.landmark_positions
     return Trajectories(

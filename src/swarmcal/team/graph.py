@@ -135,8 +135,9 @@ class TeamGraph:
         self.steps_added = 0
         self.oldest = 0
         #: per eliminated step (joint marginalisation, ``config.keeps_conditionals``): ``(k, T_WB(k)
-        #: linearisation point (n, *G), kept points, gain (n, dof, D_K), offset (n, dof))`` of the
-        #: local robots, the conditional of ``T_WB(k)`` for :meth:`smoothed`
+        #: linearisation point (n, *G), kept points, gain (n, dof, D_K), offset (n, dof), covariance
+        #: (n, dof, dof))`` of the local robots, the conditional of ``T_WB(k)`` for :meth:`smoothed` and
+        #: :meth:`smoothed_covariance`
         self.conditionals: list[tuple] = []
 
     # -- building -------------------------------------------------------------------------
@@ -236,7 +237,8 @@ class TeamGraph:
         if joint is not None and self.config.keeps_conditionals:
             c = joint.conditional
             D = self.group.tangent_dim
-            self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :D], c.offset[:, :D]))
+            self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :D], c.offset[:, :D],
+                                      c.covariance[:, :D, :D]))
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for i, name in enumerate(("T_WB", "T_WS", "t_WM")):
             table = self._tables[i]
@@ -262,10 +264,40 @@ class TeamGraph:
         static = [s["T_BS"].values[self.bs[m]], s["t_BM"].values[self.bm[m]]]
         if self.calibrated_odometry:
             static.append(s["odometry_calibration"].values[self.oc[m]])
-        for k, x, kept, gain, offset in reversed(self.conditionals):
+        for k, x, kept, gain, offset, _ in reversed(self.conditionals):
             d = np.concatenate([g.minus(v, x0) for g, v, x0 in zip(groups, [out[:, k + 1]] + static, kept)], axis=1)
             out[:, k] = self.group.plus(x, offset + (gain @ d[..., None])[..., 0])
         return out
+
+    def smoothed_covariance(self, joint: np.ndarray, window: np.ndarray) -> np.ndarray:
+        """Covariances ``(n_local, K, dof, dof)`` of :meth:`smoothed`'s poses: ``window (n_local, K_w, dof,
+        dof)`` for the steps in the window, and before it, newest first, the Rauch-Tung-Striebel
+        recursion through the conditionals ``d_k = offset + G d_K`` (``d_K``: the next pose and the static
+        variables, the slots of the marginal factor): ``Sigma_k = P_k + G J G^T`` with ``P_k`` the
+        conditional's covariance and ``J`` the joint covariance of ``d_K``, which moves one step back as
+        ``[[Sigma_k, G J_Ks], [., J_ss]]``. ``joint (n_local, D_K, D_K)``: that joint for the window's
+        oldest step at the end (e.g. :func:`~swarmcal.marginals.local_joint`). NaN for steps eliminated
+        without a conditional; exact on linear-Gaussian problems (right tangents at the linearisation
+        points)."""
+        D = self.group.tangent_dim
+        out = np.full((len(self.mine), self.steps_added, D, D), np.nan)
+        out[:, self.oldest:self.steps_added] = window
+        J = np.array(joint, dtype=float)
+        for k, _, _, gain, _, P in reversed(self.conditionals):
+            cross = gain @ J                                           # (n, dof, D_K): Cov(d_k, d_K)
+            out[:, k] = P + cross @ np.swapaxes(gain, 1, 2)
+            J = J.copy()
+            J[:, :D, :D] = out[:, k]
+            J[:, :D, D:] = cross[:, :, D:]
+            J[:, D:, :D] = np.swapaxes(cross[:, :, D:], 1, 2)
+        return out
+
+    def separator(self) -> list[tuple[str, np.ndarray]]:
+        """The variables of the window's oldest step that the conditionals condition on, per slot of the
+        marginal factor ``(store name, indices (n_local,))``: its ``T_WB`` and the static variables."""
+        m = self.mine
+        slots = [("T_WB", self.wb[m, self.oldest]), ("T_BS", self.bs[m]), ("t_BM", self.bm[m])]
+        return slots + ([("odometry_calibration", self.oc[m])] if self.calibrated_odometry else [])
 
     # -- solving --------------------------------------------------------------------------
     def iterate(self, n: int, most: int = 0, tol: float = 0.0, mask=None) -> int:
@@ -348,9 +380,9 @@ class TeamGraph:
         arrays = {"tables": self._tables[:, :, : self.steps_added], "bs": self.bs, "bm": self.bm, "oc": self.oc,
                   "lm": self.lm}
         if self.conditionals:
-            k, x, kept, gain, offset = zip(*self.conditionals)
+            k, x, kept, gain, offset, cov = zip(*self.conditionals)
             arrays |= {"cond_k": np.array(k, dtype=np.int64), "cond_x": np.stack(x), "cond_gain": np.stack(gain),
-                       "cond_offset": np.stack(offset)}
+                       "cond_offset": np.stack(offset), "cond_cov": np.stack(cov)}
             arrays |= {f"cond_kept{j}": np.stack([c[j] for c in kept]) for j in range(len(kept[0]))}
         return arrays, {"steps_added": self.steps_added, "oldest": self.oldest, "conditionals": len(self.conditionals)}
 
@@ -396,9 +428,10 @@ class TeamGraph:
             DK = sum(g.tangent_dim for g in groups)
             gain = get("cond_gain", (count, n, D, DK), np.dtype(float))
             offset = get("cond_offset", (count, n, D), np.dtype(float))
-            if not all(np.isfinite(a).all() for a in (x, gain, offset, *kept)) or (np.diff(k) != 1).any() \
+            cov = get("cond_cov", (count, n, D, D), np.dtype(float))
+            if not all(np.isfinite(a).all() for a in (x, gain, offset, cov, *kept)) or (np.diff(k) != 1).any() \
                     or k[-1] != oldest - 1:
                 raise bad("the conditionals are not finite or not the steps before the window")
-            conditionals = [(int(k[c]), x[c], [a[c] for a in kept], gain[c], offset[c]) for c in range(count)]
+            conditionals = [(int(k[c]), x[c], [a[c] for a in kept], gain[c], offset[c], cov[c]) for c in range(count)]
         plan.append((self, "conditionals", conditionals))
         return plan

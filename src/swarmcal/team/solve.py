@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from swarmcal.gbp import spd_inverse
-from swarmcal.marginals import method_marginals
+from swarmcal.marginals import local_joint, method_marginals
 from swarmcal.team.config import Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
 
@@ -36,8 +36,9 @@ class Run:
     """What a solve recorded, per local robot and step: ``T_WB`` ``(n, K, *G)`` right after the
     step's iterations (``filter``), when it left the window or at the end (``lagged``), and the
     whole log smoothed at the end (``smoothed``; None where the window kept no conditionals),
-    with the covariances ``(n, K, dof, dof)`` (right tangent) of the first two (:class:`Recorder`: the
-    configured method's or the beliefs); per step: ``iterations``, ``step_time_s``, ``rss_mib``;
+    with the covariances ``(n, K, dof, dof)`` (right tangent) of each (:class:`Recorder`: the
+    configured method's or the beliefs; the smoothed ones carried back through the conditionals,
+    :meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`); per step: ``iterations``, ``step_time_s``, ``rss_mib``;
     ``covariance_s``: CPU time of the recorded covariances."""
 
     filter: np.ndarray
@@ -50,6 +51,7 @@ class Run:
     rss_mib: np.ndarray
     wall_time_s: float
     covariance_s: float = 0.0
+    smoothed_cov: np.ndarray | None = None
 
     def poses(self, output: Output) -> np.ndarray:
         """The trajectory ``(n, K, *G)`` of ``output``."""
@@ -60,8 +62,10 @@ class Run:
         return poses
 
     def covariance(self, output: Output) -> np.ndarray:
-        """Covariances ``(n, K, dof, dof)`` for ``output``'s poses: the filter's own, else the
-        lagged ones (a smoothed step's covariance is taken when it left the window)."""
+        """Covariances ``(n, K, dof, dof)`` for ``output``'s poses (the smoothed ones where they were
+        computed, else the lagged ones: a step's covariance when it left the window)."""
+        if output == "smoothed" and self.smoothed_cov is not None:
+            return self.smoothed_cov
         return self.filter_cov if output == "filter" else self.lagged_cov
 
 
@@ -153,14 +157,37 @@ class Recorder:
         lagged, lagged_cov = self.lagged.copy(), self.lagged_cov.copy()
         for k in range(team.oldest, team.steps_added):
             self._record(k, lagged, lagged_cov)
-        smoothed = None
+        smoothed = smoothed_cov = None
         if self.config.window is None or self.config.keeps_conditionals:
             smoothed = np.full_like(self.filter, np.nan)
             smoothed[:, : team.steps_added] = team.smoothed()
+            smoothed_cov = lagged_cov.copy()
+            if team.conditionals:   # (like the smoothed poses, not counted in covariance_s)
+                smoothed_cov[:, : team.steps_added] = team.smoothed_covariance(
+                    self._separator_joint(), lagged_cov[:, team.oldest:team.steps_added])
         return Run(filter=self.filter.copy(), lagged=lagged, smoothed=smoothed, filter_cov=self.filter_cov.copy(),
                    lagged_cov=lagged_cov, iterations=self.iterations.copy(), step_time_s=self.step_time_s.copy(),
                    rss_mib=self.rss_mib.copy(), wall_time_s=time.perf_counter() - self.start,
-                   covariance_s=self.covariance_s)
+                   covariance_s=self.covariance_s, smoothed_cov=smoothed_cov)
+
+    def _separator_joint(self) -> np.ndarray:
+        """Joint covariance ``(n, D_K, D_K)`` of the window's oldest pose and the static variables now:
+        by the exact local solve for "local" and "pam", block-diagonal from the beliefs for "beliefs"
+        (or where the local system is singular)."""
+        team = self.team
+        sep = team.separator()
+        if self.method != "beliefs":
+            try:
+                return local_joint(team.graph, sep)
+            except (np.linalg.LinAlgError, RuntimeError, ValueError):
+                pass
+        stores = team.graph.stores
+        dims = [stores[name].dim for name, _ in sep]
+        at = np.cumsum([0] + dims)
+        out = np.zeros((len(team.mine), at[-1], at[-1]))
+        for (name, idx), a, b in zip(sep, at[:-1], at[1:]):
+            out[:, a:b, a:b] = spd_inverse(stores[name].belief_lam[idx], jitter=1e-12)
+        return out
 
 
 def _no_progress(iterable, total: int, desc: str):
