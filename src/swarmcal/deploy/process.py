@@ -295,7 +295,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     control = Control(cfg.control)
     up = False
     cut_at = None  # without --control, the partition lasts partition_seconds from the first drop
-    replay_end = done_at = news = final = None
+    done_at = news = final = None
     round_times, superseded_batches, cuts = collections.deque(maxlen=MAX_SAMPLES), 0, []
     samples = Samples(start)
     try:
@@ -314,8 +314,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                 node.resend(node.blocked - blocked)   # (it may have restarted from an older state)
             node.blocked = blocked
             replay.advance(now, saver)
-            if replay_end is None and replay.finished():
-                replay_end = now
+            if final is None and replay.finished():   # the replay is over: the final iterations
                 saver.save()
                 final = FinalPhase(node)
             if done_at is None and final is not None and final.finished():
