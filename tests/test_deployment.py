@@ -111,6 +111,7 @@ def test_final_phase_tests_again_while_a_peer_replays(ds):
     while not quiet.finished():
         team.iterate()
     assert quiet.restarts == 0 and quiet.stopped == "converged"
+    assert FinalPhase(RobotNode(ds, ds.robots[0], CFG)).heard == (0, 0)   # no inter-robot factor yet
 
 
 def _warm(ds, wire=None, iterations=5) -> InProcessTeam:

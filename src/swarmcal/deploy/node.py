@@ -592,8 +592,8 @@ class FinalPhase:
         message)``: both only grow, while a peer adds the steps we share."""
         g = self.node.graph
         rb = g.batches["range_bearing"]
-        lam = rb.edges[1].v2f_lam[: rb.n].reshape(rb.n, -1)
-        return g.batches["observed_by"].n, int(np.count_nonzero(lam.any(axis=1)))
+        lam = rb.edges[1].v2f_lam[: rb.n]   # (n, d, d)
+        return g.batches["observed_by"].n, int(np.count_nonzero(lam.any(axis=(1, 2))))
 
     @property
     def iterations(self) -> int:
