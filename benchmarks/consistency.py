@@ -22,7 +22,7 @@ trajectory, for settings that remove one candidate cause each.
 ``--mrclam DIR``: ``swarmcal mrclam``'s defaults (fitted noise, window 30, the smoothed output kept), one
 solve per covariance method (``--methods``; the same trajectories), each recording the method's
 covariance of every step (:class:`swarmcal.team.Recorder`: the filter's after its iterations, the
-lagged one's when it leaves the window; the smoothed output takes the lagged one's), against the
+lagged one's when it leaves the window; the smoothed one's carried back through the conditionals), against the
 Vicon ground truth; ``--exact`` adds the union graph's exact marginals at the same points
 (``local_marginals(..., merged=True)`` on every step, a reference no robot can compute alone).
 
