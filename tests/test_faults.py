@@ -93,7 +93,7 @@ def test_every_solver_option_reaches_the_robot(tiny, tmp_path):
     ds, path = tiny
     cfg = every_option_changed()
     cfg.comm_failure = 0.5
-    run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "1"], timeout=120)
+    run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "1", "--final-threshold", "0"], timeout=120)
     for stats in run.robots:
         for f in dataclasses.fields(SolverConfig):
             assert stats["solver"][f.name] == getattr(cfg, f.name), f.name
@@ -101,7 +101,7 @@ def test_every_solver_option_reaches_the_robot(tiny, tmp_path):
     assert all(s["records_applied"] > 0 for s in run.robots)
     for stats in run.robots:   # the final iterations after the replay (final_iters, final_tol) ran there
         final = stats["final"]
-        assert (final["most"], final["tol"]) == (cfg.final_iters, cfg.final_tol)
+        assert (final["most"], final["tol"], final["wire_threshold"]) == (cfg.final_iters, cfg.final_tol, 0.0)
         assert final["stopped"] in ("converged", "still", "final_iters") and 0 < final["iterations"] <= cfg.final_iters
         assert len(final["block_moves"]) + final["restarts"] <= -(-final["iterations"] // FINAL_BLOCK)
         assert stats["iterations"] >= final["iterations"] and stats["done_s"] <= stats["wall_s"]
@@ -153,3 +153,5 @@ def test_bad_fault_and_solver_config_exit_2(tiny, tmp_path, capsys):
     assert main(["robot", str(path), "--id", "r000", "--out", str(tmp_path / "r"),
                  "--solver-config", str(tmp_path / "s.json")]) == 2
     assert "s.json" in capsys.readouterr().err
+    assert main(["robot", str(path), "--id", "r000", "--out", str(tmp_path / "r"), "--final-threshold", "-1"]) == 2
+    assert "--final-threshold must be >= 0" in capsys.readouterr().err

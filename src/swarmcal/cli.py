@@ -306,7 +306,11 @@ def _add_deploy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rate", type=float, default=None,
                    help="replay the log on the wall clock at this many steps per second (default: progress-driven, "
                         "the next step once the current one had its --iters-per-step iterations)")
-    g.add_argument("--settle", type=float, default=3.0, help="seconds to keep iterating after the replay")
+    g.add_argument("--settle", type=float, default=3.0,
+                   help="seconds to keep iterating after the team is done (its replays and final iterations)")
+    g.add_argument("--final-threshold", type=float, default=None, metavar="X",
+                   help="the wire's change threshold in the final iterations (0: every record every iteration; "
+                        "default: the wire's own, 0.03)")
     g.add_argument("--period", type=float, default=0.002, help="pause between iterations, s")
     g.add_argument("--drop", type=float, default=0.0, help="inject: probability a received batch is dropped")
     g.add_argument("--tls", metavar="DIR", help="mutual TLS on tls/ endpoints with the keys in DIR (swarmcal keys)")
@@ -343,7 +347,7 @@ def cmd_robot(a: argparse.Namespace) -> int:
                              partition_seconds=a.partition_seconds, control=Path(a.control) if a.control else None,
                              tls_dir=Path(a.tls) if a.tls else None, roster=Path(a.roster) if a.roster else None,
                              state_dir=Path(a.state) if a.state else None, state_every=a.state_every,
-                             format=fmt, steps=steps)
+                             format=fmt, steps=steps, final_threshold=a.final_threshold)
     for ep in cfg.connect + cfg.listen:
         host = ep.split("/", 1)[-1].rsplit(":", 1)[0]
         if ep.startswith("tcp/") and host not in ("127.0.0.1", "localhost", "[::1]"):
@@ -364,7 +368,8 @@ def cmd_swarm(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     extra = ["--team", a.team, "--settle", str(a.settle), "--period", str(a.period), "--drop", str(a.drop)] + (
-        ["--rate", str(a.rate)] if a.rate is not None else [])
+        ["--rate", str(a.rate)] if a.rate is not None else []) + (
+        ["--final-threshold", str(a.final_threshold)] if a.final_threshold is not None else [])
     dataset, times, ds = Path(a.dataset), None, None
     try:
         fmt = "dataset" if getattr(a, "topics", None) else a.format or source_io.detect_format(dataset)

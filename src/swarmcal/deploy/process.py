@@ -62,6 +62,8 @@ class RobotProcessConfig:
     ``partition`` peers are cut for ``partition_seconds`` from the first of their batches dropped;
     ``control``: a JSON file ``{"cut": [ids]}`` re-read when it changes, the peers to cut now
     (how ``swarm`` injects partitions). The robot writes ``out/started`` after its first iteration.
+    ``final_threshold``: the wire's change threshold in the final iterations (0: every record every
+    iteration; None: the wire's own, :class:`~swarmcal.deploy.node.WireConfig`).
     """
 
     dataset: Path
@@ -85,6 +87,7 @@ class RobotProcessConfig:
     state_every: int = 1
     format: str | None = None
     steps: int | None = None
+    final_threshold: float | None = None
 
 
 def write_solver_config(config: SolverConfig, path: Path) -> Path:
@@ -259,6 +262,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
         raise ValueError(f"--state-every must be at least 1, got {cfg.state_every}")
     if cfg.steps_per_second is not None and not cfg.steps_per_second > 0:
         raise ValueError(f"--rate must be positive, got {cfg.steps_per_second}")
+    if cfg.final_threshold is not None and not cfg.final_threshold >= 0:
+        raise ValueError(f"--final-threshold must be >= 0, got {cfg.final_threshold}")
     roster = security.read_roster(cfg.roster) if cfg.roster else security.make_roster(cfg.team, source.robots)
     if roster.team != cfg.team or cfg.robot_id not in roster.robots:
         raise ValueError(f"robot {cfg.robot_id!r} of team {cfg.team!r} is not on the roster {cfg.roster} "
@@ -317,6 +322,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             if final is None and replay.finished():   # the replay is over: the final iterations
                 saver.save()
                 final = FinalPhase(node)
+                if cfg.final_threshold is not None:
+                    node.wire = dataclasses.replace(node.wire, threshold=cfg.final_threshold)
             if done_at is None and final is not None and final.finished():
                 done_at = news = now   # converged (or out of final iterations): done
                 link.announce("done")
@@ -367,7 +374,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "bytes_per_iteration_restructured": node.stats.bytes_sent / max(node.stats.iterations, 1),
             "bytes_per_iteration_four_variable": four_variable_bytes(node),
             "transport": link.stats.__dict__, "superseded_batches": superseded_batches,
-            "replay": replay.report(), "final": final.report() if final is not None else None,
+            "replay": replay.report(), "final": None if final is None else {**final.report(), "wire_threshold": node.wire.threshold},
             "done_s": None if done_at is None else round(done_at - start, 3),
             "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
