@@ -1,0 +1,42 @@
+"""The comm-range experiment (paper Fig. 6 right) at chosen radii only.
+
+    python benchmarks/comm_range_radii.py --robots 64 --seeds 10 --radii 10,20,inf --jobs 2 \\
+        --out docs/results/comm_range_n64
+
+The settings and runs of ``swarmcal experiment comm-range`` (:func:`swarmcal.experiments.comm_range`:
+the paper's protocol, DCS, one run per radius and seed), for the radii given: CSVs (runs and means)
+and the plot into ``--out``, and the table, with the fraction of robot pairs and of inter-robot
+measurements within each radius.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from swarmcal.experiments import (METRICS, Options, _final_settings, _final_task, _grid, _mean_by, _plot_final,
+                                  _print_table, _write_csv)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", type=int, default=64)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--radii", default="10,20,inf", help="comma-separated radii in metres (inf: unlimited)")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args()
+    radii = [math.inf if r.strip() == "inf" else float(r) for r in a.radii.split(",")]
+    a.out.mkdir(parents=True, exist_ok=True)
+    opts = Options(out=a.out, seeds=a.seeds, jobs=a.jobs, robots=a.robots)
+    rows = _grid(_final_task, _final_settings(opts, [dict(radius=r) for r in radii]), opts, "comm-range")
+    _write_csv(a.out / "comm_range_runs.csv", rows)
+    mean = _mean_by(rows, ("radius",))
+    _write_csv(a.out / "comm_range.csv", mean)
+    _plot_final(mean, "radius", None, a.out / "comm_range.png", "communication radius [m]")
+    _print_table(mean, ("radius",), METRICS + ("pairs_in_range", "measurements_in_range"))
+
+
+if __name__ == "__main__":
+    main()
