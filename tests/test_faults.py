@@ -119,7 +119,9 @@ def test_kill_partition_and_leave_are_applied(team4, tmp_path):
     ds, path = team4
     r0, r1, r2, r3 = ds.robots
     faults = [parse_fault(f) for f in (f"kill:{r1}@1.5+1", f"partition:{r0},{r2}@0.5+2", f"leave:{r3}@2")]
-    cfg = SolverConfig(iters_per_step=10, final_iters=0)   # the paper's protocol: done with the replay
+    # the final phase (bounded by iterations, not seconds) makes the accuracy check independent of the
+    # machine's load: with --rate a loaded robot's steps get fewer iterations
+    cfg = SolverConfig(iters_per_step=10, final_iters=300)
     run = run_swarm(path, tmp_path / "out", cfg, ["--rate", "4", "--settle", "4", "--state-every", "1"], faults,
                     timeout=120)
     assert [s["fault"] for s in run.down[r1]] == ["kill"] and run.down[r1][0]["to_s"] >= 2.5
