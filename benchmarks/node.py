@@ -15,7 +15,7 @@
    into a fresh node with a real Zenoh session on loopback; a second session (the peers)
    replays, re-stamped, the batches that robot received in each timed iteration, and takes
    what it sends. A round is what ``swarmcal robot``'s loop does (``deploy.process``): receive
-   (the newest batch per sender and kind), decode and apply, iterate, encode, send. The median
+   (every batch waiting, in arrival order), decode and apply, iterate, encode, send. The median
    of ``--passes`` passes over the recorded iterations; ``round_delivered_ms`` runs until the
    peers' session has every batch the robot sent. Parts are CPU times of the robot's thread.
 
@@ -41,7 +41,6 @@ import numpy as np
 
 from swarmcal.deploy import node as node_module
 from swarmcal.deploy.node import RobotNode, gather
-from swarmcal.deploy.process import newest_batches
 from swarmcal.deploy.transport import InProcessNetwork
 from swarmcal.evaluation import evaluate
 from swarmcal.sim import SimConfig, simulate
@@ -190,7 +189,7 @@ def zenoh_rounds(ds, config: SolverConfig, wire, robot: int, recorded: dict, pas
             with lock:
                 before = taken[0]
             w0, c0 = time.perf_counter(), time.thread_time()
-            _receive(node, newest_batches(link.receive())[0])
+            _receive(node, link.receive())   # as the process loop: every batch, in arrival order
             c1 = time.thread_time()
             node.iterate()
             c2 = time.thread_time()
