@@ -288,7 +288,8 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
         if wanted:
             lu = _factorise(H[lo:hi, lo:hi])
             for name, sel in wanted:
-                cov[name][cols.var_of[sel]] = _inverse_blocks(lu, cols.start[sel] - lo, graph.stores[name].dim)
+                cov[name][cols.var_of[sel]] = _inverse_blocks(lu, _diagonal_columns(cols.start[sel] - lo,
+                                                                                       graph.stores[name].dim))
         seconds[k] = time.perf_counter() - t0
     seconds += assembly / max(len(cols.owners), 1)
     return Marginals(cov, cols.owners, seconds, np.diff(cols.bounds), np.zeros(len(cols.owners), dtype=np.int64),
@@ -317,12 +318,8 @@ def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], rob
         if not len(groups):
             continue
         lu = _factorise(H[lo:hi, lo:hi])
-        c = np.concatenate([starts[groups, j, None] - lo + np.arange(d) for j, d in enumerate(dims)], axis=1)  # (g, D)
-        E = np.zeros((hi - lo, c.size))
-        E[c.ravel(), np.arange(c.size)] = 1.0
-        X = lu.solve(E).reshape(hi - lo, len(groups), D)
-        block = X[c, np.arange(len(groups))[:, None]]            # (g, D rows, D cols)
-        out[groups] = 0.5 * (block + np.swapaxes(block, 1, 2))
+        out[groups] = _inverse_blocks(lu, np.concatenate([_diagonal_columns(starts[groups, j] - lo, d)
+                                                          for j, d in enumerate(dims)], axis=1))
     return out
 
 
@@ -332,22 +329,26 @@ def _factorise(H: sp.csc_matrix) -> spla.SuperLU:
     return spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
-def _inverse_blocks(lu: spla.SuperLU, first: np.ndarray, dim: int) -> np.ndarray:
-    """Diagonal blocks ``(k, dim, dim)`` of ``H^-1`` at columns ``first (k,) + arange(dim)`` from the
-    factorisation ``lu`` of :func:`_factorise`: the solves ``H X = E`` for those columns of the identity,
-    :data:`CHUNK` columns at a time."""
-    n = lu.shape[0]
-    out = np.empty((len(first), dim, dim))
-    step = max(1, CHUNK // dim)
-    for a in range(0, len(first), step):
-        c = (first[a:a + step, None] + np.arange(dim)).ravel()
-        E = np.zeros((n, len(c)))
-        E[c, np.arange(len(c))] = 1.0
-        X = lu.solve(E)
-        block = X[c].reshape(-1, dim, len(c) // dim, dim)
-        block = block[np.arange(block.shape[0]), :, np.arange(block.shape[0])]
+def _inverse_blocks(lu: spla.SuperLU, columns: np.ndarray) -> np.ndarray:
+    """Blocks ``(k, D, D)`` of ``H^-1`` on the columns ``columns (k, D)`` (row ``i``: block ``i``'s
+    columns) from the factorisation ``lu`` of :func:`_factorise`: the solves ``H X = E`` for those
+    columns of the identity, :data:`CHUNK` columns at a time."""
+    n, (k, D) = lu.shape[0], columns.shape
+    out = np.empty((k, D, D))
+    step = max(1, CHUNK // D)
+    for a in range(0, k, step):
+        c = columns[a:a + step]
+        E = np.zeros((n, c.size))
+        E[c.ravel(), np.arange(c.size)] = 1.0
+        X = lu.solve(E).reshape(n, len(c), D)
+        block = X[c, np.arange(len(c))[:, None]]        # (g, D rows, D cols)
         out[a:a + step] = 0.5 * (block + np.swapaxes(block, 1, 2))
     return out
+
+
+def _diagonal_columns(first: np.ndarray, dim: int) -> np.ndarray:
+    """The columns ``(k, dim)`` of variables whose first columns are ``first (k,)``."""
+    return first[:, None] + np.arange(dim)
 
 
 def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100, tol: float = 1e-4,
@@ -429,7 +430,7 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
             t0 = time.perf_counter()
             mine = np.flatnonzero(col_owner[first] == owners[k])
             if len(mine):
-                c[cols.var_of[sel[mine]]] += _inverse_blocks(lu, np.searchsorted(i, first[mine]), st.dim)
+                c[cols.var_of[sel[mine]]] += _inverse_blocks(lu, _diagonal_columns(np.searchsorted(i, first[mine]), st.dim))
             seconds[k] += time.perf_counter() - t0
         cov[name] = c
     wall = time.perf_counter() - start
