@@ -43,6 +43,47 @@ def test_numba_backend_equals_numpy_backend(cfg, monkeypatch):
     assert a.graph.nonfinite == b.graph.nonfinite == 0
 
 
+def test_threads_give_the_serial_results_bit_for_bit(monkeypatch):
+    """The passes on two threads, in chunks of 16 rows, write what one thread writes in one chunk."""
+    from swarmcal import gbp
+
+    ds = simulate(SimConfig(robots=4, steps=6, seed=3))
+
+    def solve(threads: int) -> Team:
+        monkeypatch.setenv("SWARMCAL_THREADS", str(threads))
+        team = Team(ds, SolverConfig(damping=0.2))
+        for t in range(ds.steps + 1):
+            team.add_step(t)
+            team.iterate(3)
+        return team
+
+    serial = solve(1)
+    monkeypatch.setattr(gbp, "PARALLEL_ROWS", 0)
+    monkeypatch.setattr(gbp, "PARALLEL_CHUNK", 16)
+    threaded = solve(2)
+    assert threaded.graph._plan().workers is not None and serial.graph._plan().workers is None
+    assert max(len(f.chunks) for f in threaded.graph._plan().factors.values()) > 1
+    for name, sa in serial.graph.stores.items():
+        sb = threaded.graph.stores[name]
+        np.testing.assert_array_equal(sb.values[: sb.n], sa.values[: sa.n])
+        np.testing.assert_array_equal(sb.belief_lam[: sb.n], sa.belief_lam[: sa.n])
+    for name, ba in serial.graph.batches.items():
+        bb = threaded.graph.batches[name]
+        np.testing.assert_array_equal(bb.lam[: ba.n], ba.lam[: ba.n])
+        for ea, eb in zip(ba.edges, bb.edges):
+            for attr in ("f2v_eta", "f2v_lam", "v2f_eta", "v2f_lam", "v2f_x"):
+                np.testing.assert_array_equal(getattr(eb, attr)[: ba.n], getattr(ea, attr)[: ba.n])
+
+
+def test_thread_count_is_checked(monkeypatch):
+    monkeypatch.setenv("SWARMCAL_THREADS", "two")
+    with pytest.raises(ValueError, match="SWARMCAL_THREADS must be a positive integer"):
+        FactorGraph()
+    with pytest.raises(ValueError, match="threads must be at least 0"):
+        FactorGraph(GBPConfig(threads=-1))
+    assert FactorGraph(GBPConfig(threads=3)).threads == 3
+
+
 def test_backend_choice_is_checked(monkeypatch):
     with pytest.raises(ValueError, match="unknown backend"):
         FactorGraph(GBPConfig(backend="cuda"))

@@ -34,6 +34,10 @@ times its diagonal as a block of the joint), which keeps blocks without informat
 from __future__ import annotations
 
 import math
+import functools
+import itertools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Callable, Literal
@@ -52,6 +56,13 @@ FIXED_INFORMATION = 1e8
 
 #: Rows of a factor batch processed together: the intermediates of a chunk stay in cache.
 CHUNK = 4096
+
+#: Factor rows from which the compiled iteration runs its passes on threads (``GBPConfig.threads``):
+#: below, waking the threads costs more than they save (a robot's own sub-graph, MR.CLAM's window).
+PARALLEL_ROWS = 4000
+
+#: Rows of a chunk when the passes run on threads: smaller chunks share the work out evenly.
+PARALLEL_CHUNK = 1024
 
 
 @dataclass
@@ -634,6 +645,42 @@ iteration (``direction`` is ``"f2v"`` or ``"v2f"``); ``None`` delivers all. Only
 robots (``external``) obey it, and it is called only for slots that have some."""
 
 
+def _run_serial(calls: list[Callable[[], int | None]]) -> int:
+    """Run every call in turn; the sum of the counts they return (None: 0). The serial :meth:`_Workers.run`."""
+    return sum(call() or 0 for call in calls)
+
+
+class _Workers:
+    """Runs the independent kernel calls of one pass on the calling thread and ``threads - 1`` others.
+
+    Each thread takes the next call from a shared counter, so the caller does the whole pass itself
+    when the others are not scheduled (a busy core delays nothing). The kernels release the GIL."""
+
+    def __init__(self, threads: int) -> None:
+        self.threads = threads
+        self.pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="swarmcal-gbp")
+
+    def run(self, calls: list[Callable[[], int | None]]) -> int:
+        """Run every call once; the sum of the counts they return (None: 0)."""
+        counter = itertools.count()
+
+        def work() -> int:
+            total = 0
+            while (i := next(counter)) < len(calls):
+                total += calls[i]() or 0
+            return total
+
+        others = [self.pool.submit(work) for _ in range(self.threads - 1)]
+        total = work()
+        return total + sum(f.result() for f in others)
+
+
+@functools.cache
+def _workers(threads: int) -> _Workers | None:
+    """The process's shared :class:`_Workers` of ``threads`` threads (None for one)."""
+    return _Workers(threads) if threads > 1 else None
+
+
 class _Plan:
     """The arguments of the compiled iteration's kernel calls, built once per graph structure.
 
@@ -649,6 +696,10 @@ class _Plan:
     def __init__(self, graph: "FactorGraph", key: tuple) -> None:
         cfg = graph.config
         self.key = key
+        rows = sum(b.n for b in graph.batches.values() if not b.remote)
+        #: the workers of the passes (None: serial), and the rows of a chunk
+        self.workers = _workers(graph.threads) if rows >= PARALLEL_ROWS else None
+        self.chunk = CHUNK if self.workers is None else PARALLEL_CHUNK
         self.factors: dict[str, SimpleNamespace] = {}
         self.stores: dict[str, tuple | None] = {}
         self.v2f: dict[str, SimpleNamespace] = {}
@@ -689,8 +740,8 @@ class _Plan:
     def _factor(self, b: FactorBatch, start: int) -> SimpleNamespace:
         E, n = b.edges, b.n
         chunks = []
-        for lo in range(0, n, CHUNK):
-            rows = slice(lo, min(lo + CHUNK, n))
+        for lo in range(0, n, self.chunk):
+            rows = slice(lo, min(lo + self.chunk, n))
             k = rows.stop - lo
             chunks.append(SimpleNamespace(
                 rows=rows, lo=lo, points=tuple(e.v2f_x[rows] for e in E),
@@ -756,7 +807,10 @@ class GBPConfig:
     stands). ``damping``: ``new <- (1 - damping) new + damping old`` for factor messages.
     ``backend``: ``"numba"`` runs the hot path in the compiled kernels of
     :mod:`swarmcal.kernels` (the ``fast`` extra), ``"numpy"`` in batched numpy; ``"auto"``
-    takes numba when it is installed. Both give the same results to rounding.
+    takes numba when it is installed. Both give the same results to rounding. ``threads``: how many
+    threads the compiled iteration uses on graphs of at least :data:`PARALLEL_ROWS` factor rows (the
+    same results: the calls of a pass write disjoint rows); 0 takes ``$SWARMCAL_THREADS``, else one
+    per core this process may use.
     """
 
     regulariser: Regulariser = field(default_factory=Regulariser)
@@ -768,6 +822,17 @@ class GBPConfig:
     jitter: float = 1e-9
     seed: int = 0
     backend: Backend = "auto"
+    threads: int = 0
+
+
+def default_threads() -> int:
+    """``$SWARMCAL_THREADS`` if set (a positive integer), else the number of cores this process may use."""
+    value = os.environ.get("SWARMCAL_THREADS", "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"SWARMCAL_THREADS must be a positive integer, not {value!r}")
+        return int(value)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 class FactorGraph:
@@ -792,6 +857,10 @@ class FactorGraph:
                               "(or use backend='numpy')")
         #: the hot path runs in the compiled kernels
         self.compiled = backend == "numba" or (backend == "auto" and kernels.AVAILABLE)
+        if self.config.threads < 0:
+            raise ValueError(f"threads must be at least 0 (0: one per core), not {self.config.threads}")
+        #: threads of the compiled iteration on large graphs
+        self.threads = self.config.threads or default_threads()
 
     # -- building --------------------------------------------------------------------
     def add_store(self, name: str, group: Group) -> VariableStore:
@@ -836,20 +905,30 @@ class FactorGraph:
 
     def _compiled_iterate(self, mask: EdgeMask | None) -> None:
         """:meth:`iterate` by the compiled kernels, on the arguments of the graph's :class:`_Plan` (the
-        same messages and the same random stream as the three passes one batch at a time)."""
+        same messages and the same random stream as the three passes one batch at a time); on the plan's
+        threads where it has them (:class:`_Workers`; the generic updates of batches and stores without
+        compiled kernels, which share scratch arrays, stay on this thread)."""
         plan = self._plan()
         keep = plan.draw(self.rng)
+        factors, serial = [], []
         for name, f in plan.factors.items():
-            self._compiled_factors(plan, name, plan.delivered(keep, f, f.batch, "f2v", mask))
+            delivered = plan.delivered(keep, f, f.batch, "f2v", mask)
+            calls = [functools.partial(self._compiled_chunk, f, c, delivered) for c in f.chunks]
+            parallel = f.batch.kinds is not None and f.batch.compiled_linearisation is not None
+            (factors if parallel else serial).extend(calls)
         jitter = self.config.jitter
-        for name, args in plan.stores.items():
-            if args is None:
-                self._variable_update(self.stores[name])
-            else:
-                self.nonfinite += kernels.store_update(*args[0], jitter, *args[1])
-        for name, v in plan.v2f.items():
-            b = self.batches[name]
-            kernels.outgoing_all(v.var, plan.delivered(keep, v, b, "v2f", mask), *v.rest)
+        stores = [functools.partial(kernels.store_update, *args[0], jitter, *args[1])
+                  for args in plan.stores.values() if args is not None]
+        serial_stores = [self.stores[name] for name, args in plan.stores.items() if args is None]
+        outgoing = [functools.partial(kernels.outgoing_all, v.var, plan.delivered(keep, v, self.batches[name], "v2f",
+                                                                                mask), *v.rest)
+                    for name, v in plan.v2f.items()]
+        run = plan.workers.run if plan.workers is not None else _run_serial
+        self.nonfinite += _run_serial(serial) + run(factors)
+        for store in serial_stores:
+            self._variable_update(store)
+        self.nonfinite += run(stores)
+        run(outgoing)
         self.iterations += 1
 
     def _updated(self, batch: FactorBatch, slot: int, direction: str, mask: EdgeMask | None) -> np.ndarray:
@@ -911,33 +990,35 @@ class FactorGraph:
     def _compiled_factors(self, plan: _Plan, name: str, delivered: np.ndarray) -> None:
         """:meth:`_factor_update` of batch ``name`` by the compiled kernels of ``plan`` (``delivered (S, n)``:
         the edges whose message is replaced)."""
-        cfg, reg, f = self.config, self.config.regulariser, plan.factors[name]
-        b = f.batch
-        for c in f.chunks:
-            JR = c.JR
-            if b.compiled_linearisation is not None:
-                b.compiled_linearisation(c.points, c.meas, c.sigma, JR)
-            else:
-                JR = b._linearise_into(self._ws, c.rows)
-            weights = (JR, c.lo, f.robust, cfg.dcs_phi, cfg.huber_k, reg.enabled, reg.up, reg.down, reg.threshold,
-                       reg.minimum, reg.maximum, b.lam, b.energy, b.weight, c.scale)
-            if b.kinds is not None:  # one call: weights, moves, messages
-                self.nonfinite += kernels.factor_update(*weights, b.kinds, f.values, f.var, f.v2f_x, delivered,
-                                                        b.offsets, f.v2f_eta, f.v2f_lam, c.steps, f.f2v_eta,
-                                                        f.f2v_lam, cfg.jitter, cfg.damping)
-                continue
-            kernels.factor_weights(*weights)
-            if not delivered[:, c.rows].any():
-                continue
-            for i, e in enumerate(b.edges):
-                c.steps[i][...] = 0.0
-                at = c.lo + np.flatnonzero(delivered[i, c.rows])
-                if len(at):
-                    stale, d = self._moves(e, at)
-                    c.steps[i][at[stale] - c.lo] = d
-            self.nonfinite += kernels.factor_messages(JR, c.lo, b.offsets, c.scale, b.lam, delivered, f.v2f_eta,
-                                                      f.v2f_lam, c.steps, f.f2v_eta, f.f2v_lam, cfg.jitter,
-                                                      cfg.damping)
+        f = plan.factors[name]
+        self.nonfinite += _run_serial([functools.partial(self._compiled_chunk, f, c, delivered) for c in f.chunks])
+
+    def _compiled_chunk(self, f: SimpleNamespace, c: SimpleNamespace, delivered: np.ndarray) -> int:
+        """The compiled factor update of one chunk ``c`` of the plan's batch entry ``f``; returns the number of
+        non-finite messages discarded."""
+        cfg, reg, b = self.config, self.config.regulariser, f.batch
+        JR = c.JR
+        if b.compiled_linearisation is not None:
+            b.compiled_linearisation(c.points, c.meas, c.sigma, JR)
+        else:
+            JR = b._linearise_into(self._ws, c.rows)
+        weights = (JR, c.lo, f.robust, cfg.dcs_phi, cfg.huber_k, reg.enabled, reg.up, reg.down, reg.threshold,
+                   reg.minimum, reg.maximum, b.lam, b.energy, b.weight, c.scale)
+        if b.kinds is not None:  # one call: weights, moves, messages
+            return kernels.factor_update(*weights, b.kinds, f.values, f.var, f.v2f_x, delivered, b.offsets,
+                                         f.v2f_eta, f.v2f_lam, c.steps, f.f2v_eta, f.f2v_lam, cfg.jitter,
+                                         cfg.damping)
+        kernels.factor_weights(*weights)
+        if not delivered[:, c.rows].any():
+            return 0
+        for i, e in enumerate(b.edges):
+            c.steps[i][...] = 0.0
+            at = c.lo + np.flatnonzero(delivered[i, c.rows])
+            if len(at):
+                stale, d = self._moves(e, at)
+                c.steps[i][at[stale] - c.lo] = d
+        return kernels.factor_messages(JR, c.lo, b.offsets, c.scale, b.lam, delivered, f.v2f_eta, f.v2f_lam,
+                                       c.steps, f.f2v_eta, f.f2v_lam, cfg.jitter, cfg.damping)
 
     def _take(self, a: np.ndarray, at, name: str) -> np.ndarray:
         """``a[at]`` for a slice (a view) or indices (into scratch ``name``)."""

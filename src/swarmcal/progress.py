@@ -3,6 +3,7 @@ and the one runner of independent jobs (an experiment's grid), in processes, wit
 
 from __future__ import annotations
 
+import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterable, Iterator, TypeVar
@@ -30,8 +31,17 @@ def progress(iterable: Iterable[T], total: int, desc: str, enabled: bool = True)
 def run_jobs(task: Callable[[T], R], jobs: list[T], processes: int = 1, desc: str = "runs",
              show: bool = True) -> list[R]:
     """``[task(job) for job in jobs]``, in ``processes`` worker processes when more than one (``task``
-    must then be a module-level function), in order, with a progress bar."""
+    must then be a module-level function), in order, with a progress bar. The worker processes share
+    the cores: each runs its GBP on ``cores // processes`` threads unless ``$SWARMCAL_THREADS`` says."""
     if processes <= 1:
         return [task(j) for j in progress(jobs, len(jobs), desc, show)]
-    with ProcessPoolExecutor(max_workers=processes) as pool:
+    from swarmcal.gbp import default_threads
+
+    threads = str(max(1, default_threads() // processes))
+    with ProcessPoolExecutor(max_workers=processes, initializer=_share_cores, initargs=(threads,)) as pool:
         return list(progress(pool.map(task, jobs), len(jobs), desc, show))
+
+
+def _share_cores(threads: str) -> None:
+    """A worker process's initializer: its GBP threads (``$SWARMCAL_THREADS``) unless already set."""
+    os.environ.setdefault("SWARMCAL_THREADS", threads)
