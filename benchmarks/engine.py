@@ -49,7 +49,7 @@ def profile_iteration(graph: FactorGraph, mask) -> dict[str, float]:
 #: the parts of an iteration timed by ``--parts``: label -> (owner, attribute) of the functions, as named
 #: (both backends: the compiled iteration calls the kernels of one batch or store pass at a time)
 PARTS = {
-    "factor updates": [(FactorGraph, "_factor_update"), (FactorGraph, "_compiled_factors")],
+    "factor updates": [(FactorGraph, "_factor_update"), (FactorGraph, "_compiled_chunk")],
     "  linearisation": [(FactorBatch, "_linearise_into")],   # and each batch's compiled linearisation
     "  weights, regulariser, moves and messages (compiled)": [(kernels, "factor_update")],
     "variable updates": [(FactorGraph, "_variable_update"), (kernels, "store_update")],
@@ -117,12 +117,14 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", choices=["auto", "numba", "numpy"], default="auto",
                    help="GBP backend (auto: numba when installed)")
-    p.add_argument("--parts", action="store_true", help="also time the parts of an iteration")
+    p.add_argument("--threads", type=int, default=0,
+                   help="threads of the iteration (0: as the engine, one per core); --parts times a serial one")
+    p.add_argument("--parts", action="store_true", help="also time the parts of an iteration (on one thread)")
     a = p.parse_args()
 
     t0 = time.perf_counter()
     ds = simulate(SimConfig(robots=a.robots, steps=a.steps, seed=a.seed))
-    team = Team(ds, SolverConfig(backend=a.backend))
+    team = Team(ds, SolverConfig(backend=a.backend, threads=a.threads))
     for t in range(ds.steps + 1):
         team.add_step(t)
     build_s = time.perf_counter() - t0
@@ -131,18 +133,22 @@ def main() -> None:
     start = time.perf_counter()
     team.iterate(a.iterations)
     per_iter = (time.perf_counter() - start) / a.iterations
+    workers = g._plan().workers if g.compiled else None
     breakdown = profile_iteration(g, team.comm)
     n_factors = sum(b.n for b in g.batches.values())
     n_vars = sum(s.n for s in g.stores.values())
     for name, sec in sorted(breakdown.items(), key=lambda kv: -kv[1]):
         print(f"{name:40s} {1e3 * sec:8.2f} ms")
     print(f"build {build_s:.2f} s; {n_factors} factors, {n_vars} variables")
-    if a.parts:
+    if a.parts:  # the parts of a serial iteration: on threads they overlap
+        team.graph.threads = 1
+        team.graph._compiled_plan = None
         for name, sec in part_times(team, a.iterations).items():
             print(f"part {name:62s} {1e3 * sec:8.2f} ms")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({
         "robots": a.robots, "steps": a.steps, "backend": "numba" if g.compiled else "numpy",
+        "threads": 1 if workers is None else workers.threads,
         "iteration_ms": round(1e3 * per_iter, 3),
         "factors": n_factors, "variables": n_vars,
         "factor_updates_per_s": round(n_factors / per_iter),

@@ -62,7 +62,7 @@ def _flags(kind) -> list[str]:
               "--comm-range": "12.5", "--regulariser": "paper", "--damping": "0.25", "--calib-sigma": "0.002",
               "--window": "11", "--marginalisation": "messages", "--output": "lagged", "--backend": "numpy",
               "--seed": "5", "--dcs-phi": "4", "--huber-k": "2", "--covariance": "beliefs",
-              "--final-iters": "17", "--final-tol": "0.2"}
+              "--final-iters": "17", "--final-tol": "0.2", "--threads": "3"}
     return [x for flag, v in values.items() for x in (flag, v)] + ["--no-calib", "--batch", "40"]
 
 

@@ -101,6 +101,9 @@ SOLVER_OPTIONS = {
         "conditional per step, a few hundred bytes)"))),
     "--backend": ("backend", dict(choices=["auto", "numba", "numpy"], help=(
         "GBP engine: compiled (numba, the 'fast' extra) or numpy; auto takes numba when installed"))),
+    "--threads": ("threads", dict(type=int, metavar="T", help=(
+        "threads of the compiled GBP iteration on graphs of 4,000+ factors (0: $SWARMCAL_THREADS, else one "
+        "per core)"))),
     "--covariance": ("covariance", dict(choices=["pam", "local", "beliefs"], help=(
         "the written marginal covariances: Perturb-and-MAP over the team (pam), each robot's exact local "
         "marginals (local) or the GBP beliefs (beliefs); docs/results.md has their consistency"))),

@@ -6,8 +6,9 @@ formulas (information form for factors of at most two slots, the matrix inversio
 the residual space for more, the same relative jitter), so both backends agree to rounding.
 The per-row algebra of small matrices runs in registers and L1 instead of through thousands
 of numpy calls on intermediate arrays; the factor-to-variable messages run it on ``LANES`` rows
-at once, in SIMD registers (*lane vectors*, below). The kernels are serial: threads did not pay
-on the shared 2-core machine, where one busy core stalls every parallel call.
+at once, in SIMD registers (*lane vectors*, below). Each kernel is serial and releases the GIL:
+on large graphs the engine runs a pass's independent calls (chunks of rows, stores, batches) on
+threads (``swarmcal.gbp._Workers``).
 
 The linearisation kernels (one per factor type, which carries it: ``factor.compiled_linearisation()``,
 :func:`linearisation`; this module does not know the catalogue of factors): the SE(3), SE(2) and R^n

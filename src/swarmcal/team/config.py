@@ -60,6 +60,9 @@ class SolverConfig:
     batch_iterations: int = 300
     seed: int = 0
     backend: Backend = "auto"
+    #: threads of the compiled GBP iteration on graphs of 4,000+ factor rows (0: ``$SWARMCAL_THREADS``,
+    #: else one per core; :class:`~swarmcal.gbp.GBPConfig`)
+    threads: int = 0
     #: how the written marginal covariances are computed (:mod:`swarmcal.marginals`): "pam"
     #: (Perturb-and-MAP), "local" (each robot's exact local marginals) or "beliefs" (GBP's own)
     covariance: str = "pam"
@@ -73,7 +76,7 @@ class SolverConfig:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
         if self.window is not None and (type(self.window) is not int or self.window < 2):
             raise ValueError(f"window must be a whole number of steps, at least 2, got {self.window!r}")
-        for name in ("iters_per_step", "max_iters_per_step", "final_iters", "batch_iterations"):
+        for name in ("iters_per_step", "max_iters_per_step", "final_iters", "batch_iterations", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be at least 0, got {getattr(self, name)}")
         for name, top in (("dropout_internal", 1.0), ("dropout_external", 1.0), ("damping", 1.0),
@@ -93,4 +96,5 @@ class SolverConfig:
         reg = {"bounded": Regulariser(), "paper": Regulariser.paper(), "off": Regulariser.off()}[self.regulariser]
         return GBPConfig(regulariser=reg, dropout_internal=self.dropout_internal,
                          dropout_external=self.dropout_external, damping=self.damping,
-                         dcs_phi=self.dcs_phi, huber_k=self.huber_k, seed=self.seed, backend=self.backend)
+                         dcs_phi=self.dcs_phi, huber_k=self.huber_k, seed=self.seed, backend=self.backend,
+                         threads=self.threads)
