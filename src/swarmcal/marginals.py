@@ -33,6 +33,7 @@ A windowed solve records the method's covariance of every step before it leaves 
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -168,8 +169,8 @@ def _keys(graph: FactorGraph, merged: bool) -> list[tuple[np.ndarray, int, np.nd
     return keys
 
 
-def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = None, merged: bool = False
-                 ) -> tuple[_Columns, sp.csr_matrix, np.ndarray | None]:
+def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = None, merged: bool = False,
+                 messages: bool = True) -> tuple[_Columns, sp.csr_matrix, np.ndarray | None]:
     """The owners' local information matrices, stacked block-diagonally (see :func:`local_marginals`).
 
     Each owner's block: its factors' ``w J^T J`` at the current values (``w`` the robust weight
@@ -182,7 +183,10 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
     With ``noise = (rng, K)`` it also returns the right-hand sides ``(columns, K)``
     ``-sum_f J_f^T n_f`` with ``n_f`` standard normal per factor and lane (and ``L z`` for each unary
     prior ``L L^T``): the perturbations of Perturb-and-MAP. ``merged``: the whole graph as one
-    owner's, i.e. the union graph's information matrix.
+    owner's, i.e. the union graph's information matrix. ``rng`` may be an :class:`OwnerDraws` (each
+    owner's draws its own, reproducible by that owner alone). ``messages=False``: no GBP message terms,
+    only each owner's own factors and priors (on its own and the foreign columns they touch): the owners'
+    shares, which sum to the union graph's information (what :class:`PamOwner` splits over the links).
     """
     cols = _Columns(graph, _keys(graph, merged))
     rng, K = noise if noise is not None else (None, 0)
@@ -198,7 +202,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             blocks.add(c, c, st.prior_lam[var])
             if G is not None:
                 L = np.linalg.cholesky(st.prior_lam[var] + 1e-12 * np.eye(st.dim))
-                _scatter(G, c, L @ rng.standard_normal((len(var), st.dim, K)))
+                _scatter(G, c, L @ _normal(rng, f"prior/{name}", st.owner[var], (st.dim, K)))
     for batch in graph.batches.values():
         n = batch.n
         if not n:
@@ -214,9 +218,11 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 for b in range(len(batch.edges)):
                     blocks.add(c[a], c[b], np.swapaxes(J[:, :, o[a]:o[a + 1]], 1, 2) @ J[:, :, o[b]:o[b + 1]])
             if G is not None:
-                g = -np.swapaxes(J, 1, 2) @ rng.standard_normal((n, J.shape[1], K))
+                g = -np.swapaxes(J, 1, 2) @ _normal(rng, f"factor/{batch.name}", batch.owner[:n], (J.shape[1], K))
                 for a in range(len(batch.edges)):
                     _scatter(G, c[a], g[:, o[a]:o[a + 1]])
+        if not messages:
+            continue
         for slot, e in enumerate(batch.edges):
             st, var = e.store, e.var[:n]
             w = names.index(st.name)
@@ -351,8 +357,128 @@ def _diagonal_columns(first: np.ndarray, dim: int) -> np.ndarray:
     return first[:, None] + np.arange(dim)
 
 
+class OwnerDraws:
+    """Perturb-and-MAP's standard normal draws per owner: owner ``o``'s draws for its factors (or priors)
+    of one kind ``what`` come from their own stream, seeded by ``(seed, o, what)``, in the order of its
+    rows there. A robot so reproduces its own draws from its own sub-graph, whoever else is in the graph
+    (:func:`perturb_and_map` with ``draws="owner"``, the robot nodes' covariance phase)."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def normal(self, what: str, owners: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        """Draws ``(len(owners), *shape)`` for rows owned by ``owners (n,)``."""
+        out = np.empty((len(owners), *shape))
+        for o in np.unique(owners):
+            rows = np.flatnonzero(owners == o)
+            rng = np.random.default_rng([self.seed, int(o), zlib.crc32(what.encode())])
+            out[rows] = rng.standard_normal((len(rows), *shape))
+        return out
+
+
+def _normal(rng: np.random.Generator | OwnerDraws, what: str, owners: np.ndarray, shape: tuple[int, ...]
+            ) -> np.ndarray:
+    """Standard normal draws ``(len(owners), *shape)``: from one generator in the graph's order, or per owner."""
+    if isinstance(rng, OwnerDraws):
+        return rng.normal(what, np.asarray(owners), shape)
+    return rng.standard_normal((len(owners), *shape))
+
+
+class PamOwner:
+    """One owner's share of Perturb-and-MAP's preconditioned conjugate gradients, the same math whoever
+    drives it: :func:`perturb_and_map` in-process, a robot node over its links
+    (:class:`swarmcal.deploy.pam.PamPhase`).
+
+    ``rows (n, m)``: the owner's ``n`` rows of the union graph's information matrix ``H`` on the ``m``
+    columns they touch; ``own (n,)``: where its own columns are among those (the others, in order, are
+    its neighbours' boundary values); ``g (n, K)``: its rows of the ``K`` perturbed right-hand sides.
+    Its own diagonal block ``H_oo`` is factorised once (the preconditioner). Per CG iteration the driver
+    gives it the boundary values of ``p`` (:meth:`apply`) and the global sums of the partial dot
+    products it returns (:meth:`step`, :meth:`next`); every owner takes the same decisions from the same
+    sums. :meth:`finish` gives its covariances, Rao-Blackwellised."""
+
+    def __init__(self, rows: sp.csr_matrix, own: np.ndarray, g: np.ndarray, tol: float = 1e-4) -> None:
+        self.rows, self.own, self.tol = rows.tocsr(), np.asarray(own), tol
+        self.foreign = np.setdiff1d(np.arange(rows.shape[1]), self.own)
+        self.lu = _factorise(self.rows[:, self.own].tocsc())
+        self.x = np.zeros_like(g)
+        self.r = g.copy()
+        self.z = self.z0 = self.precondition(self.r)
+        self.p = self.z.copy()
+        self.Hp = np.zeros_like(g)
+        self.rz = self.rz0 = np.ones(g.shape[1])
+        self.residual = 1.0
+
+    def precondition(self, r: np.ndarray) -> np.ndarray:
+        """``H_oo^-1 r`` for ``r (n, K)``."""
+        return self.lu.solve(np.asfortranarray(r))
+
+    def partial_rz(self) -> np.ndarray:
+        """This owner's part ``(K,)`` of ``r^T z`` per lane."""
+        return np.sum(self.r * self.z, axis=0)
+
+    def begin(self, rz: np.ndarray) -> None:
+        """The global ``r^T z (K,)`` of the start."""
+        self.rz, self.rz0 = rz, np.maximum(rz, 1e-300)
+
+    def apply(self, boundary: np.ndarray) -> np.ndarray:
+        """``H p`` on its rows from its ``p`` and the neighbours' ``boundary (m - n, K)``; its part ``(K,)`` of ``p^T H p``."""
+        v = np.empty((self.rows.shape[1], self.p.shape[1]))
+        v[self.own], v[self.foreign] = self.p, boundary
+        self.Hp = self.rows @ v
+        return np.sum(self.p * self.Hp, axis=0)
+
+    def step(self, pHp: np.ndarray) -> np.ndarray:
+        """The CG step with the global ``p^T H p (K,)``; its part ``(K,)`` of the new ``r^T z``."""
+        a = self.rz / np.maximum(pHp, 1e-300)
+        self.x += a * self.p
+        self.r -= a * self.Hp
+        self.z = self.precondition(self.r)
+        return self.partial_rz()
+
+    def next(self, rz: np.ndarray) -> bool:
+        """With the global new ``r^T z (K,)``: True if every lane has converged (``tol`` of its start),
+        else the next search direction (False)."""
+        self.residual = float(np.max(np.sqrt(np.maximum(rz, 0.0) / self.rz0)))
+        if self.residual < self.tol:
+            return True
+        self.p = self.z + (rz / np.maximum(self.rz, 1e-300)) * self.p
+        self.rz = rz
+        return False
+
+    def finish(self, first: np.ndarray, dim: int) -> np.ndarray:
+        """Covariances ``(k, dim, dim)`` of its variables whose first own columns are ``first (k,)``:
+        ``(H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = d_o,k - H_oo^-1 g_o,k = E[d_o | the rest]``
+        (the law of total covariance: exact within the owner, sampled only for what the others add)."""
+        d = (self.x - self.z0)[_diagonal_columns(first, dim)]   # (k, dim, K)
+        return d @ np.swapaxes(d, 1, 2) / self.x.shape[1] + _inverse_blocks(self.lu, _diagonal_columns(first, dim))
+
+
+def _owner_shares(graph: FactorGraph, robust: bool, seed: int, samples: int
+                  ) -> tuple[_Columns, sp.csr_matrix, np.ndarray]:
+    """The union graph's columns, information matrix and right-hand sides ``(columns, samples)`` assembled
+    from every owner's own share (:func:`local_system` with ``messages=False``) with :class:`OwnerDraws`:
+    the draws each robot node makes for itself."""
+    own, M, Gs = local_system(graph, robust, (OwnerDraws(seed), samples), messages=False)
+    cols = _Columns(graph, _keys(graph, merged=True))
+    to = cols.col(np.zeros(len(own.code), dtype=np.int64), own.which_of, own.var_of)
+    if (to < 0).any():
+        raise ValueError("per-owner draws need the union graph (a factor touches a remote or fixed variable)")
+    d = np.diff(own.start)
+    src = np.arange(own.total)
+    P = sp.csr_matrix((np.ones(own.total), (src, np.repeat(to - own.start[:-1], d) + src)),
+                      shape=(own.total, cols.total))
+    return cols, (P.T @ M @ P).tocsr(), P.T @ Gs
+
+
+def _total(parts: list[np.ndarray]) -> np.ndarray:
+    """The global sum ``(K,)`` of the owners' partial sums, in owner order (every owner gets the same bits)."""
+    return np.sum(np.stack(parts), axis=0)
+
+
 def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100, tol: float = 1e-4,
-                    seed: int = 0, stores: list[str] | None = None, robust: bool = True) -> Marginals:
+                    seed: int = 0, stores: list[str] | None = None, robust: bool = True,
+                    draws: Literal["team", "owner"] = "team") -> Marginals:
     """Perturb-and-MAP covariances (see the module docstring) of ``stores`` (default: all).
 
     ``samples`` perturbed problems linearised at the current values: each factor's whitened residual
@@ -363,15 +489,22 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     (one sparse factorisation), until every lane's preconditioned residual falls below ``tol`` of
     its start, at most ``iterations`` iterations: per iteration each owner solves its block for the
     ``K`` lanes, sends its boundary values to the owners it shares factors with, and joins two sums
-    per lane over the team. The estimate is Rao-Blackwellised by owner (the law of total
-    covariance; Siden, Lindgren, Bolin & Villani, J. Comput. Graph. Stat. 27(4), 2018, for single
-    variables): ``Cov(d_o) = (H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = E[d_o | the rest] =
-    d_o,k - H_oo^-1 g_o,k``, exact within the owner and sampled only for what the other owners add.
-    Returns per owner its share of the wall time (block work timed per owner, the rest divided
-    evenly) and the bytes it sent (``extra_bytes``: boundary values and sums, 8 bytes a number).
+    per lane over the team (each owner's part is a :class:`PamOwner`, which the robot nodes drive over
+    their links). The estimate is Rao-Blackwellised by owner (the law of total covariance; Siden,
+    Lindgren, Bolin & Villani, J. Comput. Graph. Stat. 27(4), 2018, for single variables):
+    ``Cov(d_o) = (H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = E[d_o | the rest] = d_o,k - H_oo^-1
+    g_o,k``, exact within the owner and sampled only for what the other owners add. ``draws``: "team",
+    one generator over the whole graph; "owner", each owner's own (:class:`OwnerDraws`), what the robot
+    nodes draw. Returns per owner its share of the wall time (block work timed per owner, the rest
+    divided evenly) and the bytes it sent (``extra_bytes``: boundary values and sums, 8 bytes a number).
     """
     start = time.perf_counter()
-    cols, H, G = local_system(graph, robust, (np.random.default_rng(seed), samples), merged=True)
+    if draws == "team":
+        cols, H, G = local_system(graph, robust, (np.random.default_rng(seed), samples), merged=True)
+    elif draws == "owner":
+        cols, H, G = _owner_shares(graph, robust, seed, samples)
+    else:
+        raise ValueError(f"unknown draws {draws!r}; expected 'team' or 'owner'")
     H = _jittered(H).tocsr()
     keys = np.arange(len(cols.code))
     key_owner = np.empty(len(keys), dtype=np.int64)
@@ -381,41 +514,35 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     col_owner = np.repeat(key_owner, np.diff(cols.start))
     owners = np.unique(col_owner)
     seconds = np.zeros(len(owners))
-    idx, lus = [], []   # per owner: its columns of H and the factorisation of its diagonal block
-    for k, o in enumerate(owners):
-        t0 = time.perf_counter()
-        idx.append(np.flatnonzero(col_owner == o))
-        lus.append(_factorise(H[idx[-1]][:, idx[-1]].tocsc()))
-        seconds[k] += time.perf_counter() - t0
 
-    def precondition(r: np.ndarray) -> np.ndarray:
-        out = np.empty_like(r)
-        for k, (i, lu) in enumerate(zip(idx, lus)):
-            t0 = time.perf_counter()
-            out[i] = lu.solve(np.asfortranarray(r[i]))
-            seconds[k] += time.perf_counter() - t0
+    def timed(k: int, f, *args):
+        t0 = time.perf_counter()
+        out = f(*args)
+        seconds[k] += time.perf_counter() - t0
         return out
 
-    x = np.zeros_like(G)
-    r = G.copy()
-    z = z0 = precondition(r)
-    p = z.copy()
-    rz = np.sum(r * z, axis=0)
-    rz0 = np.maximum(rz, 1e-300)
-    rz_new = rz
+    idx, need, team = [], [], []   # per owner: its columns, its neighbours' columns it reads, its CG share
+    for k, o in enumerate(owners):
+        t0 = time.perf_counter()
+        i = np.flatnonzero(col_owner == o)
+        rows = H[i]
+        m = np.unique(rows.indices)
+        idx.append(i)
+        team.append(PamOwner(rows[:, m], np.searchsorted(m, i), G[i], tol))
+        need.append(m[team[-1].foreign])
+        seconds[k] += time.perf_counter() - t0
+    rz = _total([timed(k, w.partial_rz) for k, w in enumerate(team)])
+    for w in team:
+        w.begin(rz)
+    p = np.empty_like(G)
     done = 0
     for done in range(1, iterations + 1):
-        Hp = H @ p
-        a = rz / np.maximum(np.sum(p * Hp, axis=0), 1e-300)
-        x += a * p
-        r -= a * Hp
-        z = precondition(r)
-        rz_new = np.sum(r * z, axis=0)
-        if np.max(np.sqrt(rz_new / rz0)) < tol:
+        for w, i in zip(team, idx):
+            p[i] = w.p
+        pHp = _total([timed(k, w.apply, p[f]) for k, (w, f) in enumerate(zip(team, need))])
+        rz = _total([timed(k, w.step, pHp) for k, w in enumerate(team)])
+        if [w.next(rz) for w in team][0]:
             break
-        p = z + (rz_new / np.maximum(rz, 1e-300)) * p
-        rz = rz_new
-    mu = x - z0   # E[d_o | the other owners' d] per lane: the part of the spread the owner cannot see
     names = stores if stores is not None else cols.names
     cov = {}
     for name in names:
@@ -424,14 +551,10 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
         sel = keys[cols.which_of == w]
         c = np.zeros((st.n, st.dim, st.dim))
         first = cols.start[sel]
-        d = mu[first[:, None] + np.arange(st.dim)]            # (k, dim, K)
-        c[cols.var_of[sel]] = d @ np.swapaxes(d, 1, 2) / samples
-        for k, (i, lu) in enumerate(zip(idx, lus)):   # + Cov(d_o | the others'): the owner's block, exactly
-            t0 = time.perf_counter()
+        for k, (worker, i) in enumerate(zip(team, idx)):
             mine = np.flatnonzero(col_owner[first] == owners[k])
             if len(mine):
-                c[cols.var_of[sel[mine]]] += _inverse_blocks(lu, _diagonal_columns(np.searchsorted(i, first[mine]), st.dim))
-            seconds[k] += time.perf_counter() - t0
+                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim)
         cov[name] = c
     wall = time.perf_counter() - start
     seconds += (wall - seconds.sum()) / len(owners)
@@ -441,8 +564,7 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     boundary = np.bincount(np.searchsorted(owners, col_owner[pairs[0]]), minlength=len(owners))
     sent = done * 8 * samples * (boundary + 2)
     return Marginals(cov, owners, seconds, np.array([len(i) for i in idx]), sent.astype(np.int64),
-                     {"iterations": done, "samples": samples, "wall_s": wall,
-                      "residual": float(np.max(np.sqrt(np.maximum(rz_new, 0.0) / rz0)))})
+                     {"iterations": done, "samples": samples, "wall_s": wall, "residual": team[0].residual})
 
 
 METHODS = ("pam", "local", "beliefs")
