@@ -118,8 +118,8 @@ def _foreign(batch: FactorBatch, slot: int, merged: bool) -> tuple[np.ndarray, n
     n, e = batch.n, batch.edges[slot]
     var = e.var[:n]
     st = e.store
-    f = np.flatnonzero(((_owner(st.owner[var], merged) != _owner(batch.owner[:n], merged)) | st.remote[var])
-                       & _free(st, var))
+    cross = st.remote[var] if merged else (st.owner[var] != batch.owner[:n]) | st.remote[var]
+    f = np.flatnonzero(cross & _free(st, var))
     return f, var[f]
 
 
@@ -143,12 +143,47 @@ class _Blocks:
                           + np.arange(db)).ravel())
         self.vals.append(blocks.ravel())
 
+    def add_joint(self, c: np.ndarray, blocks: np.ndarray) -> None:
+        """Add ``blocks (k, D, D)`` at rows and columns ``c (k, D)`` (``-1``: a row and column left out)."""
+        flat = c[:, :, None] * self.n + c[:, None, :]
+        ok = c >= 0
+        if ok.all():
+            self.flat.append(flat.ravel())
+            self.vals.append(blocks.ravel())
+        else:
+            both = ok[:, :, None] & ok[:, None, :]
+            self.flat.append(flat[both])
+            self.vals.append(blocks[both])
+
     def matrix(self) -> sp.csr_matrix:
         n = self.n
         if not self.flat:
             return sp.csr_matrix((n, n))
         flat = np.concatenate(self.flat)
         return sp.csr_matrix((np.concatenate(self.vals), (flat // n, flat % n)), shape=(n, n))
+
+    def jittered(self) -> sp.csc_matrix:
+        """The matrix of :func:`_jittered` (``H + JITTER |diag(H)| + tiny I``), as CSC without explicit zeros,
+        in one pass: the diagonal is summed from the triplets and added as more of them."""
+        n = self.n
+        flat = np.concatenate(self.flat) if self.flat else np.zeros(0, dtype=np.int64)
+        vals = np.concatenate(self.vals) if self.vals else np.zeros(0)
+        on = flat % (n + 1) == 0   # row == column
+        d = np.abs(np.bincount(flat[on] // (n + 1), vals[on], minlength=n))
+        floor = JITTER * max(float(np.mean(d)) if n else 0.0, 1e-300) * JITTER
+        flat = np.concatenate([flat, np.arange(n) * (n + 1)])
+        vals = np.concatenate([vals, JITTER * d + floor])
+        # the CSR of H^T (columns as rows) is the CSC of H
+        t = sp.csr_matrix((vals, (flat % n, flat // n)), shape=(n, n))
+        t.eliminate_zeros()
+        return sp.csc_matrix((t.data, t.indices, t.indptr), shape=(n, n))
+
+
+def _block(H: sp.csc_matrix, lo: int, hi: int) -> sp.csc_matrix:
+    """The diagonal block ``H[lo:hi, lo:hi]`` of a block-diagonal CSC ``H`` whose columns ``lo:hi`` have
+    entries in rows ``lo:hi`` only (one owner's system in the stack), without indexing."""
+    a, b = H.indptr[lo], H.indptr[hi]
+    return sp.csc_matrix((H.data[a:b], H.indices[a:b] - lo, H.indptr[lo:hi + 1] - a), shape=(hi - lo, hi - lo))
 
 
 def _keys(graph: FactorGraph, merged: bool) -> list[tuple[np.ndarray, int, np.ndarray]]:
@@ -170,7 +205,8 @@ def _keys(graph: FactorGraph, merged: bool) -> list[tuple[np.ndarray, int, np.nd
 
 
 def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = None, merged: bool = False,
-                 messages: bool = True) -> tuple[_Columns, sp.csr_matrix, np.ndarray | None]:
+                 messages: bool = True, jitter: bool = False
+                 ) -> tuple[_Columns, sp.csr_matrix | sp.csc_matrix, np.ndarray | None]:
     """The owners' local information matrices, stacked block-diagonally (see :func:`local_marginals`).
 
     Each owner's block: its factors' ``w J^T J`` at the current values (``w`` the robust weight
@@ -187,6 +223,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
     owner's draws its own, reproducible by that owner alone). ``messages=False``: no GBP message terms,
     only each owner's own factors and priors (on its own and the foreign columns they touch): the owners'
     shares, which sum to the union graph's information (what :class:`PamOwner` splits over the links).
+    ``jitter``: the matrix :func:`_jittered` makes of it instead (CSC).
     """
     cols = _Columns(graph, _keys(graph, merged))
     rng, K = noise if noise is not None else (None, 0)
@@ -214,9 +251,9 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 J = J * np.sqrt(robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k))[:, None, None]
             o = batch.offsets
             c = [cols.col(owner, names.index(e.store.name), e.var[:n]) for e in batch.edges]
-            for a in range(len(batch.edges)):
-                for b in range(len(batch.edges)):
-                    blocks.add(c[a], c[b], np.swapaxes(J[:, :, o[a]:o[a + 1]], 1, 2) @ J[:, :, o[b]:o[b + 1]])
+            rows = np.concatenate([np.where(ca[:, None] >= 0, ca[:, None] + np.arange(o[a + 1] - o[a]), -1)
+                                   for a, ca in enumerate(c)], axis=1)   # (n, D): each row's column
+            blocks.add_joint(rows, np.swapaxes(J, 1, 2) @ J)
             if G is not None:
                 g = -np.swapaxes(J, 1, 2) @ _normal(rng, f"factor/{batch.name}", batch.owner[:n], (J.shape[1], K))
                 for a in range(len(batch.edges)):
@@ -225,10 +262,13 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             continue
         for slot, e in enumerate(batch.edges):
             st, var = e.store, e.var[:n]
+            vown = _owner(st.owner[var], merged)
+            other = vown != owner
+            if not batch.remote and not (other.any() or st.remote[var].any()):
+                continue   # only the owner's own variables: no message terms
             w = names.index(st.name)
             mine = _owned(st, var)
-            vown = _owner(st.owner[var], merged)
-            into = np.flatnonzero(mine & ((vown != owner) | batch.remote))  # others' messages to mine
+            into = np.flatnonzero(mine & (other | batch.remote))  # others' messages to mine
             if len(into):
                 lam = e.f2v_lam[into]
                 if not batch.remote:
@@ -243,7 +283,7 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 blocks.add(c, c, -e.f2v_lam[f])
                 first = np.unique(c, return_index=True)[1]
                 blocks.add(c[first], c[first], e.v2f_lam[f[first]] + e.f2v_lam[f[first]])
-    return cols, blocks.matrix(), G
+    return cols, blocks.jittered() if jitter else blocks.matrix(), G
 
 
 def _scatter(G: np.ndarray, c: np.ndarray, g: np.ndarray) -> None:
@@ -272,28 +312,28 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
     boundary messages (computed by loopy BP) are approximations.
     """
     start = time.perf_counter()
-    cols, H, _ = local_system(graph, robust, merged=merged)
-    H = _jittered(H)
-    assembly = time.perf_counter() - start
+    cols, H, _ = local_system(graph, robust, merged=merged, jitter=True)
     names = stores if stores is not None else list(graph.stores)
     cov = {name: np.zeros((graph.stores[name].n, graph.stores[name].dim, graph.stores[name].dim)) for name in names}
+    wanted = []   # per store: the keys whose covariance is asked for (owned by the key's owner) and their owners
+    for name in names:
+        st = graph.stores[name]
+        sel = np.flatnonzero(cols.which_of == cols.names.index(name))
+        var = cols.var_of[sel]
+        ok = _owned(st, var) & (_owner(st.owner[var], merged) == cols.owner_of[sel])
+        if rows is not None and name in rows:
+            ok &= np.isin(var, rows[name])
+        sel = sel[ok]
+        wanted.append((name, sel, np.searchsorted(cols.owners, cols.owner_of[sel])))
+    assembly = time.perf_counter() - start
     seconds = np.zeros(len(cols.owners))
     for k in range(len(cols.owners)):
         t0 = time.perf_counter()
         lo, hi = cols.bounds[k], cols.bounds[k + 1]
-        keys = np.arange(np.searchsorted(cols.start, lo), np.searchsorted(cols.start, hi))
-        wanted = []
-        for name in names:
-            st = graph.stores[name]
-            sel = keys[cols.which_of[keys] == cols.names.index(name)]
-            sel = sel[_owned(st, cols.var_of[sel]) & (_owner(st.owner[cols.var_of[sel]], merged) == cols.owners[k])]
-            if rows is not None and name in rows:
-                sel = sel[np.isin(cols.var_of[sel], rows[name])]
-            if len(sel):
-                wanted.append((name, sel))
-        if wanted:
-            lu = _factorise(H[lo:hi, lo:hi])
-            for name, sel in wanted:
+        mine = [(name, sel[at == k]) for name, sel, at in wanted if (at == k).any()]
+        if mine:
+            lu = _factorise(_block(H, lo, hi))
+            for name, sel in mine:
                 cov[name][cols.var_of[sel]] = _inverse_blocks(lu, _diagonal_columns(cols.start[sel] - lo,
                                                                                        graph.stores[name].dim))
         seconds[k] = time.perf_counter() - t0
@@ -308,8 +348,7 @@ def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], rob
     the slots' ``g``-th variables (``D`` the sum of their dimensions, in slot order). What a windowed
     smoother needs of the window's oldest step and the static variables to carry the covariances back
     through the conditionals (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`)."""
-    cols, H, _ = local_system(graph, robust)
-    H = _jittered(H)
+    cols, H, _ = local_system(graph, robust, jitter=True)
     dims = [graph.stores[name].dim for name, _ in variables]
     G, D = len(variables[0][1]), int(sum(dims))
     out = np.zeros((G, D, D))
@@ -323,7 +362,7 @@ def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], rob
         groups = np.flatnonzero(owners == owner)
         if not len(groups):
             continue
-        lu = _factorise(H[lo:hi, lo:hi])
+        lu = _factorise(_block(H, lo, hi))
         out[groups] = _inverse_blocks(lu, np.concatenate([_diagonal_columns(starts[groups, j] - lo, d)
                                                           for j, d in enumerate(dims)], axis=1))
     return out
@@ -588,7 +627,7 @@ def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[
 
 
 def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = "pam", seed: int = 0,
-                    output: str = "smoothed") -> dict:
+                    output: str = "smoothed", marginals: Marginals | None = None) -> dict:
     """Fill ``est``'s full covariances (``pose_cov``, ``bs_cov``, ``bm_cov``, spec frames) and sigmas for a
     :class:`~swarmcal.team.graph.TeamGraph` ``team`` by ``method``.
 
@@ -598,6 +637,7 @@ def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = 
     still in the graph (for the ``"filter"`` output only the newest step, the only one whose filter
     value is the graph's), and the calibration's, are replaced by the method's at the final point.
     Returns the method's cost per owner (``seconds``, ``extra_bytes`` means and maxima) and its ``info``.
+    ``marginals``: the method's result computed elsewhere (a robot node's Perturb-and-MAP over its links).
     """
     from swarmcal.consistency import spec_covariance
 
@@ -605,7 +645,8 @@ def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = 
     pose_cov = np.array(pose_cov, dtype=float)
     calibrated = team.config.calibrate
     s = g.stores
-    res, fallback = method_marginals(g, method, ["T_WB", "T_BS", "t_BM"], seed)
+    res, fallback = (marginals, None) if marginals is not None else method_marginals(g, method, ["T_WB", "T_BS", "t_BM"],
+                                                                                     seed)
     if res is None:
         bs, bm = (s["T_BS"].covariance()[team.bs[m]], s["t_BM"].covariance()[team.bm[m]])
         cost = {"method": "beliefs"} | ({"fallback": fallback} if fallback else {})
