@@ -6,12 +6,17 @@
 The settings and runs of ``swarmcal experiment comm-range`` (:func:`swarmcal.experiments.comm_range`:
 the paper's protocol, DCS, one run per radius and seed), for the radii given: CSVs (runs and means)
 and the plot into ``--out``, and the table, with the fraction of robot pairs and of inter-robot
-measurements within each radius.
+measurements within each radius. ``--merge RUNS.csv`` adds the runs of an earlier invocation at other
+radii (the runs are deterministic per seed), so a grid can be run in parts:
+
+    python benchmarks/comm_range_radii.py --robots 64 --seeds 10 --radii 0,4,6,8 \\
+        --merge docs/results/comm_range_n64/comm_range_runs.csv --out docs/results/comm_range_n64
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import math
 from pathlib import Path
 
@@ -26,11 +31,16 @@ def main() -> None:
     ap.add_argument("--radii", default="10,20,inf", help="comma-separated radii in metres (inf: unlimited)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--merge", type=Path, help="runs CSV of an earlier invocation (other radii) to add")
     a = ap.parse_args()
     radii = [math.inf if r.strip() == "inf" else float(r) for r in a.radii.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)
     opts = Options(out=a.out, seeds=a.seeds, jobs=a.jobs, robots=a.robots)
     rows = _grid(_final_task, _final_settings(opts, [dict(radius=r) for r in radii]), opts, "comm-range")
+    if a.merge:
+        with open(a.merge, newline="") as f:
+            earlier = [{k: int(v) if k == "seed" else float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        rows = sorted([r for r in earlier if r["radius"] not in radii] + rows, key=lambda r: (r["radius"], r["seed"]))
     _write_csv(a.out / "comm_range_runs.csv", rows)
     mean = _mean_by(rows, ("radius",))
     _write_csv(a.out / "comm_range.csv", mean)
