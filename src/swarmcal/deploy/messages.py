@@ -34,6 +34,17 @@ Layout, little-endian, no padding::
              floats are f8 in F8 and f4 in F4
     nothing after the last section
 
+    covariance-phase bodies (kinds 16 setup, 17 values, 18 sums; encoding F8 only, zlib allowed)
+      u4   session (the phase's seed and settings), u2 K lanes (1..1024), u4 round (CG iteration),
+      u1   which sum (kind 18: 0 = r^T z, 1 = p^T H p, 2 = abort; else 0), u1 pose dim ds, u1 point dim dt
+           ((6, 3) in 3D, (3, 2) in 2D), u2 B, then B bytes: the phase's members, a bitmask of roster
+           indices (bit i % 8 of byte i // 8)
+      setup:  u4 count, records: u8 edge id, f8 x dt(dt+1)/2 the target's diagonal block (upper triangle),
+              f8 x dt*ds its coupling to the observer's pose, f8 x dt*K the right-hand sides (row-major)
+      values: u1 side (0: the observer's pose values, ds x K; 1: the target's point values, dt x K),
+              u4 count, records: u8 edge id, f8 x d*K
+      sums:   f8 x K (nothing for an abort)
+
 An F8 record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 104 for R^3, 128 for SE(2) and 64 for
 R^2; an F4 record 164, 56, 68 and 36. Sections let one batch carry pose and point edges together,
 while every record in a section has the same size.
@@ -86,10 +97,26 @@ COMPRESSED = 0x80
 
 
 class MessageKind(IntEnum):
-    """Direction of the messages of a batch."""
+    """Direction of the messages of a batch (1, 2), or a batch of the covariance phase (16-18, see
+    :class:`PamBatch`)."""
 
     F2V = 1
     V2F = 2
+    PAM_SETUP = 16
+    PAM_VALUES = 17
+    PAM_SUMS = 18
+
+
+#: The covariance phase's batch kinds (Perturb-and-MAP over the links, :mod:`swarmcal.deploy.pam`).
+PAM_KINDS = frozenset({MessageKind.PAM_SETUP, MessageKind.PAM_VALUES, MessageKind.PAM_SUMS})
+
+
+class PamSum(IntEnum):
+    """Which reduction a :data:`MessageKind.PAM_SUMS` batch is part of (or that its sender gave up)."""
+
+    RZ = 0
+    PHP = 1
+    ABORT = 2
 
 
 class VarKind(IntEnum):
@@ -367,9 +394,10 @@ def _inflate(data: bytes) -> bytes:
 
 
 def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
-                expected_sender: str | None = None) -> RawBatch:
-    """The header and framing of one batch, checked; its records unchecked (:class:`RawBatch`).
-    Raises :class:`InvalidMessage` only (the batch-level rejections of :func:`decode_batch`)."""
+                expected_sender: str | None = None) -> RawBatch | PamBatch:
+    """The header and framing of one batch, checked; its records unchecked (:class:`RawBatch`), or a
+    covariance-phase batch checked whole (:class:`PamBatch`). Raises :class:`InvalidMessage` only (the
+    batch-level rejections of :func:`decode_batch`)."""
     buf = bytes(data)
     if len(buf) < _FIXED.size:
         raise InvalidMessage(f"truncated: header needs {_FIXED.size} bytes at offset 0, {len(buf)} left")
@@ -397,6 +425,8 @@ def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | N
         raise InvalidMessage(f"unknown encoding {code}")
     if code & COMPRESSED:
         buf, at = _inflate(buf[at:]), 0
+    if _KINDS[kind] in PAM_KINDS:
+        return _parse_pam(_KINDS[kind], sender, receiver, iteration, (x, y, z), encoding, buf, at)
     if at >= len(buf):
         raise InvalidMessage(f"truncated: section count needs 1 byte at offset {at}, 0 left")
     n_sections, at = buf[at], at + 1
@@ -430,14 +460,17 @@ def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | N
 
 def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
                  known_edges: Collection[int] | np.ndarray | None = None,
-                 expected_sender: str | None = None) -> MessageBatch:
-    """Parse and validate one batch; raises :class:`InvalidMessage` only.
+                 expected_sender: str | None = None) -> MessageBatch | PamBatch:
+    """Parse and validate one batch (a covariance-phase batch comes back as its :class:`PamBatch`);
+    raises :class:`InvalidMessage` only.
 
     ``expected_receiver`` / ``expected_sender`` (e.g. the robot's own id and the sender
     named by the transport key) reject a batch addressed elsewhere or spoofed;
     ``known_edges`` (edge ids, a set or a uint64 array) drops records of other edges.
     """
     b = parse_batch(data, expected_receiver, expected_sender)
+    if isinstance(b, PamBatch):
+        return b
     known = None if known_edges is None else _as_ids(known_edges)
     reasons: dict[str, int] = {}
     records = {}
@@ -525,3 +558,133 @@ def _psd(lam: np.ndarray, ok: np.ndarray) -> np.ndarray:
         except np.linalg.LinAlgError:
             raise InvalidMessage("Lambda eigen-decomposition failed") from None
     return out
+
+
+# -- the covariance phase (Perturb-and-MAP over the links, :mod:`swarmcal.deploy.pam`) ----------------
+
+#: Most Perturb-and-MAP lanes a batch may carry.
+MAX_PAM_LANES = 1024
+#: Most bytes of a batch's member mask (8 robots a byte).
+MAX_MASK_BYTES = 1024
+#: (observer pose, target point) tangent dimensions of a team: SE(3) and R^3, SE(2) and R^2.
+PAM_DIMS = frozenset({(6, 3), (3, 2)})
+_PAM_HEAD = struct.Struct("<IHIBBBH")   # session, lanes, round, which, pose dim, point dim, mask bytes
+_COUNT = struct.Struct("<I")
+
+
+@dataclass(frozen=True, eq=False)
+class PamBatch:
+    """A checked batch of the covariance phase (kinds 16-18, layout in the module docstring).
+
+    ``session``: the phase's id (seed and settings); ``lanes``: K; ``round``: the CG iteration (0: the
+    setup and the first sum); ``which``: a :class:`PamSum` (sums; 0 otherwise); ``dims``: (pose, point)
+    tangent dimensions; ``members``: the roster indices in the phase, sorted; ``side``: for values, 0
+    the observer's pose values, 1 the target's point values; ``records``: the structured records of
+    :func:`pam_dtype` (setup, values) or the sums ``(K,)`` (empty for an abort)."""
+
+    kind: MessageKind
+    sender: str
+    receiver: str
+    iteration: int
+    position: tuple[float, float, float]
+    session: int
+    lanes: int
+    round: int
+    which: PamSum
+    dims: tuple[int, int]
+    members: tuple[int, ...]
+    side: int
+    records: np.ndarray
+
+
+def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 0) -> np.dtype:
+    """The record of a setup batch (edge id; the observer factor's contributions to the target's rows:
+    the diagonal block's upper triangle ``(dt, dt)``, the coupling ``(dt, ds)`` to the observer's pose,
+    row-major, and the right-hand sides ``(dt, K)``) or of a values batch (edge id; ``(d, K)`` values of
+    the observer's pose, ``side`` 0, or of the target's point, 1), float64."""
+    ds, dt = dims
+    if kind == MessageKind.PAM_SETUP:
+        return np.dtype([("edge", "<u8"), ("diag", "<f8", (dt * (dt + 1) // 2,)), ("coupling", "<f8", (dt * ds,)),
+                         ("g", "<f8", (dt * lanes,))])
+    return np.dtype([("edge", "<u8"), ("values", "<f8", ((ds if side == 0 else dt) * lanes,))])
+
+
+def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, position: np.ndarray, session: int,
+               lanes: int, round_: int, members: Iterable[int], dims: tuple[int, int], which: PamSum = PamSum.RZ,
+               side: int = 0, records: np.ndarray | None = None, sums: np.ndarray | None = None,
+               compressed: bool = False) -> bytes:
+    """The wire bytes of one covariance-phase batch (see :class:`PamBatch`; ``records`` of
+    :func:`pam_dtype` for setup and values, ``sums (K,)`` for sums, none for an abort)."""
+    members = sorted(int(m) for m in members)
+    mask = np.zeros(members[-1] // 8 + 1 if members else 0, dtype=np.uint8)
+    np.bitwise_or.at(mask, np.array(members, dtype=np.int64) // 8,
+                     (1 << (np.array(members, dtype=np.int64) % 8)).astype(np.uint8))
+    parts = [_PAM_HEAD.pack(session, lanes, round_, which, dims[0], dims[1], len(mask)), mask.tobytes()]
+    if kind == MessageKind.PAM_SUMS:
+        parts.append(b"" if which == PamSum.ABORT else np.asarray(sums, dtype="<f8").reshape(lanes).tobytes())
+    else:
+        if kind == MessageKind.PAM_VALUES:
+            parts.append(bytes([side]))
+        parts += [_COUNT.pack(len(records)), np.ascontiguousarray(records, dtype=pam_dtype(kind, dims, lanes, side)).tobytes()]
+    body = b"".join(parts)
+    return batch_header(kind, sender, receiver, stamp, position, Encoding.F8, compressed) + (
+        zlib.compress(body, 6) if compressed else body)
+
+
+def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, position: tuple, encoding: int,
+               buf: bytes, at: int) -> PamBatch:
+    """The body of a covariance-phase batch, checked whole (a phase needs every number it is sent:
+    anything wrong rejects the batch)."""
+    if encoding != Encoding.F8:
+        raise InvalidMessage(f"covariance-phase batch with encoding {encoding}: it must be F8")
+    if len(buf) < at + _PAM_HEAD.size:
+        raise InvalidMessage(f"truncated: covariance-phase header needs {_PAM_HEAD.size} bytes at offset {at}, "
+                             f"{len(buf) - at} left")
+    session, lanes, round_, which, ds, dt, nmask = _PAM_HEAD.unpack_from(buf, at)
+    at += _PAM_HEAD.size
+    if not 1 <= lanes <= MAX_PAM_LANES:
+        raise InvalidMessage(f"covariance phase: {lanes} lanes (1 to {MAX_PAM_LANES})")
+    if which not in PamSum._value2member_map_ or (which != PamSum.RZ and kind != MessageKind.PAM_SUMS):
+        raise InvalidMessage(f"covariance phase: unknown sum {which} for kind {int(kind)}")
+    if (ds, dt) not in PAM_DIMS:
+        raise InvalidMessage(f"covariance phase: dimensions ({ds}, {dt}) are not a team's")
+    if nmask > MAX_MASK_BYTES or len(buf) < at + nmask:
+        raise InvalidMessage(f"covariance phase: member mask of {nmask} bytes at offset {at}, {len(buf) - at} left")
+    bits = np.unpackbits(np.frombuffer(buf, dtype=np.uint8, count=nmask, offset=at), bitorder="little")
+    members = tuple(int(m) for m in np.flatnonzero(bits))
+    at += nmask
+    side, records = 0, np.empty(0)
+    if kind == MessageKind.PAM_SUMS:
+        want = 0 if which == PamSum.ABORT else 8 * lanes
+        if len(buf) - at != want:
+            raise InvalidMessage(f"wrong length: covariance-phase sums need {want} bytes, {len(buf) - at} left")
+        records = np.frombuffer(buf, dtype="<f8", count=want // 8, offset=at).astype(np.float64)
+        floats = records
+    else:
+        if kind == MessageKind.PAM_VALUES:
+            if at >= len(buf) or buf[at] not in (0, 1):
+                raise InvalidMessage("covariance phase: values side must be 0 (pose) or 1 (point)")
+            side, at = buf[at], at + 1
+        dt_ = pam_dtype(kind, (ds, dt), lanes, side)
+        if len(buf) < at + _COUNT.size:
+            raise InvalidMessage(f"truncated: record count needs {_COUNT.size} bytes at offset {at}")
+        (k,), at = _COUNT.unpack_from(buf, at), at + _COUNT.size
+        if len(buf) - at != k * dt_.itemsize:
+            raise InvalidMessage(f"wrong length: {k} covariance-phase records need {k * dt_.itemsize} bytes, "
+                                 f"{len(buf) - at} left")
+        records = np.frombuffer(buf, dtype=dt_, count=k, offset=at)
+        ids = np.sort(records["edge"])
+        if (ids[1:] == ids[:-1]).any():
+            raise InvalidMessage("duplicate edge id")
+        floats = np.concatenate([records[f].ravel() for f in dt_.names[1:]]) if k else np.empty(0)
+    if not np.isfinite(floats).all():
+        raise InvalidMessage("covariance phase: non-finite values")
+    if kind == MessageKind.PAM_SETUP and len(records):
+        iu, ju = np.triu_indices(dt)
+        lam = np.zeros((len(records), dt, dt))
+        lam[:, iu, ju] = records["diag"]
+        lam[:, ju, iu] = records["diag"]
+        if not _psd(lam, np.ones(len(lam), dtype=bool)).all():
+            raise InvalidMessage("covariance phase: a diagonal block is not positive semi-definite")
+    return PamBatch(kind, sender, receiver, iteration, position, session, lanes, round_, PamSum(which), (ds, dt),
+                    members, side, records)

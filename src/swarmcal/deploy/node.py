@@ -36,7 +36,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from swarmcal.deploy import state as state_file
-from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, RawBatch, VarKind, batch_body,
+from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, PamBatch, RawBatch, VarKind,
+                                      batch_body,
                                       cholesky, cholesky_solve, encode_batch, header_prefix, header_rest, pack_records,
                                       parse_batch, unpack_records)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
@@ -51,6 +52,8 @@ from swarmcal.marginals import team_covariance
 #: lock out the real sender's later messages with a stamp from the far future; one
 #: further behind is stale (a replay to a robot that restarted since, for instance).
 MAX_CLOCK_SKEW_NS = 60 * 10**9
+#: Covariance-phase batches a node keeps for its phase before it takes them (more are dropped).
+MAX_PAM_WAITING = 1 << 16
 
 
 @dataclass
@@ -73,6 +76,7 @@ class NodeStats:
     injected_drops: int = 0
     early_records: int = 0
     late_records: int = 0
+    pam_batches: int = 0
     reasons: dict = field(default_factory=dict)
 
     def count(self, reason: str) -> None:
@@ -228,6 +232,10 @@ class RobotNode:
         self._tag_index: dict[str, tuple] = {}
         self._fingerprint: str | None = None
         self._prefix: dict[tuple, bytes] = {}   # the header's first bytes per (kind, receiver)
+        self._pam_early: list[PamBatch] = []    # covariance-phase batches not taken yet
+        #: the covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`) once it has begun; its covariances,
+        #: if it finished, are the estimate's
+        self.pam = None
 
     @property
     def steps_added(self) -> int:
@@ -382,9 +390,21 @@ class RobotNode:
             st.stale_batches += 1
             return
         self.last_stamp[key] = batch.iteration
+        if isinstance(batch, PamBatch):   # the covariance phase's, kept for it (:meth:`take_pam`)
+            if self.config.covariance == "pam" and len(self._pam_early) < MAX_PAM_WAITING:
+                st.pam_batches += 1
+                self._pam_early.append(batch)
+            else:
+                st.count("covariance-phase batch not wanted")
+            return
         self._pending.append(batch)
         if len(self._pending) >= self.MAX_PENDING:
             self._flush()
+
+    def take_pam(self) -> list[PamBatch]:
+        """The covariance-phase batches received since the last call, in arrival order."""
+        out, self._pam_early = self._pam_early, []
+        return out
 
     def receive_many(self, batches: list[tuple[str, bytes]]) -> None:
         """:meth:`receive` each ``(sender, payload)``, in order, and apply them."""
@@ -499,8 +519,11 @@ class RobotNode:
         T_BS, t_BM = self.team.calibration()
         est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM)
         if self.steps_added == ds.steps + 1:
-            self.covariance_cost = team_covariance(est, self.team, cov[None], self.covariance, self.config.seed,
-                                                   output or self.config.output)
+            pam = None if self.pam is None else self.pam.marginals
+            self.covariance_cost = team_covariance(est, self.team, cov[None], self.covariance if pam is None else "pam",
+                                                   self.config.seed, output or self.config.output, pam)
+            if self.pam is not None:
+                self.covariance_cost["phase"] = self.pam.report()
         return est
 
     def resend(self, peers: Collection[str]) -> None:
@@ -552,7 +575,7 @@ class RobotNode:
         plan += self.recorder.load_state({k[9:]: v for k, v in arrays.items() if k.startswith("recorder/")}, bad)
         for i, sent in enumerate(self.sent):
             plan += sent.load_state(arrays, f"send/{i}", bad)
-        plan += [(self, "_out", None), (self, "_pending", [])]
+        plan += [(self, "_out", None), (self, "_pending", []), (self, "_pam_early", []), (self, "pam", None)]
         try:
             stats = NodeStats(**meta["stats"])
             if not all(type(v) is int for k, v in stats.__dict__.items() if k != "reasons") or \
@@ -689,6 +712,24 @@ class InProcessTeam:
             self.iterate()
         self.iterate(settle)
         return gather([n.estimate() for n in self.nodes], self.ds)
+
+    def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = ()) -> list:
+        """Every node's covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`, all robots its members) over
+        the in-process network, until each has its covariances or gave up; the robots in ``silent`` never
+        take part (crashed peers: the others give up after ``timeout`` s). Their estimates then carry them."""
+        from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase
+
+        members = [n.id for n in self.nodes]
+        active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent]
+        for node, _ in active:
+            node.pam = PamPhase(node, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout)
+        while True:
+            for node, link in active:
+                node.receive_many(link.receive())
+                for receiver, payload in node.pam.poll():
+                    link.send(receiver, payload)
+            if all(node.pam.finished for node, _ in active):
+                return [node.pam for node, _ in active]
 
 
 def gather(parts: list[Estimate], dataset: Dataset) -> Estimate:

@@ -64,6 +64,8 @@ class RobotProcessConfig:
     (how ``swarm`` injects partitions). The robot writes ``out/started`` after its first iteration.
     ``final_threshold``: the wire's change threshold in the final iterations (0: every record every
     iteration; None: the wire's own, :class:`~swarmcal.deploy.node.WireConfig`).
+    ``pam_timeout``: seconds the covariance phase waits for a member's batch before it gives up
+    (:class:`~swarmcal.deploy.pam.PamPhase`).
     """
 
     dataset: Path
@@ -88,6 +90,7 @@ class RobotProcessConfig:
     format: str | None = None
     steps: int | None = None
     final_threshold: float | None = None
+    pam_timeout: float = 30.0
 
 
 def write_solver_config(config: SolverConfig, path: Path) -> Path:
@@ -362,6 +365,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                     node.stats.bytes_sent += len(payload)
             round_times.append(time.perf_counter() - r0)
             time.sleep(cfg.iteration_period)
+        if not stop["now"] and node.ds is not None and solver.covariance == "pam" and node.steps_added == node.steps:
+            covariance_phase(node, link, members, cfg, stop)
     finally:
         replay.interrupt()
         saver.save()
@@ -377,6 +382,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "replay": replay.report(), "final": None if final is None else {**final.report(), "wire_threshold": node.wire.threshold},
             "done_s": None if done_at is None else round(done_at - start, 3),
             "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
+            "covariance": getattr(node, "covariance_cost", None),
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
             "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples.rows,
                         "period_s": samples.period},
@@ -384,6 +390,35 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
         (cfg.out / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
         link.close()
     return stats
+
+
+def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict) -> None:
+    """The team's Perturb-and-MAP over the links (:class:`~swarmcal.deploy.pam.PamPhase`), its members this
+    robot and the peers alive on the roster; ``node.pam`` holds it (its covariances, or why it gave up
+    and the estimate keeps "local"). Polls the link until the phase ends; a stop request gives it up."""
+    from swarmcal.deploy.pam import PamPhase
+
+    alive = (members.alive - members.left) & node.roster
+    node.pam = phase = PamPhase(node, sorted(alive | {node.id}), timeout=cfg.pam_timeout)
+    while True:
+        if stop["now"]:
+            phase.abort("the robot was told to stop")
+        members.update(link.presence())
+        phase.gone(members.left)
+        batches = link.receive()
+        for sender, payload in batches:
+            node.receive(sender, payload)
+        out = phase.poll()
+        for receiver, payload in out:
+            if receiver not in node.blocked:
+                link.send(receiver, payload)
+        if phase.finished:
+            break
+        if not batches and not out:
+            time.sleep(0.001)
+    if phase.fallback is not None:
+        print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); writing the local "
+              "covariances", file=sys.stderr)
 
 
 class Replay:

@@ -1,0 +1,386 @@
+"""The robots' covariance phase: Perturb-and-MAP over the links (docs/deployment.md, "Covariances over the links").
+
+After its final phase a robot linearises its own factors at the converged point, with its own
+perturbation draws (:class:`~swarmcal.marginals.OwnerDraws`: seeded by the team's seed and its roster
+index, so they are the ones :func:`~swarmcal.marginals.perturb_and_map` draws for it in-process with
+``draws="owner"``), and the robots of the phase run the preconditioned conjugate gradients of
+:func:`~swarmcal.marginals.perturb_and_map` together, each on its own rows (a
+:class:`~swarmcal.marginals.PamOwner`, the same object the in-process loop drives):
+
+* **setup** (round 0): an observer sends each target, for every range-bearing edge ``(t, observer,
+  target)`` between them, what its factor adds to the target's rows of ``H``: the diagonal block on the
+  target's ``t_WM(t)``, the coupling to its own ``T_WS(t)`` and the right-hand sides. Every member sends
+  every other one a setup batch (empty where they share no edge), so each knows its neighbours.
+* **every CG iteration** ``k = 1, 2, ...``: each robot sends its neighbours the search direction's values
+  on their shared edges (an observer its ``T_WS(t)``, a target its ``t_WM(t)``), then every member
+  publishes its partial ``p^T H p`` per lane to every other member and sums all of them, in roster
+  order (so every robot has the same bits and takes the same decisions), steps, and the same for the
+  new ``r^T z``; it stops when every lane has converged or after ``iterations``.
+
+Synchronous rounds with a timeout: a robot that waits ``timeout`` s for a member's batch (a crash, a
+partition), sees a member's liveliness token go, gets a batch that does not fit (another phase, other
+members, unknown edges) or is told by a member that it gave up, gives up itself: it tells the members
+(an abort), and its estimate keeps the "local" covariances, with the reason in ``stats.json``. Nothing
+of a phase touches the graph: a phase that gives up leaves the robot as it was.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from collections.abc import Collection
+
+import numpy as np
+import scipy.sparse as sp
+
+from swarmcal.deploy.messages import MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
+from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _jittered, _total, local_system
+from swarmcal.team import split_edge_id
+
+#: Seconds a robot waits for a member's batch before it gives the phase up.
+DEFAULT_TIMEOUT_S = 30.0
+
+
+class PamAborted(Exception):
+    """The phase cannot go on; ``str()`` says why."""
+
+
+class PamPhase:
+    """One robot's share of the team's Perturb-and-MAP (see the module docstring): ``node`` a
+    :class:`~swarmcal.deploy.node.RobotNode` after its final phase, ``members`` the robot ids in the
+    phase (itself included; every member must name the same ones), ``samples`` lanes, at most
+    ``iterations`` CG iterations to ``tol`` (as :func:`~swarmcal.marginals.perturb_and_map`).
+
+    Drive it with :meth:`poll` (what to send now) while the node routes the covariance-phase batches it
+    receives to it; :attr:`finished` once it has its covariances (:attr:`marginals`) or gave up
+    (:attr:`fallback`, the reason)."""
+
+    def __init__(self, node, members: Collection[str], samples: int = 32, iterations: int = 100, tol: float = 1e-4,
+                 timeout: float = DEFAULT_TIMEOUT_S) -> None:
+        self.node, self.K, self.iterations, self.tol, self.timeout = node, samples, iterations, tol, timeout
+        unknown = sorted(set(members) - set(node.robots))
+        if unknown or node.id not in members:
+            raise ValueError(f"covariance phase members {sorted(members)} must include {node.id!r} and be on the "
+                             f"team (unknown: {unknown})")
+        self.members = tuple(sorted(node.robots.index(r) for r in set(members)))
+        self.others = [m for m in self.members if m != node.i]
+        self.session = zlib.crc32(f"pam:{node.config.seed}:{samples}:{iterations}:{tol!r}".encode())
+        self.dims = (node.team.group.tangent_dim, node.team.d)
+        self.marginals: Marginals | None = None
+        self.fallback: str | None = None
+        self.finished = False
+        self.round, self.state = 0, "setup"
+        self.inbox: dict[tuple[int, int, int, int], PamBatch] = {}
+        self.outbox: list[tuple[str, bytes]] = []
+        self.bytes_sent = self.batches_sent = self.refused = 0
+        self.cpu_s, self.wall_s, self._t0 = 0.0, 0.0, time.perf_counter()
+        self._stamp = 0
+        self._since: float | None = None
+        self._missing: tuple[MessageKind, list[int]] = (MessageKind.PAM_SETUP, list(self.others))
+        c0 = time.process_time()
+        try:
+            self._build()
+        except PamAborted as exc:
+            self._give_up(str(exc))
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+            self._give_up(f"cannot build its system ({exc})")
+        self.cpu_s += time.process_time() - c0
+
+    # -- the robot's own share ----------------------------------------------------------------
+    def _build(self) -> None:
+        """Linearise its own factors at the current point with its own draws; the edges it observes."""
+        node, K = self.node, self.K
+        g = node.graph
+        cols, M, G = local_system(g, True, (OwnerDraws(node.config.seed), K), messages=False)
+        self.cols, self.M, self.G = cols, M.tocsr(), G
+        remote = np.zeros(len(cols.code), dtype=bool)
+        for w, name in enumerate(cols.names):
+            sel = cols.which_of == w
+            remote[sel] = g.stores[name].remote[cols.var_of[sel]]
+        width = np.diff(cols.start)
+        self.own_cols = np.concatenate([np.arange(a, a + d) for a, d in zip(cols.start[:-1][~remote], width[~remote])]
+                                       + [np.empty(0, np.int64)]).astype(np.int64)
+        self.local = np.full(cols.total, -1)
+        self.local[self.own_cols] = np.arange(len(self.own_cols))
+        rb = g.batches["range_bearing"]
+        n = rb.n
+        ids = rb.tag[:n].astype(np.uint64)
+        order = np.argsort(ids)
+        self.obs_ids = ids[order]
+        me = np.full(n, node.i)
+        ws, wm = cols.names.index(rb.edges[0].store.name), cols.names.index(rb.edges[1].store.name)
+        self.c0 = cols.col(me, ws, rb.edges[0].var[:n])[order]   # my T_WS(t)
+        self.c1 = cols.col(me, wm, rb.edges[1].var[:n])[order]   # my mirror of the target's t_WM(t)
+        if (self.c0 < 0).any() or (self.c1 < 0).any() or (self.local[self.c0] < 0).any():
+            raise ValueError("an observed edge's pose or marker has no column")
+        if len(np.unique(self.c1)) != n or (self.local[self.c1] >= 0).any():
+            raise ValueError("a mirrored marker is not one edge's")
+        _, _, self.obs_target = split_edge_id(self.obs_ids)
+        outside = sorted(set(self.obs_target.tolist()) - set(self.members))
+        if outside:
+            raise PamAborted(f"it observes {', '.join(node.robots[m] for m in outside)}, not in the phase")
+        self.wm_name = rb.edges[1].store.name
+
+    def _blocks(self, rows: np.ndarray, cols_: np.ndarray, a: int, b: int) -> np.ndarray:
+        """Blocks ``(k, a, b)`` of the robot's own share ``M`` at first rows ``rows (k,)``, first columns ``cols_ (k,)``."""
+        r = (rows[:, None, None] + np.arange(a)[:, None]) + np.zeros(b, dtype=np.int64)
+        c = (cols_[:, None, None] + np.arange(b)) + np.zeros((a, 1), dtype=np.int64)
+        return np.asarray(self.M[r.ravel(), c.ravel()]).reshape(len(rows), a, b)
+
+    def _setups(self) -> None:
+        """Round 0: every other member its setup batch (the edges it observes of that member)."""
+        ds, dt = self.dims
+        diag = self._blocks(self.c1, self.c1, dt, dt)
+        coupling = self._blocks(self.c1, self.c0, dt, ds)
+        g = self.G[self.c1[:, None] + np.arange(dt)]   # (k, dt, K)
+        iu = np.triu_indices(dt)
+        for m in self.others:
+            sel = np.flatnonzero(self.obs_target == m)
+            rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_SETUP, self.dims, self.K))
+            rec["edge"], rec["diag"] = self.obs_ids[sel], diag[sel][:, iu[0], iu[1]]
+            rec["coupling"], rec["g"] = coupling[sel].reshape(len(sel), dt * ds), g[sel].reshape(len(sel), dt * self.K)
+            self._send(MessageKind.PAM_SETUP, m, records=rec)
+
+    def _own_rows(self, setups: dict[int, PamBatch]) -> None:
+        """Its rows of ``H`` from its share and the observers' setups: columns its own, then the targets'
+        markers of the edges it observes, then the observers' poses of the edges it is the target of."""
+        node, ds, dt = self.node, *self.dims
+        n_own = len(self.own_cols)
+        recs = [(m, setups[m].records) for m in self.others if len(setups[m].records)]
+        ids = np.concatenate([r["edge"] for _, r in recs]).astype(np.uint64) if recs else np.empty(0, np.uint64)
+        t, obs, tgt = split_edge_id(ids)
+        sender = np.concatenate([np.full(len(r), m) for m, r in recs]) if recs else np.empty(0, np.int64)
+        team = node.team
+        ok = (obs == sender) & (tgt == node.i) & (t >= team.oldest) & (t < team.steps_added)
+        if not ok.all():
+            raise PamAborted(f"a setup from {node.robots[int(sender[~ok][0])]} names edges that are not its "
+                             f"observations of {node.id} in the window")
+        var = team.wm[node.i, t]
+        first = self.cols.col(np.full(len(t), node.i), self.cols.names.index(self.wm_name), var)
+        if (first < 0).any() or (self.local[np.maximum(first, 0)] < 0).any():
+            raise PamAborted("a setup names a marker this robot does not own")
+        order = np.argsort(ids)
+        self.tgt_ids, self.tgt_obs, self.tgt_first = ids[order], obs[order], self.local[first[order]]
+        rec = np.concatenate([r for _, r in recs])[order] if recs else None
+        own = self.M[self.own_cols][:, self.own_cols].tocoo()
+        mirror = self.M[self.own_cols][:, (self.c1[:, None] + np.arange(dt)).ravel()].tocoo()
+        n_a, n_b = dt * len(self.obs_ids), ds * len(self.tgt_ids)
+        rows, colx, vals = [own.row, mirror.row], [own.col, mirror.col + n_own], [own.data, mirror.data]
+        g = self.G[self.own_cols].copy()
+        if rec is not None:
+            k = len(rec)
+            iu = np.triu_indices(dt)
+            D = np.zeros((k, dt, dt))
+            D[:, iu[0], iu[1]] = rec["diag"]
+            D[:, iu[1], iu[0]] = rec["diag"]
+            r = self.tgt_first[:, None] + np.arange(dt)           # (k, dt) my marker's rows
+            rows.append(np.repeat(r, dt, axis=1).ravel())
+            colx.append(np.tile(r, (1, dt)).ravel())
+            vals.append(D.ravel())
+            cb = n_own + n_a + np.arange(n_b).reshape(k, ds)      # the observer's pose columns
+            rows.append(np.repeat(r, ds, axis=1).ravel())
+            colx.append(np.tile(cb, (1, dt)).ravel())
+            vals.append(rec["coupling"].ravel())
+            np.add.at(g, r, rec["g"].reshape(k, dt, self.K))
+        H = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(colx))),
+                          shape=(n_own, n_own + n_a + n_b))
+        H = sp.hstack([_jittered(H[:, :n_own]), H[:, n_own:]]).tocsr()
+        self.owner = PamOwner(H, np.arange(n_own), g, self.tol)
+        self.neighbours = sorted(set(self.obs_target.tolist()) | set(self.tgt_obs.tolist()))
+        self.sum_order = list(self.members)
+
+    # -- the protocol ---------------------------------------------------------------------------
+    def _send(self, kind: MessageKind, m: int, which: PamSum = PamSum.RZ, side: int = 0, records=None,
+              sums=None) -> None:
+        self._stamp = max(time.time_ns(), self._stamp + 1)
+        node = self.node
+        payload = encode_pam(kind, node.id, node.robots[m], self._stamp, node.position(), self.session, self.K,
+                             self.round, self.members, self.dims, which, side, records, sums)
+        self.outbox.append((node.robots[m], payload))
+        self.bytes_sent += len(payload)
+        self.batches_sent += 1
+
+    def _publish(self, which: PamSum, part: np.ndarray) -> None:
+        self._part = part
+        for m in self.others:
+            self._send(MessageKind.PAM_SUMS, m, which, sums=part)
+
+    def _values(self) -> None:
+        """This round's search direction on the shared edges, to each neighbour."""
+        ds, dt = self.dims
+        p = self.owner.p
+        pose = p[self.local[self.c0][:, None] + np.arange(ds)]        # (k, ds, K) my T_WS(t) per observed edge
+        point = p[self.tgt_first[:, None] + np.arange(dt)]           # (k, dt, K) my t_WM(t) per edge observing me
+        for m in self.neighbours:
+            for side, ids, peer, vals in ((0, self.obs_ids, self.obs_target, pose), (1, self.tgt_ids, self.tgt_obs, point)):
+                sel = np.flatnonzero(peer == m)
+                if len(sel):
+                    rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_VALUES, self.dims, self.K, side))
+                    rec["edge"], rec["values"] = ids[sel], vals[sel].reshape(len(sel), -1)
+                    self._send(MessageKind.PAM_VALUES, m, side=side, records=rec)
+
+    def take(self, batch: PamBatch) -> None:
+        """A covariance-phase batch from a peer (already checked by :func:`~swarmcal.deploy.messages.parse_batch`
+        and the node: roster, sender, stamp)."""
+        sender = self.node.robots.index(batch.sender)
+        if batch.session != self.session or batch.lanes != self.K or batch.dims != self.dims \
+                or sender not in self.members:
+            self.refused += 1   # another phase's, or a robot not in this one
+            return
+        if batch.members != self.members:
+            raise PamAborted(f"{batch.sender} runs the phase with other members "
+                             f"({', '.join(self.node.robots[m] for m in batch.members)})")
+        if batch.kind == MessageKind.PAM_SUMS and batch.which == PamSum.ABORT:
+            raise PamAborted(f"{batch.sender} gave the phase up")
+        key = (int(batch.kind), batch.round, int(batch.which) * 2 + batch.side, sender)
+        if key in self.inbox or batch.round < self.round:
+            self.refused += 1
+            return
+        self.inbox[key] = batch
+
+    def _have(self, kind: MessageKind, *wants: tuple[int, list[int]]) -> list[dict[int, PamBatch]] | None:
+        """For each ``(which, senders)`` of ``wants`` (``which``: sum * 2 + side) the batches of this round
+        of ``kind`` from every one of ``senders`` (taken out of the inbox), or None while one is missing."""
+        keys = [[(int(kind), self.round, which, m) for m in senders] for which, senders in wants]
+        missing = sorted({k[3] for ks in keys for k in ks if k not in self.inbox})
+        if missing:
+            self._missing = (kind, missing)
+            return None
+        return [{k[3]: self.inbox.pop(k) for k in ks} for ks in keys]
+
+    def _sum(self, which: PamSum) -> np.ndarray | None:
+        have = self._have(MessageKind.PAM_SUMS, (int(which) * 2, self.others))
+        if have is None:
+            return None
+        got = have[0]
+        return _total([self._part if m == self.node.i else got[m].records for m in self.sum_order])
+
+    def _advance(self) -> bool:
+        """One step of the protocol if what it waits for is there; whether it moved."""
+        o = getattr(self, "owner", None)
+        if self.state == "setup":
+            self._setups()
+            self.state = "setups"
+        elif self.state == "setups":
+            got = self._have(MessageKind.PAM_SETUP, (0, self.others))
+            if got is None:
+                return False
+            self._own_rows(got[0])
+            self._publish(PamSum.RZ, self.owner.partial_rz())
+            self.state = "rz0"
+        elif self.state == "rz0":
+            rz = self._sum(PamSum.RZ)
+            if rz is None:
+                return False
+            o.begin(rz)
+            self.round = 1
+            self._values()
+            self.state = "values"
+        elif self.state == "values":
+            # the targets' markers (side 1) of the edges it observes, the observers' poses (side 0) of the others
+            got = self._have(MessageKind.PAM_VALUES, (1, sorted(set(self.obs_target.tolist()))),
+                             (0, sorted(set(self.tgt_obs.tolist()))))
+            if got is None:
+                return False
+            points, poses = got
+            self._publish(PamSum.PHP, o.apply(np.concatenate([self._boundary(points, 1, self.obs_ids, self.obs_target),
+                                                             self._boundary(poses, 0, self.tgt_ids, self.tgt_obs)])))
+            self.state = "php"
+        elif self.state == "php":
+            pHp = self._sum(PamSum.PHP)
+            if pHp is None:
+                return False
+            self._publish(PamSum.RZ, o.step(pHp))
+            self.state = "rz"
+        elif self.state == "rz":
+            rz = self._sum(PamSum.RZ)
+            if rz is None:
+                return False
+            if o.next(rz) or self.round >= self.iterations:
+                self._finish()
+                return False
+            self.round += 1
+            self._values()
+            self.state = "values"
+        self._since = None
+        return True
+
+    def _boundary(self, got: dict[int, PamBatch], side: int, ids: np.ndarray, peer: np.ndarray) -> np.ndarray:
+        """The neighbours' values ``(k * d, K)`` for edges ``ids (k,)`` (sorted), each from the robot ``peer``."""
+        d = self.dims[0] if side == 0 else self.dims[1]
+        out = np.empty((len(ids), d, self.K))
+        for m, b in got.items():
+            sel = np.flatnonzero(peer == m)
+            rec = b.records
+            if len(rec) != len(sel) or not np.array_equal(np.sort(rec["edge"]), ids[sel]):
+                raise PamAborted(f"{b.sender}'s values of round {self.round} are not those of our shared edges")
+            out[sel] = rec["values"][np.argsort(rec["edge"])].reshape(len(sel), d, self.K)
+        return out.reshape(-1, self.K)
+
+    def _finish(self) -> None:
+        """Its own variables' covariances from the solved lanes (Rao-Blackwellised, :meth:`PamOwner.finish`)."""
+        g, cols, node = self.node.graph, self.cols, self.node
+        cov = {}
+        for w, name in enumerate(cols.names):
+            st = g.stores[name]
+            keys = np.flatnonzero((cols.which_of == w) & (self.local[cols.start[:-1]] >= 0))
+            c = np.zeros((st.n, st.dim, st.dim))
+            if len(keys):
+                c[cols.var_of[keys]] = self.owner.finish(self.local[cols.start[keys]], st.dim)
+            cov[name] = c
+        self.finished = True
+        self.wall_s = time.perf_counter() - self._t0
+        self.marginals = Marginals(cov, np.array([node.i]), np.array([self.cpu_s]), np.array([len(self.own_cols)]),
+                                   np.array([self.bytes_sent], dtype=np.int64), self.report())
+
+    def _give_up(self, why: str, tell: bool = True) -> None:
+        if tell:
+            for m in self.others:
+                self._send(MessageKind.PAM_SUMS, m, PamSum.ABORT)
+        self.fallback, self.finished = why, True
+        self.wall_s = time.perf_counter() - self._t0
+
+    def abort(self, why: str) -> None:
+        """Give the phase up now (the robot is told to stop, say), telling the members."""
+        if not self.finished:
+            self._give_up(why)
+
+    def gone(self, robots: Collection[str]) -> None:
+        """Members that left (their liveliness token went): the phase cannot finish."""
+        left = sorted(set(robots) & {self.node.robots[m] for m in self.others})
+        if left and not self.finished:
+            self._give_up(f"{', '.join(left)} left during the covariance phase")
+
+    def poll(self, now: float | None = None) -> list[tuple[str, bytes]]:
+        """Take the batches the node received, advance as far as they allow; the batches to send
+        ``(receiver, payload)``. Gives up after ``timeout`` s without what it waits for."""
+        now = time.monotonic() if now is None else now
+        if not self.finished:
+            c0 = time.process_time()
+            try:
+                for batch in self.node.take_pam():
+                    self.take(batch)
+                while not self.finished and self._advance():
+                    pass
+                if not self.finished:
+                    self._since = now if self._since is None else self._since
+                    if now - self._since > self.timeout:
+                        kind, missing = self._missing
+                        raise PamAborted(f"no {kind.name} batch of round {self.round} from "
+                                         f"{', '.join(self.node.robots[m] for m in missing)} within {self.timeout:g} s")
+            except PamAborted as exc:
+                self._give_up(str(exc))
+            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+                self._give_up(f"failed ({exc})")
+            self.cpu_s += time.process_time() - c0
+        out, self.outbox = self.outbox, []
+        return out
+
+    def report(self) -> dict:
+        """For ``stats.json``: how it went, its CPU and wall time, what it sent."""
+        o = getattr(self, "owner", None)
+        return {"method": "pam" if self.fallback is None and self.finished else "local",
+                "fallback": self.fallback, "members": len(self.members), "samples": self.K,
+                "iterations": self.round, "residual": None if o is None else o.residual,
+                "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),
+                "bytes_sent": self.bytes_sent, "batches_sent": self.batches_sent, "refused_batches": self.refused}

@@ -1,0 +1,176 @@
+"""The robot nodes' covariance phase: Perturb-and-MAP over the links (``swarmcal.deploy.pam``)."""
+
+import time
+
+import numpy as np
+import pytest
+
+from swarmcal.deploy.messages import (Encoding, InvalidMessage, MessageKind, PamSum, decode_batch, encode_pam,
+                                      pam_dtype)
+from swarmcal.deploy.node import InProcessTeam, WireConfig
+from swarmcal.deploy.pam import PamPhase
+from swarmcal.marginals import perturb_and_map
+from swarmcal.sim import SimConfig, simulate
+from swarmcal.team import SolverConfig
+from swarmcal.team.dataset import Team
+from swarmcal.team.solve import run as run_team
+
+CFG = SolverConfig(iters_per_step=10)
+STORES = ("T_WB", "T_BS", "t_BM")
+
+
+@pytest.fixture(scope="module")
+def ds():
+    return simulate(SimConfig(robots=4, steps=5, seed=1))
+
+
+@pytest.fixture(scope="module")
+def team(ds):
+    """The nodes over bytes, float64 every iteration: at the union graph's GBP solution to 1e-6."""
+    t = InProcessTeam(ds, CFG, wire=WireConfig(encoding=Encoding.F8, threshold=0.0))
+    t.run(settle=150)
+    return t
+
+
+@pytest.fixture(scope="module")
+def union(ds):
+    u = Team(ds, CFG)
+    run_team(u, ds.steps + 1, CFG)
+    u.iterate(200)
+    return u
+
+
+def fresh(team: InProcessTeam) -> None:
+    """Forget an earlier phase (its last batches, the nodes' phases)."""
+    for node, link in zip(team.nodes, team.links):
+        link.receive()
+        node.take_pam()
+        node.pam = None
+
+
+def blocks(node_or_team, cov: dict, i: int) -> dict:
+    t = node_or_team
+    return {"T_WB": cov["T_WB"][t.wb[i]], "T_BS": cov["T_BS"][t.bs[i]], "t_BM": cov["t_BM"][t.bm[i]]}
+
+
+def test_the_nodes_pam_equals_perturb_and_map_on_the_union_graph(team, union):
+    """With the same draws (each robot's own, seeded by the team's seed and its roster index), the nodes'
+    Perturb-and-MAP over the in-process byte network gives the in-process ``perturb_and_map`` of the union
+    graph, to 1e-8 relative (measured: 1.3e-11; the nodes' point is the union's to 1e-6), in as many CG
+    iterations; the estimates carry those covariances and the phase's cost."""
+    fresh(team)
+    phases = team.covariance_phase()
+    ref = perturb_and_map(union.graph, stores=list(STORES), seed=CFG.seed, draws="owner")
+    assert all(p.fallback is None and p.marginals is not None for p in phases)
+    assert {p.round for p in phases} == {ref.info["iterations"]}
+    for node, p in zip(team.nodes, phases):
+        got, want = blocks(node.team, p.marginals.cov, node.i), blocks(union, ref.cov, node.i)
+        for name in STORES:
+            assert np.abs(got[name] - want[name]).max() <= 1e-8 * np.abs(want[name]).max(), (node.id, name)
+        est = node.estimate()
+        assert node.covariance_cost["method"] == "pam" and node.covariance_cost["phase"]["bytes_sent"] > 0
+        np.testing.assert_allclose(est.bm_cov[0], want["t_BM"], rtol=1e-6, atol=1e-12)
+    # and it is not the "local" method's: the loops between robots are in it
+    local = team.nodes[0]
+    local.pam = None
+    local.estimate()
+    assert local.covariance_cost["method"] == "local"
+
+
+def test_a_silent_peer_makes_the_others_fall_back_to_local(team):
+    """A member that never answers (crashed before the phase): the others give up after the timeout (the
+    first names it and tells the rest) and write the "local" covariances, their estimates otherwise unchanged."""
+    fresh(team)
+    before = [n.estimate() for n in team.nodes]
+    phases = team.covariance_phase(timeout=0.3, silent={"r002"})
+    assert len(phases) == 3
+    assert all(p.marginals is None and p.report()["method"] == "local" for p in phases)
+    # the first to time out names the silent one and tells the others, who give up at once
+    assert sum("r002 within 0.3 s" in p.fallback for p in phases) >= 1
+    assert all("r002 within" in p.fallback or "gave the phase up" in p.fallback for p in phases)
+    for node, old in zip([n for n in team.nodes if n.id != "r002"], [b for n, b in zip(team.nodes, before)
+                                                                     if n.id != "r002"]):
+        est = node.estimate()
+        assert node.covariance_cost["method"] == "local" and node.covariance_cost["phase"]["fallback"]
+        np.testing.assert_array_equal(est.poses, old.poses)
+        np.testing.assert_array_equal(est.pose_cov, old.pose_cov)
+
+
+def test_a_member_that_leaves_or_gives_up_ends_the_phase_for_all(team):
+    """A member whose liveliness token goes gives the phase up at once and tells the others, who give it
+    up too (no one waits for the timeout)."""
+    fresh(team)
+    phases = [PamPhase(n, [m.id for m in team.nodes], timeout=60.0) for n in team.nodes]
+    for node, p in zip(team.nodes, phases):
+        node.pam = p
+    phases[0].gone({"r003"})
+    for _ in range(3):
+        for node, link, p in zip(team.nodes, team.links, phases):
+            node.receive_many(link.receive())
+            for receiver, payload in p.poll():
+                link.send(receiver, payload)
+    assert "r003 left" in phases[0].fallback
+    assert all(p.finished and p.marginals is None and "r000 gave the phase up" in p.fallback for p in phases[1:])
+
+
+def pam_batch(kind=MessageKind.PAM_SUMS, which=PamSum.RZ, records=None, sums=None, lanes=4, members=(0, 1),
+              dims=(6, 3), side=0, **kw):
+    return encode_pam(kind, "r000", "r001", time.time_ns(), np.zeros(3), 7, lanes, 1, members, dims, which, side, records,
+                      np.arange(float(lanes)) if sums is None and kind == MessageKind.PAM_SUMS else sums, **kw)
+
+
+def setup_records(k=2, lanes=4, diag=None):
+    rec = np.zeros(k, pam_dtype(MessageKind.PAM_SETUP, (6, 3), lanes))
+    rec["edge"] = np.arange(k)
+    rec["diag"] = [1, 0, 0, 1, 0, 1] if diag is None else diag
+    return rec
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (lambda: pam_batch(sums=np.array([1.0, np.nan, 0, 0])), "non-finite"),
+    (lambda: pam_batch()[:-3], "wrong length"),
+    (lambda: pam_batch() + b"\0", "wrong length"),
+    (lambda: pam_batch(MessageKind.PAM_SETUP, records=setup_records(diag=[1, 5, 0, 1, 0, 1])), "not positive semi"),
+    (lambda: pam_batch(MessageKind.PAM_SETUP, records=setup_records()[[0, 0]]), "duplicate edge"),
+    (lambda: pam_batch(lanes=0, sums=np.zeros(0)), "lanes"),
+    (lambda: pam_batch(MessageKind.PAM_VALUES, which=PamSum.PHP, records=np.zeros(0, pam_dtype(
+        MessageKind.PAM_VALUES, (6, 3), 4))), "unknown sum"),
+    (lambda: pam_batch(dims=(6, 2)), "dimensions"),
+    (lambda: pam_batch(MessageKind.PAM_VALUES, side=2, records=np.zeros(0, pam_dtype(
+        MessageKind.PAM_VALUES, (6, 3), 4, 1))), "side"),
+], ids=["nan", "truncated", "trailing", "non-psd", "duplicate", "no-lanes", "which", "dims", "side"])
+def test_bad_covariance_phase_batches_are_refused(payload, reason):
+    with pytest.raises(InvalidMessage, match=reason):
+        decode_batch(payload())
+
+
+def test_an_f4_covariance_batch_is_refused_and_a_good_one_round_trips():
+    good = pam_batch(MessageKind.PAM_SETUP, records=setup_records(), compressed=True)
+    b = decode_batch(good)
+    assert b.kind == MessageKind.PAM_SETUP and b.members == (0, 1) and list(b.records["edge"]) == [0, 1]
+    f4 = bytearray(pam_batch())
+    f4[f4.index(b"r001") + 4 + 20] = int(Encoding.F4)   # the encoding byte after the stamp and position
+    with pytest.raises(InvalidMessage, match="must be F8"):
+        decode_batch(bytes(f4))
+
+
+def test_bad_or_foreign_batches_never_crash_a_node_nor_move_its_phase(team):
+    """Garbage and forged covariance-phase batches are counted and dropped by the node; a batch of
+    another phase (other settings) is refused by the phase; one naming other members ends it, saying so."""
+    fresh(team)
+    node = team.nodes[1]
+    node.pam = p = PamPhase(node, [n.id for n in team.nodes])
+    invalid = node.stats.invalid_batches
+    node.receive("r000", pam_batch()[:-1])                        # truncated
+    node.receive("r002", pam_batch())                             # says r000 on r002's key: forged
+    assert node.stats.invalid_batches == invalid + 1 and node.stats.forged_senders >= 1
+    other = encode_pam(MessageKind.PAM_SUMS, "r000", "r001", time.time_ns(), np.zeros(3), p.session + 1, p.K, 0,
+                       p.members, p.dims, sums=np.zeros(p.K))
+    node.receive("r000", other)
+    p.poll()
+    assert p.refused == 1 and not p.finished
+    wrong = encode_pam(MessageKind.PAM_SUMS, "r000", "r001", time.time_ns(), np.zeros(3), p.session, p.K, 0, (0, 1, 2),
+                       p.dims, sums=np.zeros(p.K))
+    node.receive("r000", wrong)
+    p.poll()
+    assert p.finished and "other members" in p.fallback and p.marginals is None
