@@ -386,18 +386,24 @@ class FactorBatch(_Tracked):
         self.energy[idx] = np.nan
         self.weight[idx] = 1.0
         self.tag[idx] = tag
+        rows = slice(self.n, self.n + k)
         for edge, var in zip(self.edges, variables):
             var = np.asarray(var, dtype=np.int64)
             st = edge.store
-            edge.var[idx] = var
-            edge.external[idx] = st.owner[var] != self.owner[idx]
-            edge.v2f_x[idx] = st.values[var]
-            eta, lam = np.empty((k, st.dim)), np.empty((k, st.dim, st.dim))
-            _outgoing(st, var, np.zeros_like(eta), np.zeros_like(lam), eta, lam, np.ones(k, dtype=bool),
-                      _Scratch())
-            edge.v2f_eta[idx], edge.v2f_lam[idx] = eta, lam
-            edge.f2v_eta[idx] = 0.0
-            edge.f2v_lam[idx] = 0.0
+            edge.var[rows] = var
+            edge.external[rows] = st.owner[var] != self.owner[rows]
+            edge.v2f_x[rows] = st.values[var]
+            # the first variable-to-factor messages: the beliefs (no factor-to-variable message yet), as _outgoing
+            eta, lam = edge.v2f_eta[rows], edge.v2f_lam[rows]
+            _gather(st.belief_eta, var, eta)
+            _gather(st.belief_lam, var, lam)
+            silent = st.remote[var] | st.fixed[var]
+            if silent.any():
+                eta[silent] = 0.0
+                lam[silent] = 0.0
+                lam[st.fixed[var]] = FIXED_INFORMATION * np.eye(st.dim)
+            edge.f2v_eta[rows] = 0.0
+            edge.f2v_lam[rows] = 0.0
         self.n += k
         return idx
 
@@ -535,62 +541,102 @@ class _Elimination:
         self.carried = [(np.zeros((G, d)), np.zeros((G, d, d))) for d in dims[len(joint.removed):]]
         self.kept_places = places[len(joint.removed):]
         self.kept_start = start[len(joint.removed):-1]
+        self._flat_A: list[np.ndarray] = []
+        self._vals_A: list[np.ndarray] = []
+        self._flat_b: list[np.ndarray] = []
+        self._vals_b: list[np.ndarray] = []
 
     def add_factors(self, batch: FactorBatch, rows: np.ndarray) -> None:
         """Add the removed factors ``rows`` of ``batch`` to the joints of the groups they touch."""
         groups = np.array([self.group[e.store.name][e.var[rows]] for e in batch.edges])   # (S, k)
         if (groups < 0).all():
             return
+        first_pos = [self.offset[e.store.name][e.var[rows]] for e in batch.edges]   # in each slot's group
         if batch.remote:   # another robot's factor: what it said is its message to our variable
             e, g = batch.edges[0], groups[0]
-            mine = g >= 0
-            pos = self.offset[e.store.name][e.var[rows[mine]]][:, None] + np.arange(e.store.dim)
-            np.add.at(self.A, (g[mine][:, None, None], pos[:, :, None], pos[:, None, :]), e.f2v_lam[rows[mine]])
-            np.add.at(self.b, (g[mine][:, None], pos), -e.f2v_eta[rows[mine]])
+            mine = np.flatnonzero(g >= 0)
+            self._add(g[mine], first_pos[0][mine, None] + np.arange(e.store.dim), e.f2v_lam[rows[mine]],
+                      -e.f2v_eta[rows[mine]])
             return
-        o, ws = batch.offsets, _Scratch()
+        o = batch.offsets
         r, J, _ = batch.linearise([e.store.values[e.var[rows]] for e in batch.edges], rows, self.graph.compiled)
         scale = np.sqrt(batch.weight[rows])[:, None]
         J, r = J * scale[..., None], r * scale
-        H, h = np.swapaxes(J, 1, 2) @ J, (np.swapaxes(J, 1, 2) @ r[..., None])[..., 0]
-        incoming = []   # the variables' messages to the factors, at their current values
-        for e in batch.edges:
-            eta, lam = np.empty((len(rows), e.store.dim)), np.empty((len(rows), e.store.dim, e.store.dim))
-            _outgoing(e.store, e.var[rows], e.f2v_eta[rows], e.f2v_lam[rows], eta, lam,
-                      np.ones(len(rows), dtype=bool), ws)
-            mirrored = e.store.remote[e.var[rows]]   # its messages arrive over the network
-            eta[mirrored], lam[mirrored] = e.v2f_eta[rows][mirrored], e.v2f_lam[rows][mirrored]
-            incoming.append((eta, lam))
-        S = len(batch.edges)
+        Jt = np.swapaxes(J, 1, 2)
+        H, h = Jt @ J, (Jt @ r[..., None])[..., 0]
+        incoming: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        S, bits = len(batch.edges), 1 << np.arange(len(batch.edges))
         for a in range(S):   # rows by the first slot of each group they touch, then by its slots there
             first = (groups[a] >= 0) & ~(groups[:a] == groups[a]).any(axis=0)
             if not first.any():
                 continue
-            same = (groups == groups[a]).T
-            for pattern in np.unique(same[first], axis=0):
-                sel = np.flatnonzero(first & (same == pattern).all(axis=1))
-                ins, outs = np.flatnonzero(pattern), np.flatnonzero(~pattern)
-                ci = np.concatenate([np.arange(o[s], o[s + 1]) for s in ins])
-                Hii, hi = H[sel][:, ci][:, :, ci], h[sel][:, ci]
-                if len(outs):
-                    co = np.concatenate([np.arange(o[s], o[s + 1]) for s in outs])
-                    Hoo, ho = H[sel][:, co][:, :, co], h[sel][:, co]
+            code = bits @ (groups == groups[a])   # (k,): the slots in the same group, as bits
+            for pattern in np.unique(code[first]):
+                sel = np.flatnonzero(first & (code == pattern))
+                ins = [i for i in range(S) if pattern >> i & 1]
+                outs = [i for i in range(S) if not pattern >> i & 1]
+                Hs, hs = (H, h) if len(sel) == len(rows) else (H[sel], h[sel])
+                ci = np.concatenate([np.arange(o[i], o[i + 1]) for i in ins])
+                Hii, hi = Hs[:, ci[:, None], ci], hs[:, ci]
+                if outs:   # the slots outside the group, summarised by their messages to the factor
+                    co = np.concatenate([np.arange(o[i], o[i + 1]) for i in outs])
+                    Hoo, ho = Hs[:, co[:, None], co], hs[:, co]
                     at = 0
-                    for s in outs:
-                        d = o[s + 1] - o[s]
-                        Hoo[:, at:at + d, at:at + d] += incoming[s][1][sel]
-                        ho[:, at:at + d] -= incoming[s][0][sel]
+                    for i in outs:
+                        d = o[i + 1] - o[i]
+                        eta, lam = self._incoming(batch, i, rows, incoming)
+                        Hoo[:, at:at + d, at:at + d] += lam[sel]
+                        ho[:, at:at + d] -= eta[sel]
                         at += d
-                    Hio = H[sel][:, ci][:, :, co]
-                    X = np.linalg.pinv(Hoo, hermitian=True) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]],
-                                                                             axis=-1)
+                    Hio = Hs[:, ci[:, None], co]
+                    X = self._pinv(Hoo) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]], axis=-1)
                     Hii = Hii - Hio @ X[..., :-1]
                     hi = hi - (Hio @ X[..., -1:])[..., 0]
-                pos = np.concatenate([self.offset[batch.edges[s].store.name][batch.edges[s].var[rows[sel]]][:, None]
-                                      + np.arange(o[s + 1] - o[s]) for s in ins], axis=1)
-                g = groups[a, sel]
-                np.add.at(self.A, (g[:, None, None], pos[:, :, None], pos[:, None, :]), Hii)
-                np.add.at(self.b, (g[:, None], pos), hi)
+                pos = np.concatenate([first_pos[i][sel, None] + np.arange(o[i + 1] - o[i]) for i in ins], axis=1)
+                self._add(groups[a, sel], pos, Hii, hi)
+
+    @staticmethod
+    def _pinv(a: np.ndarray) -> np.ndarray:
+        """``np.linalg.pinv(a, hermitian=True)`` of symmetric ``a (k, d, d)`` (eigenvalues below 1e-15 of the
+        largest magnitude dropped), from one ``eigh`` without pinv's sorting of the eigenpairs."""
+        w, V = np.linalg.eigh(a)
+        large = np.abs(w) > 1e-15 * np.abs(w).max(axis=-1, keepdims=True)
+        inv = np.divide(1.0, w, out=np.zeros_like(w), where=large)
+        return (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+    @staticmethod
+    def _incoming(batch: FactorBatch, slot: int, rows: np.ndarray, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The slot's variables' messages ``(eta (k, d), Lambda (k, d, d))`` to the factors ``rows``, at their
+        current values (a mirrored variable's: the one that arrived over the network), once per slot."""
+        if slot not in cache:
+            e = batch.edges[slot]
+            k, d = len(rows), e.store.dim
+            eta, lam = np.empty((k, d)), np.empty((k, d, d))
+            _outgoing(e.store, e.var[rows], e.f2v_eta[rows], e.f2v_lam[rows], eta, lam, np.ones(k, dtype=bool),
+                      _Scratch())
+            mirrored = e.store.remote[e.var[rows]]
+            eta[mirrored], lam[mirrored] = e.v2f_eta[rows][mirrored], e.v2f_lam[rows][mirrored]
+            cache[slot] = eta, lam
+        return cache[slot]
+
+    def _add(self, g: np.ndarray, pos: np.ndarray, Hii: np.ndarray, hi: np.ndarray) -> None:
+        """Queue ``Hii (k, p, p)``, ``hi (k, p)`` for groups ``g (k,)`` at positions ``pos (k, p)`` (summed into
+        ``A``, ``b`` by :meth:`_sum`, one scatter for all)."""
+        G, D = self.b.shape
+        self._flat_A.append(((g[:, None, None] * D + pos[:, :, None]) * D + pos[:, None, :]).ravel())
+        self._vals_A.append(Hii.ravel())
+        self._flat_b.append((g[:, None] * D + pos).ravel())
+        self._vals_b.append(hi.ravel())
+
+    def _sum(self) -> None:
+        """Add the queued blocks of :meth:`_add` into ``A`` and ``b``."""
+        if self._flat_A:
+            G, D = self.b.shape
+            self.A += np.bincount(np.concatenate(self._flat_A), np.concatenate(self._vals_A),
+                                  minlength=G * D * D).reshape(G, D, D)
+            self.b += np.bincount(np.concatenate(self._flat_b), np.concatenate(self._vals_b),
+                                  minlength=G * D).reshape(G, D)
+            self._flat_A, self._vals_A, self._flat_b, self._vals_b = [], [], [], []
 
     def carry(self, e: Edge, fold: np.ndarray) -> np.ndarray:
         """Which of the edges ``fold (n,)`` end at a kept slot variable; their messages are summed per
@@ -610,10 +656,11 @@ class _Elimination:
 
     def eliminate(self) -> Conditional:
         """Schur-eliminate the removed positions of every group: the marginals ``(H_K, h_K)`` and the conditional."""
+        self._sum()
         Dr, A, b = self.removed_dim, self.A, self.b
         Ark = A[:, :Dr, Dr:]
         # pseudo-inverses: a direction without information is eliminated without a say in the rest
-        inverse = np.linalg.pinv(A[:, :Dr, :Dr], hermitian=True)
+        inverse = self._pinv(A[:, :Dr, :Dr])
         X = inverse @ np.concatenate([Ark, b[:, :Dr, None]], axis=-1)
         self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
         self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]
@@ -1264,6 +1311,8 @@ class FactorGraph:
                 elim.add_factors(batch, np.flatnonzero(gone))
             for e in batch.edges:
                 fold = gone & ~removed[e.store.name][e.var[:n]]
+                if not fold.any():
+                    continue
                 if elim is not None:
                     fold &= ~elim.carry(e, fold)
                 var = e.var[:n][fold]
@@ -1277,11 +1326,13 @@ class FactorGraph:
             keep = ~removed[name]
             remap = np.full(st.n, -1, dtype=np.int64)
             remap[keep] = np.arange(int(keep.sum()))
-            st.compact(keep)
+            if not keep.all():   # (a store that keeps everything keeps its indices)
+                st.compact(keep)
             remaps[name] = remap
         for batch in self.batches.values():
             for e in batch.edges:
-                e.var[: batch.n] = remaps[e.store.name][e.var[: batch.n]]
+                if removed[e.store.name].any():
+                    e.var[: batch.n] = remaps[e.store.name][e.var[: batch.n]]
         self._scatter.clear()
         if elim is not None:
             elim.add_marginals(remaps)
