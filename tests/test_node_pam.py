@@ -174,3 +174,38 @@ def test_bad_or_foreign_batches_never_crash_a_node_nor_move_its_phase(team):
     node.receive("r000", wrong)
     p.poll()
     assert p.finished and "other members" in p.fallback and p.marginals is None
+
+
+def test_mangled_covariance_batches_never_crash_the_decoder_the_node_or_its_phase(team):
+    """Valid covariance-phase batches with bytes changed, cut short or extended: the decoder raises only
+    InvalidMessage, the node never raises, and whatever reaches the phase ends, at worst, in its giving up."""
+    fresh(team)
+    node = team.nodes[1]
+    node.pam = p = PamPhase(node, [n.id for n in team.nodes], timeout=60.0)
+    rng = np.random.default_rng(0)
+    recs = setup_records(3, p.K)
+    recs["edge"] = [(2 << 32) | (0 << 16) | 1, (3 << 32) | (0 << 16) | 1, (99 << 32) | (0 << 16) | 1]
+    goods = [encode_pam(MessageKind.PAM_SETUP, "r000", "r001", 0, np.zeros(3), p.session, p.K, 0, p.members, p.dims,
+                        records=recs),
+             encode_pam(MessageKind.PAM_SUMS, "r000", "r001", 0, np.zeros(3), p.session, p.K, 0, p.members, p.dims,
+                        PamSum.PHP, sums=np.ones(p.K))]
+    for k in range(300):
+        data = bytearray(goods[k % 2])
+        data[22:30] = time.time_ns().to_bytes(8, "little")   # a fresh stamp (after the ids "r000", "r001")
+        how = k % 3
+        if how == 0:
+            at = rng.integers(30, len(data), 3)
+            data[at[0]] ^= 1 << int(rng.integers(8))
+            data[at[1]] = int(rng.integers(256))
+        elif how == 1:
+            data = data[: int(rng.integers(1, len(data)))]
+        else:
+            data += rng.bytes(int(rng.integers(1, 16)))
+        try:
+            decode_batch(bytes(data))
+        except InvalidMessage:
+            pass
+        node.receive("r000", bytes(data))
+        p.poll()
+    assert p.finished or p.state == "setups"
+    assert p.marginals is None

@@ -219,7 +219,8 @@ class RobotNode:
         #: which inter-robot messages arrive (as in-process: each record is lost with
         #: ``comm_failure``; none from a sender further than ``comm_range`` by the positions)
         self.comm = CommunicationModel(config.comm_failure, config.comm_range, np.random.default_rng(seed + 11))
-        #: the covariances it writes: Perturb-and-MAP needs CG rounds over the links, so "local" for "pam"
+        #: the covariances it records per step: "local" for "pam" (Perturb-and-MAP needs the team's CG
+        #: rounds over the links: the covariance phase after the final one, :attr:`pam`, gives the estimate's)
         self.covariance = "local" if config.covariance == "pam" else config.covariance
         self.recorder = Recorder(self.team, self.steps, config, self.covariance)
         self.last_stamp: dict[tuple[str, int], int] = {}

@@ -76,6 +76,7 @@ class PamPhase:
         self.cpu_s, self.wall_s, self._t0 = 0.0, 0.0, time.perf_counter()
         self._stamp = 0
         self._since: float | None = None
+        self._joined: float | None = None   # when every member's setup was there
         self._missing: tuple[MessageKind, list[int]] = (MessageKind.PAM_SETUP, list(self.others))
         c0 = time.process_time()
         try:
@@ -266,6 +267,7 @@ class PamPhase:
             if got is None:
                 return False
             self._own_rows(got[0])
+            self._joined = time.perf_counter()
             self._publish(PamSum.RZ, self.owner.partial_rz())
             self.state = "rz0"
         elif self.state == "rz0":
@@ -377,10 +379,12 @@ class PamPhase:
         return out
 
     def report(self) -> dict:
-        """For ``stats.json``: how it went, its CPU and wall time, what it sent."""
+        """For ``stats.json``: how it went, its CPU and wall time (``setup_wait_s`` of it until every member's
+        setup was there: the members start the phase as they finish), what it sent."""
         o = getattr(self, "owner", None)
         return {"method": "pam" if self.fallback is None and self.finished else "local",
                 "fallback": self.fallback, "members": len(self.members), "samples": self.K,
                 "iterations": self.round, "residual": None if o is None else o.residual,
                 "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),
+                "setup_wait_s": None if self._joined is None else round(self._joined - self._t0, 3),
                 "bytes_sent": self.bytes_sent, "batches_sent": self.batches_sent, "refused_batches": self.refused}

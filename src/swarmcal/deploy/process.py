@@ -16,7 +16,9 @@ its own iterations until the remaining move of its own poses is below ``SolverCo
 at most ``final_iters``), then it is done (``swarmcal/<team>/done/<id>``). It keeps iterating
 while a peer that is alive is not done, and for ``settle_seconds`` after the last one is (then
 only on news), so the team settles together; it gives up on a peer not done after
-``linger_seconds`` without a batch from one.
+``linger_seconds`` without a batch from one. Then, with ``SolverConfig.covariance == "pam"`` (the
+default), the robots alive run the covariance phase together (:func:`covariance_phase`: Perturb-and-MAP
+over the links); a robot whose phase gives up writes the "local" covariances and says why.
 
 With ``state_dir`` the robot writes its whole state (:mod:`swarmcal.deploy.state`)
 every ``state_every`` steps and at exit, and resumes from it on start: the replay
