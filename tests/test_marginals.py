@@ -181,3 +181,30 @@ def test_a_windows_smoothed_covariances_are_closer_to_the_exact_ones_than_the_la
     assert smoothed < 0.75 * lagged
     assert (logdet(got.smoothed_cov[:, :K]) <= logdet(got.lagged_cov[:, :K]) + 1e-9).all()
     np.testing.assert_allclose(got.smoothed_cov[:, K:], got.lagged_cov[:, K:])
+
+
+def test_recording_only_the_smoothed_outputs_covariances_leaves_them_unchanged():
+    """``outputs=("smoothed",)``: no covariance by the method as the steps go (the filter and lagged ones are
+    the beliefs'), and the same smoothed poses and covariances as recording all three; MR.CLAM's
+    ``step_covariances`` chooses those outputs."""
+    from swarmcal.mrclam.config import PlanarConfig
+    from swarmcal.mrclam.solve import covariance_outputs
+    from swarmcal.sim import SimConfig, simulate
+    from swarmcal.team import OUTPUTS, SolverConfig, Team, run
+
+    ds = simulate(SimConfig(robots=3, steps=10, seed=3))
+    cfg = SolverConfig(iters_per_step=10, window=4, output="smoothed", covariance="local", final_iters=0)
+    every = run(Team(ds, cfg), ds.steps + 1, cfg)
+    written = run(Team(ds, cfg), ds.steps + 1, cfg, outputs=("smoothed",))
+    beliefs = run(Team(ds, replace(cfg, covariance="beliefs")), ds.steps + 1, replace(cfg, covariance="beliefs"))
+    np.testing.assert_array_equal(written.smoothed, every.smoothed)
+    np.testing.assert_allclose(written.smoothed_cov, every.smoothed_cov, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(written.filter_cov, beliefs.filter_cov, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(written.lagged_cov[:, :ds.steps + 1 - cfg.window],
+                               beliefs.lagged_cov[:, :ds.steps + 1 - cfg.window], rtol=1e-12, atol=0)
+    assert np.abs(every.filter_cov - beliefs.filter_cov).max() > 1e-3 * np.abs(beliefs.filter_cov).max()
+    assert 0 < written.covariance_s < every.covariance_s
+    assert covariance_outputs(PlanarConfig()) == ("smoothed",)
+    assert covariance_outputs(PlanarConfig(marginalisation="messages")) == ("smoothed", "lagged")
+    assert covariance_outputs(PlanarConfig(output="filter")) == ("filter",)
+    assert covariance_outputs(PlanarConfig(step_covariances="all")) == OUTPUTS

@@ -14,6 +14,7 @@ from swarmcal.team import SolverConfig
 NoiseMode = Literal["paper", "fitted", "given"]
 LandmarkMode = Literal["anchors", "unknown"]
 StartMode = Literal["auto", "groundtruth", "landmarks"]
+StepCovariances = Literal["written", "all"]
 
 DEG = math.pi / 180.0
 #: Odometry sigma per 1 s step (x, y, theta) of the paper.
@@ -62,7 +63,11 @@ class PlanarConfig(SolverConfig):
     * ``landmarks`` "anchors" | "unknown"; ``start`` "auto" | "groundtruth" | "landmarks";
     * ``shift_measurements`` / ``shift_target`` / ``merge_detections``: the detection
       preprocessing (package docstring);
-    * ``seed`` also draws the calibration noise and the fit's held-out detections.
+    * ``seed`` also draws the calibration noise and the fit's held-out detections;
+    * ``step_covariances``: the outputs whose covariances ``covariance`` computes as the steps go
+      (:class:`~swarmcal.team.Recorder`): "written", only those of ``output`` (with the smoothed output
+      and joint marginalisation, none per step: the smoothed covariances start from the window's at the
+      end), or "all" three; the others are the beliefs'.
     """
 
     iters_per_step: int = 10
@@ -89,11 +94,14 @@ class PlanarConfig(SolverConfig):
     fit_correlation: bool = True
     #: with ``noise="given"``: each robot's (range m, bearing rad) sigmas, e.g. a fitted model
     range_bearing_sigma: list | None = None
+    #: "written": the method's covariances for ``output`` only, the beliefs' for the others, whose local
+    #: solve at every step took 6 of 28 s CPU on dataset 6 (docs/performance.md); "all": for every output
+    step_covariances: StepCovariances = "written"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         checks = {"noise": ("paper", "fitted", "given"), "landmarks": ("anchors", "unknown"),
-                  "start": ("auto", "groundtruth", "landmarks")}
+                  "start": ("auto", "groundtruth", "landmarks"), "step_covariances": ("written", "all")}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {', '.join(allowed)}")

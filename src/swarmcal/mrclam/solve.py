@@ -17,6 +17,7 @@ from swarmcal.mrclam.noise import NoiseModel, _robust_scale, correlation_time, f
 from swarmcal.mrclam.problem import PlanarProblem, _compose, prepare
 from swarmcal.mrclam.reader import MrclamLog
 from swarmcal.mrclam.team import PlanarTeam
+from swarmcal.team import OUTPUTS
 from swarmcal.team import run as run_team
 
 @dataclass
@@ -33,7 +34,8 @@ class PlanarResult:
     whole log smoothed at the end by back-substitution (:meth:`~swarmcal.team.TeamGraph.smoothed`;
     None when the window kept no conditionals). ``pose_covariance``: per output ("filter",
     "lagged", "smoothed" where it was smoothed) the recorded covariances ``(N, K, 3, 3)`` of
-    ``T_WB`` in its right tangent (x, y, theta) (:class:`~swarmcal.team.Run`).
+    ``T_WB`` in its right tangent (x, y, theta) (:class:`~swarmcal.team.Run`): the configured method's
+    for the outputs of :func:`covariance_outputs`, the beliefs' for the others.
     """
 
     name: str
@@ -99,7 +101,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
     N = len(problem.robots)
     team = PlanarTeam(problem, config, noise, local=local)
     W = config.window
-    run = run_team(team, K, config, progress, problem.name)
+    run = run_team(team, K, config, progress, problem.name, outputs=covariance_outputs(config))
 
     def xytheta(poses: np.ndarray | None) -> np.ndarray | None:   # (n_local, K, 3, 3) -> (N, K, 3)
         if poses is None:
@@ -143,6 +145,16 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         odometry_calibration=_scatter(team.odometry_calibration(), team.mine, N),
                         pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov}
                         | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}))
+
+
+def covariance_outputs(config: PlanarConfig) -> tuple[str, ...]:
+    """The outputs whose covariances the solve computes by ``config.covariance`` (``config.step_covariances``):
+    all three, or the written one (and the lagged ones that stand in for a smoothed output without
+    conditionals, :meth:`~swarmcal.team.Run.covariance`)."""
+    if config.step_covariances == "all":
+        return OUTPUTS
+    stand_in = config.output == "smoothed" and config.window is not None and not config.keeps_conditionals
+    return (config.output,) + (("lagged",) if stand_in else ())
 
 
 def _scatter(rows: np.ndarray, mine: np.ndarray, N: int) -> np.ndarray:

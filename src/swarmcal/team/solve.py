@@ -12,7 +12,7 @@ import numpy as np
 
 from swarmcal.gbp import spd_inverse
 from swarmcal.marginals import local_joint, method_marginals
-from swarmcal.team.config import Output, SolverConfig
+from swarmcal.team.config import OUTPUTS, Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
 
 
@@ -77,12 +77,19 @@ class Recorder:
     :mod:`swarmcal.marginals`) of the graph as it is when a step is recorded, wherever a recorded
     step is no longer the graph's at the end (a window, or the filter output); otherwise, and for
     "beliefs", the GBP beliefs (the final covariances then come from
-    :func:`~swarmcal.marginals.team_covariance`). ``covariance_s``: CPU time spent on them."""
+    :func:`~swarmcal.marginals.team_covariance`). ``outputs``: the outputs whose covariances are the
+    method's (default all three); the others record the beliefs' (the smoothed covariances need the
+    method's only for the window at the end, the lagged ones at each leaving step, the filter ones at
+    each step's end). ``covariance_s``: CPU time spent on them."""
 
-    def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None) -> None:
+    def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None,
+                 outputs: tuple[Output, ...] | None = None) -> None:
         self.team, self.config, self.steps = team, config, steps
         method = config.covariance if covariance is None else covariance
         self.method = method if config.window is not None or config.output == "filter" else "beliefs"
+        self.outputs = frozenset(OUTPUTS if outputs is None else outputs)
+        if not self.outputs <= set(OUTPUTS):
+            raise ValueError(f"unknown outputs {sorted(self.outputs - set(OUTPUTS))}; expected {', '.join(OUTPUTS)}")
         self.covariance_s = 0.0
         self._memo: tuple = (None, set(), None)
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
@@ -93,25 +100,29 @@ class Recorder:
         self.start = time.perf_counter()
         self._t0 = self.start
 
-    def _record(self, k: int, poses: np.ndarray, cov: np.ndarray) -> None:
+    def _record(self, k: int, poses: np.ndarray, cov: np.ndarray, outputs: set[Output], window: bool = False
+                ) -> None:
+        """Record step ``k`` into ``poses`` and ``cov``, the method's covariance where ``outputs`` (the outputs
+        the record serves) meets :attr:`outputs`; ``window``: one of the window's records at the end."""
         team = self.team
         poses[:, k] = team.T_WB(k)
         st = team.graph.stores["T_WB"]
         rows = team.wb[team.mine, k]
-        method = self._method_covariance(k) if self.method != "beliefs" else None
+        method = (self._method_covariance(k, window) if self.method != "beliefs" and outputs & self.outputs
+                  else None)
         cov[:, k] = spd_inverse(st.belief_lam[rows], jitter=1e-12) if method is None else method[rows]
 
-    def _method_covariance(self, k: int) -> np.ndarray | None:
+    def _method_covariance(self, k: int, window: bool = False) -> np.ndarray | None:
         """``T_WB`` covariances ``(n_store, dof, dof)`` of the graph now by :attr:`method`, valid at least
         for step ``k``'s rows (None where its system is singular: the beliefs are recorded). Once per graph
         state, for the steps recorded in it: ``k``, the newest (its filter record) and the oldest (its
-        leaving record, at the next step); asked for another step in the same state (the window's at
-        the end), for every step in the window."""
+        leaving record, at the next step); asked for another step in the same state, or for the
+        ``window``'s records at the end, for every step in the window."""
         team = self.team
         key = (team.graph.iterations, team.steps_added, team.oldest)
         if self._memo[0] != key or k not in self._memo[1]:
             t0 = time.process_time()
-            steps = ({k, team.oldest, team.steps_added - 1} if self._memo[0] != key
+            steps = ({k, team.oldest, team.steps_added - 1} if self._memo[0] != key and not window
                      else set(range(team.oldest, team.steps_added)) | {k})
             rows = {"T_WB": team.wb[team.mine][:, sorted(steps)].ravel()}
             res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
@@ -124,13 +135,13 @@ class Recorder:
         self._t0 = time.perf_counter()
         W = self.config.window
         if W is not None and k >= W:
-            self._record(k - W, self.lagged, self.lagged_cov)
+            self._record(k - W, self.lagged, self.lagged_cov, {"lagged"})
             self.team.marginalise_step(k - W)
         self.team.add_step(k)
 
     def done(self, k: int, iterations: int) -> None:
         """Step ``k`` had its ``iterations``: its filter estimate."""
-        self._record(k, self.filter, self.filter_cov)
+        self._record(k, self.filter, self.filter_cov, {"filter"})
         self.iterations[k] = iterations
         self.step_time_s[k], self.rss_mib[k] = time.perf_counter() - self._t0, rss_mib()
 
@@ -155,8 +166,8 @@ class Recorder:
         trajectory back-substituted (steps not added yet are NaN)."""
         team = self.team
         lagged, lagged_cov = self.lagged.copy(), self.lagged_cov.copy()
-        for k in range(team.oldest, team.steps_added):
-            self._record(k, lagged, lagged_cov)
+        for k in range(team.oldest, team.steps_added):   # (the smoothed covariances start from these)
+            self._record(k, lagged, lagged_cov, {"lagged", "smoothed"}, window=True)
         smoothed = smoothed_cov = None
         if self.config.window is None or self.config.keeps_conditionals:
             smoothed = np.full_like(self.filter, np.nan)
@@ -196,13 +207,15 @@ def _no_progress(iterable, total: int, desc: str):
 
 def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | None = None,
         desc: str = "solving", on_step: Callable[[TeamGraph, int], None] | None = None,
-        on_iteration: Callable[[TeamGraph, int], None] | None = None) -> Run:
+        on_iteration: Callable[[TeamGraph, int], None] | None = None,
+        outputs: tuple[Output, ...] | None = None) -> Run:
     """Add the ``steps`` steps of ``team`` (``team.add_step(k)``) and solve: after each step at least
     ``config.iters_per_step`` iterations, then to convergence (``max_iters_per_step``,
     ``converge_tol``); with ``config.window`` the oldest step leaves before a new one enters; with
     ``config.batch`` every step first, then ``batch_iterations`` iterations. ``progress(iterable,
     total, desc)`` wraps the steps; ``on_step(team, k)`` after each step's iterations;
-    ``on_iteration(team, i)`` after every iteration (it forces one iteration at a time)."""
+    ``on_iteration(team, i)`` after every iteration (it forces one iteration at a time); ``outputs``: those
+    whose covariances are the configured method's (:class:`Recorder`; default all)."""
     count = {"total": 0}
 
     def iterate(first: int, most: int, tol: float) -> int:
@@ -214,7 +227,7 @@ def run(team: TeamGraph, steps: int, config: SolverConfig, progress: Callable | 
             on_iteration(team, count["total"])
         return first
 
-    rec = Recorder(team, steps, config)
+    rec = Recorder(team, steps, config, outputs=outputs)
     if config.batch:
         for k in range(steps):
             team.add_step(k)
