@@ -445,7 +445,7 @@ class PamOwner:
         self.z = self.z0 = self.precondition(self.r)
         self.p = self.z.copy()
         self.Hp = np.zeros_like(g)
-        self.rz = self.rz0 = np.ones(g.shape[1])
+        self.rz = self.rz0 = self.beta = np.ones(g.shape[1])
         self.residual = 1.0
 
     def precondition(self, r: np.ndarray) -> np.ndarray:
@@ -481,7 +481,8 @@ class PamOwner:
         self.residual = float(np.max(np.sqrt(np.maximum(rz, 0.0) / self.rz0)))
         if self.residual < self.tol:
             return True
-        self.p = self.z + (rz / np.maximum(self.rz, 1e-300)) * self.p
+        self.beta = rz / np.maximum(self.rz, 1e-300)   # a neighbour forms our boundary of p with it the same way
+        self.p = self.z + self.beta * self.p
         self.rz = rz
         return False
 

@@ -11,11 +11,13 @@ index, so they are the ones :func:`~swarmcal.marginals.perturb_and_map` draws fo
   target)`` between them, what its factor adds to the target's rows of ``H``: the diagonal block on the
   target's ``t_WM(t)``, the coupling to its own ``T_WS(t)`` and the right-hand sides. Every member sends
   every other one a setup batch (empty where they share no edge), so each knows its neighbours.
-* **every CG iteration** ``k = 1, 2, ...``: each robot sends its neighbours the search direction's values
-  on their shared edges (an observer its ``T_WS(t)``, a target its ``t_WM(t)``), then every member
-  publishes its partial ``p^T H p`` per lane to every other member and sums all of them, in roster
-  order (so every robot has the same bits and takes the same decisions), steps, and the same for the
-  new ``r^T z``; it stops when every lane has converged or after ``iterations``.
+* **every CG iteration** ``k = 1, 2, ...``, two rounds: every member publishes its partial ``p^T H p``
+  per lane to every other member and sums all of them, in roster order (so every robot has the same bits
+  and takes the same decisions), and steps; then it publishes its partial new ``r^T z`` the same way,
+  and sends its neighbours the new preconditioned residual ``z`` on their shared edges (an observer its
+  ``T_WS(t)``, a target its ``t_WM(t)``). With the sum each robot forms its neighbours' next search
+  direction ``p = z + beta p`` on those edges itself, bit for bit as they do, so the directions need no
+  round of their own. It stops when every lane has converged or after ``iterations``.
 
 Synchronous rounds with a timeout: a robot that waits ``timeout`` s for a member's batch (a crash, a
 partition), sees a member's liveliness token go, gets a batch that does not fit (another phase, other
@@ -207,9 +209,10 @@ class PamPhase:
             self._send(MessageKind.PAM_SUMS, m, which, sums=part)
 
     def _values(self) -> None:
-        """This round's search direction on the shared edges, to each neighbour."""
+        """This round's preconditioned residual ``z`` on the shared edges, to each neighbour (with the round's
+        ``r^T z`` it makes the next search direction ``p = z + beta p`` there, without a round of its own)."""
         ds, dt = self.dims
-        p = self.owner.p
+        p = self.owner.z
         pose = p[self.local[self.c0][:, None] + np.arange(ds)]        # (k, ds, K) my T_WS(t) per observed edge
         point = p[self.tgt_first[:, None] + np.arange(dt)]           # (k, dt, K) my t_WM(t) per edge observing me
         for m in self.neighbours:
@@ -269,41 +272,38 @@ class PamPhase:
             self._own_rows(got[0])
             self._joined = time.perf_counter()
             self._publish(PamSum.RZ, self.owner.partial_rz())
-            self.state = "rz0"
-        elif self.state == "rz0":
-            rz = self._sum(PamSum.RZ)
-            if rz is None:
-                return False
-            o.begin(rz)
-            self.round = 1
             self._values()
-            self.state = "values"
-        elif self.state == "values":
-            # the targets' markers (side 1) of the edges it observes, the observers' poses (side 0) of the others
+            self.state = "rz"
+        elif self.state == "rz":   # r^T z of this round from all, z's boundary values from the neighbours
+            # (the targets' markers, side 1, of the edges it observes; the observers' poses, side 0, of the others)
             got = self._have(MessageKind.PAM_VALUES, (1, sorted(set(self.obs_target.tolist()))),
                              (0, sorted(set(self.tgt_obs.tolist()))))
-            if got is None:
+            rz = None if got is None else self._sum(PamSum.RZ)
+            if rz is None:
+                if got is not None:   # the values stay for the next poll
+                    for side, batches in zip((1, 0), got):
+                        self.inbox.update({(int(MessageKind.PAM_VALUES), self.round, side, m): b for m, b in batches.items()})
                 return False
-            points, poses = got
-            self._publish(PamSum.PHP, o.apply(np.concatenate([self._boundary(points, 1, self.obs_ids, self.obs_target),
-                                                             self._boundary(poses, 0, self.tgt_ids, self.tgt_obs)])))
+            z = np.concatenate([self._boundary(got[0], 1, self.obs_ids, self.obs_target),
+                                self._boundary(got[1], 0, self.tgt_ids, self.tgt_obs)])
+            if self.round == 0:
+                o.begin(rz)
+                self._p = z                      # the first direction is z
+            elif o.next(rz) or self.round >= self.iterations:
+                self._finish()
+                return False
+            else:
+                self._p = z + o.beta * self._p   # the neighbours' p, formed as they form it (the same bits)
+            self.round += 1
+            self._publish(PamSum.PHP, o.apply(self._p))
             self.state = "php"
         elif self.state == "php":
             pHp = self._sum(PamSum.PHP)
             if pHp is None:
                 return False
             self._publish(PamSum.RZ, o.step(pHp))
-            self.state = "rz"
-        elif self.state == "rz":
-            rz = self._sum(PamSum.RZ)
-            if rz is None:
-                return False
-            if o.next(rz) or self.round >= self.iterations:
-                self._finish()
-                return False
-            self.round += 1
             self._values()
-            self.state = "values"
+            self.state = "rz"
         self._since = None
         return True
 
