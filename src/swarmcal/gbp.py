@@ -767,13 +767,17 @@ class _Plan:
                 total += len(b.edges) * b.n
         self.total, self.segments = total, segments
         drawn, rates = np.zeros(total, dtype=bool), []
-        for b, i, start in segments:  # the draws of FactorGraph._updated, in its order
+        for b, i, start in segments if cfg.dropout_external > 0 or cfg.dropout_internal > 0 else ():
             drop = np.where(b.edges[i].external[: b.n], cfg.dropout_external, cfg.dropout_internal)
-            if (drop > 0).any():
+            if (drop > 0).any():  # the draws of FactorGraph._updated, in its order
                 drawn[start:start + b.n] = True
                 rates.append(drop)
         self.drawn = drawn if drawn.any() else None
         self.rates = np.concatenate(rates) if rates else None
+        #: the delivery decisions of an iteration, refilled by :meth:`draw` (the calls of :meth:`calls` read it)
+        self.keep = np.ones(total, dtype=bool)
+        self._calls: tuple | None = None
+        self._calls_jitter: float | None = None
 
     @staticmethod
     def _flat(a: np.ndarray) -> np.ndarray:
@@ -828,10 +832,35 @@ class _Plan:
     def draw(self, rng: np.random.Generator) -> np.ndarray:
         """Which messages ``(total,)`` are delivered this iteration if the network delivers them all:
         the dropout decisions of every segment, drawn at once (the stream of ``_updated``'s draws)."""
-        keep = np.ones(self.total, dtype=bool)
+        keep = self.keep
+        keep.fill(True)
         if self.drawn is not None:
             keep[self.drawn] = rng.random(len(self.rates)) >= self.rates
         return keep
+
+    def calls(self, graph: "FactorGraph") -> tuple:
+        """The kernel calls of an iteration on :attr:`keep`, built once per plan (and jitter):
+        ``(factors, serial, stores, serial_stores, outgoing)``, as :meth:`FactorGraph._compiled_iterate`
+        runs them (the factor chunks with compiled kernels, those without, the compiled store updates, the
+        stores without, the variable-to-factor messages)."""
+        jitter = graph.config.jitter
+        if self._calls is None or self._calls_jitter != jitter:
+            keep = self.keep
+            factors, serial = [], []
+            for f in self.factors.values():
+                b = f.batch
+                upd = keep[f.start:f.stop].reshape(len(b.edges), b.n)
+                calls = [functools.partial(graph._compiled_chunk, f, c, upd) for c in f.chunks]
+                (factors if b.kinds is not None and b.compiled_linearisation is not None else serial).extend(calls)
+            stores = [functools.partial(kernels.store_update, *args[0], jitter, *args[1])
+                      for args in self.stores.values() if args is not None]
+            serial_stores = [graph.stores[name] for name, args in self.stores.items() if args is None]
+            outgoing = [functools.partial(kernels.outgoing_all, v.var,
+                                          keep[v.start:v.stop].reshape(len(graph.batches[name].edges),
+                                                                       graph.batches[name].n), *v.rest)
+                        for name, v in self.v2f.items()]
+            self._calls, self._calls_jitter = (factors, serial, stores, serial_stores, outgoing), jitter
+        return self._calls
 
     def delivered(self, keep: np.ndarray, entry: SimpleNamespace, b: FactorBatch, direction: str,
                   mask: EdgeMask | None) -> np.ndarray:
@@ -957,19 +986,14 @@ class FactorGraph:
         compiled kernels, which share scratch arrays, stay on this thread)."""
         plan = self._plan()
         keep = plan.draw(self.rng)
-        factors, serial = [], []
-        for name, f in plan.factors.items():
-            delivered = plan.delivered(keep, f, f.batch, "f2v", mask)
-            calls = [functools.partial(self._compiled_chunk, f, c, delivered) for c in f.chunks]
-            parallel = f.batch.kinds is not None and f.batch.compiled_linearisation is not None
-            (factors if parallel else serial).extend(calls)
-        jitter = self.config.jitter
-        stores = [functools.partial(kernels.store_update, *args[0], jitter, *args[1])
-                  for args in plan.stores.values() if args is not None]
-        serial_stores = [self.stores[name] for name, args in plan.stores.items() if args is None]
-        outgoing = [functools.partial(kernels.outgoing_all, v.var, plan.delivered(keep, v, self.batches[name], "v2f",
-                                                                                mask), *v.rest)
-                    for name, v in plan.v2f.items()]
+        if mask is not None:   # the network's deliveries (on slots between robots), into keep, in order
+            for f in plan.factors.values():
+                if f.external:
+                    plan.delivered(keep, f, f.batch, "f2v", mask)
+            for name, v in plan.v2f.items():
+                if v.external:
+                    plan.delivered(keep, v, self.batches[name], "v2f", mask)
+        factors, serial, stores, serial_stores, outgoing = plan.calls(self)
         run = plan.workers.run if plan.workers is not None else _run_serial
         self.nonfinite += _run_serial(serial) + run(factors)
         for store in serial_stores:
