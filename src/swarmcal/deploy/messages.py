@@ -68,6 +68,7 @@ record does not discard the good ones. Zero information (Lambda = 0) is legal.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import struct
@@ -597,6 +598,7 @@ class PamBatch:
     records: np.ndarray
 
 
+@functools.lru_cache(maxsize=64)
 def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 0) -> np.dtype:
     """The record of a setup batch (edge id; the observer factor's contributions to the target's rows:
     the diagonal block's upper triangle ``(dt, dt)``, the coupling ``(dt, ds)`` to the observer's pose,

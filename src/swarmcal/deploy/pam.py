@@ -77,6 +77,8 @@ class PamPhase:
         self.bytes_sent = self.batches_sent = self.refused = 0
         self.cpu_s, self.wall_s, self._t0 = 0.0, 0.0, time.perf_counter()
         self._stamp = 0
+        self._position = node.position()
+        self._news = True   # something came (or the phase began) since it last could not advance
         self._since: float | None = None
         self._joined: float | None = None   # when every member's setup was there
         self._missing: tuple[MessageKind, list[int]] = (MessageKind.PAM_SETUP, list(self.others))
@@ -189,7 +191,8 @@ class PamPhase:
                           shape=(n_own, n_own + n_a + n_b))
         H = sp.hstack([_jittered(H[:, :n_own]), H[:, n_own:]]).tocsr()
         self.owner = PamOwner(H, np.arange(n_own), g, self.tol)
-        self.neighbours = sorted(set(self.obs_target.tolist()) | set(self.tgt_obs.tolist()))
+        self.targets, self.observers = sorted(set(self.obs_target.tolist())), sorted(set(self.tgt_obs.tolist()))
+        self.neighbours = sorted(set(self.targets) | set(self.observers))
         self.sum_order = list(self.members)
 
     # -- the protocol ---------------------------------------------------------------------------
@@ -197,7 +200,7 @@ class PamPhase:
               sums=None) -> None:
         self._stamp = max(time.time_ns(), self._stamp + 1)
         node = self.node
-        payload = encode_pam(kind, node.id, node.robots[m], self._stamp, node.position(), self.session, self.K,
+        payload = encode_pam(kind, node.id, node.robots[m], self._stamp, self._position, self.session, self.K,
                              self.round, self.members, self.dims, which, side, records, sums)
         self.outbox.append((node.robots[m], payload))
         self.bytes_sent += len(payload)
@@ -276,8 +279,7 @@ class PamPhase:
             self.state = "rz"
         elif self.state == "rz":   # r^T z of this round from all, z's boundary values from the neighbours
             # (the targets' markers, side 1, of the edges it observes; the observers' poses, side 0, of the others)
-            got = self._have(MessageKind.PAM_VALUES, (1, sorted(set(self.obs_target.tolist()))),
-                             (0, sorted(set(self.tgt_obs.tolist()))))
+            got = self._have(MessageKind.PAM_VALUES, (1, self.targets), (0, self.observers))
             rz = None if got is None else self._sum(PamSum.RZ)
             if rz is None:
                 if got is not None:   # the values stay for the next poll
@@ -362,8 +364,10 @@ class PamPhase:
             try:
                 for batch in self.node.take_pam():
                     self.take(batch)
-                while not self.finished and self._advance():
+                    self._news = True
+                while self._news and not self.finished and self._advance():
                     pass
+                self._news = False
                 if not self.finished:
                     self._since = now if self._since is None else self._since
                     if now - self._since > self.timeout:

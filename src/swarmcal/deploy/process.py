@@ -417,7 +417,7 @@ def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProce
         if phase.finished:
             break
         if not batches and not out:
-            time.sleep(0.001)
+            time.sleep(cfg.iteration_period)
     if phase.fallback is not None:
         print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); writing the local "
               "covariances", file=sys.stderr)
