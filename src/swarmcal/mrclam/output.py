@@ -79,15 +79,14 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
 def plot_trajectories(result: PlanarResult, path: str | os.PathLike, trajectory: str = "filter") -> Path:
     """Estimated (solid; ``trajectory`` as in :func:`write_mrclam_estimate`) against true (dashed)
     trajectories, surveyed landmarks (black x)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure   # (not pyplot: its import costs half a second of CPU)
 
     poses = {"filter": result.poses, "lagged": result.poses_lagged, "smoothed": result.poses_smoothed}[trajectory]
     metric = {"filter": "T_WB_ate_m", "lagged": "lagged_T_WB_ate_m", "smoothed": "smoothed_T_WB_ate_m"}[trajectory]
-    fig, ax = plt.subplots(figsize=(9, 6))
-    colours = plt.cm.tab10(np.arange(len(result.robots)))
+    fig = Figure(figsize=(9, 6))
+    ax = fig.subplots()
+    colours = colormaps["tab10"](np.arange(len(result.robots)))
     for i, k in enumerate(result.robots):
         ax.plot(poses[i, :, 0], poses[i, :, 1], "-", color=colours[i], lw=1.2, label=f"Robot{k}")
         if np.isfinite(result.groundtruth[i]).any():
@@ -110,7 +109,6 @@ def plot_trajectories(result: PlanarResult, path: str | os.PathLike, trajectory:
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
 
 
