@@ -86,6 +86,12 @@ def _sim(setting: dict, robots: int, steps: int, **kw) -> SimConfig:
                      seed=setting["seed"], **kw)
 
 
+#: The settings of the experiments that score errors only: their estimates carry the beliefs'
+#: covariances, not a covariance solve (Perturb-and-MAP at N = 64 costs more than a run of 200
+#: iterations, and the errors do not depend on it). Table I scores the covariances too.
+ERRORS_ONLY = dict(covariance="beliefs")
+
+
 # -- Table I -------------------------------------------------------------------------------
 def _table1_task(job: dict) -> list[dict]:
     from swarmcal.baselines import solve_with
@@ -136,7 +142,7 @@ def _solvers_task(job: dict) -> list[dict]:
     from swarmcal.baselines import solve_with
 
     ds = simulate(_sim(job, 16, 10))
-    cfg = SolverConfig(robust="none", seed=job["seed"], batch=True, batch_iterations=job["iters"])
+    cfg = SolverConfig(robust="none", seed=job["seed"], batch=True, batch_iterations=job["iters"], **ERRORS_ONLY)
     rows = []
     if job["solver"] == "gbp":
         curve, rec = _curve_recorder(ds.groundtruth)
@@ -177,7 +183,8 @@ def solvers(opts: Options) -> list[dict]:
 
 def _comm_failure_task(job: dict) -> list[dict]:
     ds = simulate(_sim(job, 16, 50))
-    cfg = SolverConfig(seed=job["seed"], batch=True, batch_iterations=job["iters"], comm_failure=job["rate"])
+    cfg = SolverConfig(seed=job["seed"], batch=True, batch_iterations=job["iters"], comm_failure=job["rate"],
+                       **ERRORS_ONLY)
     curve, rec = _curve_recorder(ds.groundtruth)
     solve(ds, cfg, on_iteration=rec)
     return [dict(failure=job["rate"], seed=job["seed"], **c) for c in curve]
@@ -203,7 +210,7 @@ def comm_failure(opts: Options) -> list[dict]:
 def _final_task(job: dict) -> list[dict]:
     ds = simulate(_sim(job, job["robots"], job["steps"], outlier_fraction=job.get("outliers", 0.0)))
     cfg = SolverConfig(seed=job["seed"], robust=job.get("robust", "dcs"), comm_range=job.get("radius", math.inf),
-                       iters_per_step=job["iters"], final_iters=0)
+                       iters_per_step=job["iters"], final_iters=0, **ERRORS_ONLY)
     res = solve(ds, cfg)
     row = {k: job[k] for k in ("outliers", "robust", "radius") if k in job}
     if "radius" in job:
