@@ -164,3 +164,17 @@ def test_changed_records_only_and_refreshed(ds):
         counts.append(sum(map(len, ids)))
     assert seen == every                        # all refreshed within `refresh` iterations
     assert min(counts) < len(every)             # while most iterations send a part only
+
+
+def test_robot_processes_write_perturb_and_map_covariances(tmp_path):
+    """Over Zenoh, after their final phase, the robot processes run the covariance phase together
+    (Perturb-and-MAP over the links) and write its covariances, saying so in stats.json."""
+    ds3 = simulate(SimConfig(robots=3, steps=3, seed=2))
+    write_dataset(ds3, tmp_path / "ds")
+    est, stats = launch_swarm(tmp_path / "ds", tmp_path / "out", timeout=120,
+                              extra=["--final-iters", "0", "--settle", "3", "--iters-per-step", "5"])
+    for s in stats:
+        c = s["covariance"]
+        assert c["method"] == "pam" and c["phase"]["fallback"] is None, c
+        assert c["phase"]["iterations"] > 0 and c["phase"]["bytes_sent"] > 0 and c["phase"]["members"] == 3
+    assert np.all(np.linalg.eigvalsh(est.bm_cov) > 0) and np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
