@@ -11,6 +11,8 @@ iterations, the fitted sigmas and the ATE (filter, fixed-lag, smoothed), then on
 run; CPU times (of this process) are inflated less than wall times on a loaded machine.
 ``--profile`` runs the second solve under cProfile (CPU time) and prints the time by part (the
 GBP iterations and their compiled kernels, marginalisation, adding factors, the pilot).
+``--pilot-iters N ...`` adds a fixed-pilot run per ``N``, its ``iters_per_step`` set to ``N``
+(:data:`swarmcal.mrclam.solve.PILOT_ITERS_PER_STEP`).
 """
 
 from __future__ import annotations
@@ -56,8 +58,9 @@ def profile_parts(prof: cProfile.Profile) -> dict[str, float]:
     return out
 
 
-def run(log, pilot: int | None, profile: bool) -> tuple[dict, dict | None]:
+def run(log, pilot: int | None, profile: bool, pilot_iters: int | None = None) -> tuple[dict, dict | None]:
     mrclam_solve.PILOT_MAX_ITERS_PER_STEP = pilot
+    mrclam_solve.PILOT_ITERS_PER_STEP = pilot_iters
     fit_cpu = []
     noise_model = mrclam_solve.noise_model
 
@@ -82,7 +85,8 @@ def run(log, pilot: int | None, profile: bool) -> tuple[dict, dict | None]:
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     m, st = res.metrics, res.stats
     sig = np.asarray(res.noise.range_bearing)
-    return {"pilot": "converged" if pilot is None else "fixed", "wall_s": round(wall, 1),
+    name = "converged" if pilot is None else "fixed" if pilot_iters is None else f"fixed-{pilot_iters}"
+    return {"pilot": name, "wall_s": round(wall, 1),
             "fit_s": round(st["fit_time_s"], 1), "solve_s": round(wall - st["fit_time_s"], 1),
             "cpu_s": round(cpu, 1), "fit_cpu_s": round(sum(fit_cpu), 1), "solve_cpu_s": round(cpu - sum(fit_cpu), 1),
             "iterations": st["iterations"], "range_sigma_m": np.round(sig[:, 0], 4).tolist(),
@@ -97,11 +101,14 @@ def main() -> None:
     p.add_argument("directory", help="a MRCLAM_DatasetN folder")
     p.add_argument("--profile", action="store_true", help="profile the second (fixed-pilot) run")
     p.add_argument("--only-fixed", action="store_true", help="run the fixed pilot only")
+    p.add_argument("--pilot-iters", type=int, nargs="+", default=[], metavar="N",
+                   help="also fixed-pilot runs with these iterations per pilot step")
     a = p.parse_args()
     log = read_mrclam(a.directory, allow_missing_robots=True)
     rows = []
-    for pilot in (0,) if a.only_fixed else (None, 0):
-        row, parts = run(log, pilot, a.profile and pilot == 0)
+    runs = [(pilot, None) for pilot in ((0,) if a.only_fixed else (None, 0))] + [(0, n) for n in a.pilot_iters]
+    for pilot, pilot_iters in runs:
+        row, parts = run(log, pilot, a.profile and pilot == 0 and pilot_iters is None, pilot_iters)
         rows.append(row)
         print(f"{row['pilot']:9s} pilot: {row['wall_s']:7.1f} s wall, {row['cpu_s']:.1f} s CPU "
               f"({row['fit_cpu_s']:.1f} s fit + {row['solve_cpu_s']:.1f} s solve), {row['iterations']} iterations, "

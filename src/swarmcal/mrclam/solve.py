@@ -169,6 +169,8 @@ def _scatter(rows: np.ndarray, mine: np.ndarray, N: int) -> np.ndarray:
 #: scales of residuals, which do not need converged poses: on dataset 6 the fixed schedule fits sigmas
 #: within 6% of the converged pilot's in a quarter of the time (docs/performance.md).
 PILOT_MAX_ITERS_PER_STEP: int | None = 0
+#: ``iters_per_step`` of the pilot solve (``None``: the config's)
+PILOT_ITERS_PER_STEP: int | None = None
 
 
 def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None = None,
@@ -202,9 +204,10 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     rng = np.random.default_rng((config.seed, 2))
     hold = (rng.random(len(groups)) < config.fit_holdout)[member] & ~det.is_robot
     used = replace(problem, detections=det.select(~hold))
-    most = PILOT_MAX_ITERS_PER_STEP
+    most, least = PILOT_MAX_ITERS_PER_STEP, PILOT_ITERS_PER_STEP
     # the fit reads the fixed-lag poses only: no conditionals, the beliefs' covariances, no final iterations
     schedule = replace(config, output="lagged", covariance="beliefs", final_iters=0,
+                       iters_per_step=config.iters_per_step if least is None else least,
                        max_iters_per_step=config.max_iters_per_step if most is None else most)
     pilot = solve_problem(used, schedule, paper, steps=pilot_steps, local=local)
     steps_fit = np.arange(pilot_steps)
