@@ -148,6 +148,7 @@ def test_an_f4_covariance_batch_is_refused_and_a_good_one_round_trips():
     good = pam_batch(MessageKind.PAM_SETUP, records=setup_records(), compressed=True)
     b = decode_batch(good)
     assert b.kind == MessageKind.PAM_SETUP and b.members == (0, 1) and list(b.records["edge"]) == [0, 1]
+    assert decode_batch(pam_batch(members=(0, 9, 17))).members == (0, 9, 17)
     f4 = bytearray(pam_batch())
     f4[f4.index(b"r001") + 4 + 20] = int(Encoding.F4)   # the encoding byte after the stamp and position
     with pytest.raises(InvalidMessage, match="must be F8"):

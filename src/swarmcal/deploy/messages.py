@@ -617,11 +617,8 @@ def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, positi
                compressed: bool = False) -> bytes:
     """The wire bytes of one covariance-phase batch (see :class:`PamBatch`; ``records`` of
     :func:`pam_dtype` for setup and values, ``sums (K,)`` for sums, none for an abort)."""
-    members = sorted(int(m) for m in members)
-    mask = np.zeros(members[-1] // 8 + 1 if members else 0, dtype=np.uint8)
-    np.bitwise_or.at(mask, np.array(members, dtype=np.int64) // 8,
-                     (1 << (np.array(members, dtype=np.int64) % 8)).astype(np.uint8))
-    parts = [_PAM_HEAD.pack(session, lanes, round_, which, dims[0], dims[1], len(mask)), mask.tobytes()]
+    mask = _member_mask(tuple(sorted(int(m) for m in members)))
+    parts = [_PAM_HEAD.pack(session, lanes, round_, which, dims[0], dims[1], len(mask)), mask]
     if kind == MessageKind.PAM_SUMS:
         parts.append(b"" if which == PamSum.ABORT else np.asarray(sums, dtype="<f8").reshape(lanes).tobytes())
     else:
@@ -631,6 +628,14 @@ def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, positi
     body = b"".join(parts)
     return batch_header(kind, sender, receiver, stamp, position, Encoding.F8, compressed) + (
         zlib.compress(body, 6) if compressed else body)
+
+
+@functools.lru_cache(maxsize=64)
+def _member_mask(members: tuple[int, ...]) -> bytes:
+    """The bitmask bytes of roster indices ``members`` (bit ``i % 8`` of byte ``i // 8``)."""
+    bits = np.zeros(8 * (members[-1] // 8 + 1) if members else 0, dtype=np.uint8)
+    bits[list(members)] = 1
+    return np.packbits(bits, bitorder="little").tobytes()
 
 
 def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, position: tuple, encoding: int,
