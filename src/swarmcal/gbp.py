@@ -232,6 +232,13 @@ class _Tracked:
         _CHANGES[0] += 1
 
 
+def _kept_rows(keep: np.ndarray) -> tuple[int, np.ndarray | slice]:
+    """``(k, rows)`` of a compaction that keeps ``keep (n,) bool``: a slice where the rows removed are the
+    first ones (a window's oldest), which copies faster than the mask."""
+    k = int(keep.sum())
+    return k, slice(len(keep) - k, None) if keep[len(keep) - k:].all() else keep
+
+
 class VariableStore(_Tracked):
     """All variables of one manifold: values ``(n, *param_shape)``, beliefs over tangent steps.
 
@@ -280,10 +287,10 @@ class VariableStore(_Tracked):
 
     def compact(self, keep: np.ndarray) -> None:
         """Keep only variables ``keep (n,) bool``, in order (indices change: see ``marginalise``)."""
-        k = int(keep.sum())
+        k, rows = _kept_rows(keep)
         for name in self._arrays:
             a = getattr(self, name)
-            a[:k] = a[: self.n][keep]
+            a[:k] = a[: self.n][rows]
         self.n = k
 
     def shift(self, idx: np.ndarray, delta: np.ndarray, compiled: bool = False) -> None:
@@ -411,12 +418,12 @@ class FactorBatch(_Tracked):
 
     def compact(self, keep: np.ndarray) -> None:
         """Keep only factors ``keep (n,) bool``, in order, with their messages."""
-        k = int(keep.sum())
+        k, rows = _kept_rows(keep)
         for obj, names in [(self, self._arrays)] + [(e, e._arrays) for e in self.edges]:
             for name in names:
                 a = getattr(obj, name)
                 if a is not None:
-                    a[:k] = a[: self.n][keep]
+                    a[:k] = a[: self.n][rows]
         self.n = k
 
     def linearise(self, points: list[np.ndarray] | None = None, rows: np.ndarray | slice | None = None,
@@ -571,14 +578,17 @@ class _Elimination:
             if not first.any():
                 continue
             code = bits @ (groups == groups[a])   # (k,): the slots in the same group, as bits
-            for pattern in np.unique(code[first]):
+            codes = code[first]
+            for pattern in codes[:1] if (codes == codes[0]).all() else np.unique(codes):
                 sel = np.flatnonzero(first & (code == pattern))
                 ins = [i for i in range(S) if pattern >> i & 1]
                 outs = [i for i in range(S) if not pattern >> i & 1]
                 Hs, hs = (H, h) if len(sel) == len(rows) else (H[sel], h[sel])
-                ci = np.concatenate([np.arange(o[i], o[i + 1]) for i in ins])
-                Hii, hi = Hs[:, ci[:, None], ci], hs[:, ci]
-                if outs:   # the slots outside the group, summarised by their messages to the factor
+                if not outs:   # every slot in the group
+                    Hii, hi = Hs, hs
+                else:   # the slots outside the group, summarised by their messages to the factor
+                    ci = np.concatenate([np.arange(o[i], o[i + 1]) for i in ins])
+                    Hii, hi = Hs[:, ci[:, None], ci], hs[:, ci]
                     co = np.concatenate([np.arange(o[i], o[i + 1]) for i in outs])
                     Hoo, ho = Hs[:, co[:, None], co], hs[:, co]
                     at = 0
