@@ -210,3 +210,22 @@ def test_mangled_covariance_batches_never_crash_the_decoder_the_node_or_its_phas
         p.poll()
     assert p.finished or p.state == "setups"
     assert p.marginals is None
+
+
+def test_sums_that_overflow_end_the_phase_not_the_estimate(team):
+    """A member's partial sums that overflow the total (finite on the wire, a lying or broken member):
+    the phase gives up instead of writing non-finite covariances."""
+    fresh(team)
+    phases = [PamPhase(n, [m.id for m in team.nodes]) for n in team.nodes]
+    for node, p in zip(team.nodes, phases):
+        node.pam = p
+    huge = encode_pam(MessageKind.PAM_SUMS, "r000", "r001", time.time_ns(), np.zeros(3), phases[1].session,
+                      phases[1].K, 0, phases[1].members, phases[1].dims, sums=np.full(phases[1].K, 1.7e308))
+    team.links[0].send("r001", huge)   # r000's round-0 r^T z, before its real one
+    for _ in range(20):
+        for node, link, p in zip(team.nodes, team.links, phases):
+            node.receive_many(link.receive())
+            for receiver, payload in p.poll():
+                link.send(receiver, payload)
+    assert "not finite" in phases[1].fallback and phases[1].marginals is None
+    assert all(p.finished and p.marginals is None for p in phases)

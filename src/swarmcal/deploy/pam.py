@@ -260,7 +260,10 @@ class PamPhase:
         if have is None:
             return None
         got = have[0]
-        return _total([self._part if m == self.node.i else got[m].records for m in self.sum_order])
+        total = _total([self._part if m == self.node.i else got[m].records for m in self.sum_order])
+        if not np.isfinite(total).all() or (which == PamSum.RZ and (total < 0).any()):
+            raise PamAborted(f"the round {self.round} sums of {which.name} are not finite (or r^T z < 0)")
+        return total
 
     def _advance(self) -> bool:
         """One step of the protocol if what it waits for is there; whether it moved."""
@@ -331,6 +334,8 @@ class PamPhase:
             c = np.zeros((st.n, st.dim, st.dim))
             if len(keys):
                 c[cols.var_of[keys]] = self.owner.finish(self.local[cols.start[keys]], st.dim)
+            if not np.isfinite(c).all() or (np.diagonal(c[cols.var_of[keys]], axis1=1, axis2=2) <= 0).any():
+                raise PamAborted(f"its {name} covariances are not finite and positive")
             cov[name] = c
         self.finished = True
         self.wall_s = time.perf_counter() - self._t0
@@ -365,8 +370,9 @@ class PamPhase:
                 for batch in self.node.take_pam():
                     self.take(batch)
                     self._news = True
-                while self._news and not self.finished and self._advance():
-                    pass
+                with np.errstate(over="ignore", invalid="ignore"):   # a sum or a covariance that is not
+                    while self._news and not self.finished and self._advance():   # finite ends the phase
+                        pass
                 self._news = False
                 if not self.finished:
                     self._since = now if self._since is None else self._since
@@ -376,8 +382,8 @@ class PamPhase:
                                          f"{', '.join(self.node.robots[m] for m in missing)} within {self.timeout:g} s")
             except PamAborted as exc:
                 self._give_up(str(exc))
-            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-                self._give_up(f"failed ({exc})")
+            except Exception as exc:   # noqa: BLE001 - whatever a peer sent, the robot goes on with "local"
+                self._give_up(f"failed ({exc.__class__.__name__}: {exc})")
             self.cpu_s += time.process_time() - c0
         out, self.outbox = self.outbox, []
         return out
