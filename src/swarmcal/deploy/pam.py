@@ -102,9 +102,7 @@ class PamPhase:
         for w, name in enumerate(cols.names):
             sel = cols.which_of == w
             remote[sel] = g.stores[name].remote[cols.var_of[sel]]
-        width = np.diff(cols.start)
-        self.own_cols = np.concatenate([np.arange(a, a + d) for a, d in zip(cols.start[:-1][~remote], width[~remote])]
-                                       + [np.empty(0, np.int64)]).astype(np.int64)
+        self.own_cols = np.flatnonzero(np.repeat(~remote, np.diff(cols.start)))   # each key's columns in a row
         self.local = np.full(cols.total, -1)
         self.local[self.own_cols] = np.arange(len(self.own_cols))
         rb = g.batches["range_bearing"]
