@@ -24,6 +24,25 @@ from swarmcal.experiments import (METRICS, Options, _final_settings, _final_task
                                   _print_table, _write_csv)
 
 
+def read_runs(path: Path) -> list[dict]:
+    """The rows of a runs CSV this script wrote (``seed`` whole, the rest numbers); exits with the file, the
+    row and what was expected where it is not one."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise SystemExit(f"{path}: cannot read it ({exc.strerror})")
+    out = []
+    for line, r in enumerate(rows, start=2):
+        try:
+            if "radius" not in r or "seed" not in r:
+                raise ValueError("no radius or seed column")
+            out.append({k: int(v) if k == "seed" else float(v) for k, v in r.items()})
+        except (TypeError, ValueError) as exc:
+            raise SystemExit(f"{path}, line {line}: expected the numbers of a comm-range run ({exc})")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robots", type=int, default=64)
@@ -36,10 +55,9 @@ def main() -> None:
     radii = [math.inf if r.strip() == "inf" else float(r) for r in a.radii.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)
     opts = Options(out=a.out, seeds=a.seeds, jobs=a.jobs, robots=a.robots)
+    earlier = read_runs(a.merge) if a.merge else None
     rows = _grid(_final_task, _final_settings(opts, [dict(radius=r) for r in radii]), opts, "comm-range")
-    if a.merge:
-        with open(a.merge, newline="") as f:
-            earlier = [{k: int(v) if k == "seed" else float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    if earlier is not None:
         rows = sorted([r for r in earlier if r["radius"] not in radii] + rows, key=lambda r: (r["radius"], r["seed"]))
     _write_csv(a.out / "comm_range_runs.csv", rows)
     mean = _mean_by(rows, ("radius",))

@@ -404,11 +404,7 @@ class FactorBatch(_Tracked):
             eta, lam = edge.v2f_eta[rows], edge.v2f_lam[rows]
             _gather(st.belief_eta, var, eta)
             _gather(st.belief_lam, var, lam)
-            silent = st.remote[var] | st.fixed[var]
-            if silent.any():
-                eta[silent] = 0.0
-                lam[silent] = 0.0
-                lam[st.fixed[var]] = FIXED_INFORMATION * np.eye(st.dim)
+            _silence(st, var, eta, lam)
             edge.f2v_eta[rows] = 0.0
             edge.f2v_lam[rows] = 0.0
         self.n += k
@@ -478,11 +474,19 @@ def _outgoing(store: VariableStore, var: np.ndarray, f2v_eta: np.ndarray, f2v_la
                 where=where[:, None])
     np.subtract(_gather(store.belief_lam, var, ws("out_lam", lam.shape)), f2v_lam, out=lam,
                 where=where[:, None, None])
-    remote = store.remote[var] & where
+    _silence(store, var, eta, lam, where)
+
+
+def _silence(store: VariableStore, var: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+             where: np.ndarray | None = None) -> None:
+    """On the rows ``where (k,)`` (default all) of the messages ``eta (k, d)``, ``lam (k, d, d)`` from the
+    variables ``var (k,)``: a fixed variable's is a delta, a remote one's (it arrives from the network) none."""
+    remote, fixed = store.remote[var], store.fixed[var]
+    if where is not None:
+        remote, fixed = remote & where, fixed & where
     if remote.any():
         eta[remote] = 0.0
         lam[remote] = 0.0
-    fixed = store.fixed[var] & where
     if fixed.any():
         eta[fixed] = 0.0
         lam[fixed] = FIXED_INFORMATION * np.eye(store.dim)

@@ -169,10 +169,8 @@ class _Blocks:
         flat = np.concatenate(self.flat) if self.flat else np.zeros(0, dtype=np.int64)
         vals = np.concatenate(self.vals) if self.vals else np.zeros(0)
         on = flat % (n + 1) == 0   # row == column
-        d = np.abs(np.bincount(flat[on] // (n + 1), vals[on], minlength=n))
-        floor = JITTER * max(float(np.mean(d)) if n else 0.0, 1e-300) * JITTER
-        flat = np.concatenate([flat, np.arange(n) * (n + 1)])
-        vals = np.concatenate([vals, JITTER * d + floor])
+        flat, vals = (np.concatenate([flat, np.arange(n) * (n + 1)]),
+                      np.concatenate([vals, _jitter(np.bincount(flat[on] // (n + 1), vals[on], minlength=n))]))
         # the CSR of H^T (columns as rows) is the CSC of H
         t = sp.csr_matrix((vals, (flat % n, flat // n)), shape=(n, n))
         t.eliminate_zeros()
@@ -292,11 +290,16 @@ def _scatter(G: np.ndarray, c: np.ndarray, g: np.ndarray) -> None:
     np.add.at(G, c[keep, None] + np.arange(g.shape[1]), g[keep])
 
 
+def _jitter(diagonal: np.ndarray) -> np.ndarray:
+    """What :func:`_jittered` adds to a matrix of diagonal ``diagonal (n,)``: ``JITTER |d| + tiny``."""
+    d = np.abs(diagonal)
+    floor = JITTER * max(float(np.mean(d)) if len(d) else 0.0, 1e-300) * JITTER
+    return JITTER * d + floor
+
+
 def _jittered(H: sp.csr_matrix) -> sp.csc_matrix:
     """``H + JITTER diag(H) + tiny I`` (see :data:`JITTER`)."""
-    d = H.diagonal()
-    floor = JITTER * max(float(np.mean(np.abs(d))), 1e-300) * JITTER
-    return (H + sp.diags(JITTER * np.abs(d) + floor)).tocsc()
+    return (H + sp.diags(_jitter(H.diagonal()))).tocsc()
 
 
 def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust: bool = True,
@@ -581,7 +584,8 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
             p[i] = w.p
         pHp = _total([timed(k, w.apply, p[f]) for k, (w, f) in enumerate(zip(team, need))])
         rz = _total([timed(k, w.step, pHp) for k, w in enumerate(team)])
-        if [w.next(rz) for w in team][0]:
+        converged = [w.next(rz) for w in team]   # every owner steps; from the same sums, the same decision
+        if converged[0]:
             break
     names = stores if stores is not None else cols.names
     cov = {}
