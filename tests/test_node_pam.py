@@ -77,6 +77,28 @@ def test_the_nodes_pam_equals_perturb_and_map_on_the_union_graph(team, union):
     assert local.covariance_cost["method"] == "local"
 
 
+def test_float32_values_keep_the_nodes_pam_at_the_cg_tolerance(team, union):
+    """Values sent as float32 (the default wire): each robot keeps the ``z`` it shares at float32, so its
+    neighbours still form its bits, and the covariances stay those of ``perturb_and_map`` to 1e-4
+    relative, the CG's own tolerance (measured: 5.8e-11: the CG is exact to its tolerance whatever the
+    search directions, as long as every robot uses the same bits of them), for fewer bytes."""
+    fresh(team)
+    f8 = team.covariance_phase()
+    bytes_f8 = sum(p.bytes_sent for p in f8)
+    fresh(team)
+    phases = team.covariance_phase(encoding=Encoding.F4)
+    ref = perturb_and_map(union.graph, stores=list(STORES), seed=CFG.seed, draws="owner")
+    assert all(p.fallback is None for p in phases)
+    worst = 0.0
+    for node, p in zip(team.nodes, phases):
+        got, want = blocks(node.team, p.marginals.cov, node.i), blocks(union, ref.cov, node.i)
+        for name in STORES:
+            worst = max(worst, np.abs(got[name] - want[name]).max() / np.abs(want[name]).max())
+    print("float32 values: worst relative difference", worst, "bytes", sum(p.bytes_sent for p in phases), "of", bytes_f8)
+    assert worst <= 1e-4
+    assert sum(p.bytes_sent for p in phases) < 0.75 * bytes_f8
+
+
 def test_a_silent_peer_makes_the_others_fall_back_to_local(team):
     """A member that never answers (crashed before the phase): the others give up after the timeout (the
     first names it and tells the rest) and write the "local" covariances, their estimates otherwise unchanged."""
@@ -144,7 +166,7 @@ def test_bad_covariance_phase_batches_are_refused(payload, reason):
         decode_batch(payload())
 
 
-def test_an_f4_covariance_batch_is_refused_and_a_good_one_round_trips():
+def test_f4_sums_are_refused_f4_values_and_good_batches_round_trip():
     good = pam_batch(MessageKind.PAM_SETUP, records=setup_records(), compressed=True)
     b = decode_batch(good)
     assert b.kind == MessageKind.PAM_SETUP and b.members == (0, 1) and list(b.records["edge"]) == [0, 1]
@@ -153,6 +175,15 @@ def test_an_f4_covariance_batch_is_refused_and_a_good_one_round_trips():
     f4[f4.index(b"r001") + 4 + 20] = int(Encoding.F4)   # the encoding byte after the stamp and position
     with pytest.raises(InvalidMessage, match="must be F8"):
         decode_batch(bytes(f4))
+    values = np.zeros(3, pam_dtype(MessageKind.PAM_VALUES, (6, 3), 4, 1))
+    values["edge"], values["values"] = [4, 2, 9], np.arange(36).reshape(3, 12) / 3.0
+    for enc, size in ((Encoding.F8, 8), (Encoding.F4, 4)):
+        data = pam_batch(MessageKind.PAM_VALUES, side=1, records=values, encoding=enc)
+        got = decode_batch(data)
+        assert got.side == 1 and got.records["values"].dtype.itemsize == size
+        np.testing.assert_allclose(got.records["values"], values["values"], rtol=1e-7)
+    assert len(pam_batch(MessageKind.PAM_VALUES, side=1, records=values, encoding=Encoding.F4)) < \
+        len(pam_batch(MessageKind.PAM_VALUES, side=1, records=values)) - 3 * 12 * 4 + 1
 
 
 def test_bad_or_foreign_batches_never_crash_a_node_nor_move_its_phase(team):

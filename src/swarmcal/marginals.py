@@ -437,10 +437,14 @@ class PamOwner:
     Its own diagonal block ``H_oo`` is factorised once (the preconditioner). Per CG iteration the driver
     gives it the boundary values of ``p`` (:meth:`apply`) and the global sums of the partial dot
     products it returns (:meth:`step`, :meth:`next`); every owner takes the same decisions from the same
-    sums. :meth:`finish` gives its covariances, Rao-Blackwellised."""
+    sums. :meth:`finish` gives its covariances, Rao-Blackwellised. ``shared``: its rows whose ``z`` the
+    neighbours are sent, kept at the precision ``shared_dtype`` they are sent in (a wire of float32), so
+    that the neighbours' copies are its own bits."""
 
-    def __init__(self, rows: sp.csr_matrix, own: np.ndarray, g: np.ndarray, tol: float = 1e-4) -> None:
+    def __init__(self, rows: sp.csr_matrix, own: np.ndarray, g: np.ndarray, tol: float = 1e-4,
+                 shared: np.ndarray | None = None, shared_dtype: np.dtype = np.float64) -> None:
         self.rows, self.own, self.tol = rows.tocsr(), np.asarray(own), tol
+        self.shared, self.shared_dtype = shared, np.dtype(shared_dtype)
         self.foreign = np.setdiff1d(np.arange(rows.shape[1]), self.own)
         self.lu = _factorise(self.rows[:, self.own].tocsc())
         self.x = np.zeros_like(g)
@@ -452,8 +456,11 @@ class PamOwner:
         self.residual = 1.0
 
     def precondition(self, r: np.ndarray) -> np.ndarray:
-        """``H_oo^-1 r`` for ``r (n, K)``."""
-        return self.lu.solve(np.asfortranarray(r))
+        """``H_oo^-1 r`` for ``r (n, K)``, its ``shared`` rows at ``shared_dtype``."""
+        z = self.lu.solve(np.asfortranarray(r))
+        if self.shared is not None and self.shared_dtype != z.dtype:
+            z[self.shared] = z[self.shared].astype(self.shared_dtype)
+        return z
 
     def partial_rz(self) -> np.ndarray:
         """This owner's part ``(K,)`` of ``r^T z`` per lane."""

@@ -599,24 +599,28 @@ class PamBatch:
 
 
 @functools.lru_cache(maxsize=64)
-def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 0) -> np.dtype:
+def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 0,
+              encoding: Encoding = Encoding.F8) -> np.dtype:
     """The record of a setup batch (edge id; the observer factor's contributions to the target's rows:
     the diagonal block's upper triangle ``(dt, dt)``, the coupling ``(dt, ds)`` to the observer's pose,
-    row-major, and the right-hand sides ``(dt, K)``) or of a values batch (edge id; ``(d, K)`` values of
-    the observer's pose, ``side`` 0, or of the target's point, 1), float64."""
+    row-major, and the right-hand sides ``(dt, K)``), float64, or of a values batch (edge id; ``(d, K)``
+    values of the observer's pose, ``side`` 0, or of the target's point, 1), in ``encoding``'s floats."""
     ds, dt = dims
     if kind == MessageKind.PAM_SETUP:
         return np.dtype([("edge", "<u8"), ("diag", "<f8", (dt * (dt + 1) // 2,)), ("coupling", "<f8", (dt * ds,)),
                          ("g", "<f8", (dt * lanes,))])
-    return np.dtype([("edge", "<u8"), ("values", "<f8", ((ds if side == 0 else dt) * lanes,))])
+    return np.dtype([("edge", "<u8"), ("values", _FLOAT[encoding], ((ds if side == 0 else dt) * lanes,))])
 
 
 def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, position: np.ndarray, session: int,
                lanes: int, round_: int, members: Iterable[int], dims: tuple[int, int], which: PamSum = PamSum.RZ,
                side: int = 0, records: np.ndarray | None = None, sums: np.ndarray | None = None,
-               compressed: bool = False) -> bytes:
+               compressed: bool = False, encoding: Encoding = Encoding.F8) -> bytes:
     """The wire bytes of one covariance-phase batch (see :class:`PamBatch`; ``records`` of
-    :func:`pam_dtype` for setup and values, ``sums (K,)`` for sums, none for an abort)."""
+    :func:`pam_dtype` for setup and values, ``sums (K,)`` for sums, none for an abort). ``encoding``:
+    the values' floats (F4 halves the phase's bytes); setups and sums are always F8."""
+    if kind != MessageKind.PAM_VALUES:
+        encoding = Encoding.F8
     mask = _member_mask(tuple(sorted(int(m) for m in members)))
     parts = [_PAM_HEAD.pack(session, lanes, round_, which, dims[0], dims[1], len(mask)), mask]
     if kind == MessageKind.PAM_SUMS:
@@ -624,9 +628,10 @@ def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, positi
     else:
         if kind == MessageKind.PAM_VALUES:
             parts.append(bytes([side]))
-        parts += [_COUNT.pack(len(records)), np.ascontiguousarray(records, dtype=pam_dtype(kind, dims, lanes, side)).tobytes()]
+        rec = np.ascontiguousarray(records, dtype=pam_dtype(kind, dims, lanes, side, encoding))
+        parts += [_COUNT.pack(len(records)), rec.tobytes()]
     body = b"".join(parts)
-    return batch_header(kind, sender, receiver, stamp, position, Encoding.F8, compressed) + (
+    return batch_header(kind, sender, receiver, stamp, position, encoding, compressed) + (
         zlib.compress(body, 6) if compressed else body)
 
 
@@ -642,8 +647,9 @@ def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, po
                buf: bytes, at: int) -> PamBatch:
     """The body of a covariance-phase batch, checked whole (a phase needs every number it is sent:
     anything wrong rejects the batch)."""
-    if encoding != Encoding.F8:
-        raise InvalidMessage(f"covariance-phase batch with encoding {encoding}: it must be F8")
+    if encoding != Encoding.F8 and not (kind == MessageKind.PAM_VALUES and encoding == Encoding.F4):
+        raise InvalidMessage(f"covariance-phase batch of kind {int(kind)} with encoding {encoding}: it must be F8 "
+                             f"(values: F8 or F4)")
     if len(buf) < at + _PAM_HEAD.size:
         raise InvalidMessage(f"truncated: covariance-phase header needs {_PAM_HEAD.size} bytes at offset {at}, "
                              f"{len(buf) - at} left")
@@ -672,7 +678,7 @@ def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, po
             if at >= len(buf) or buf[at] not in (0, 1):
                 raise InvalidMessage("covariance phase: values side must be 0 (pose) or 1 (point)")
             side, at = buf[at], at + 1
-        dt_ = pam_dtype(kind, (ds, dt), lanes, side)
+        dt_ = pam_dtype(kind, (ds, dt), lanes, side, Encoding(encoding))
         if len(buf) < at + _COUNT.size:
             raise InvalidMessage(f"truncated: record count needs {_COUNT.size} bytes at offset {at}")
         (k,), at = _COUNT.unpack_from(buf, at), at + _COUNT.size

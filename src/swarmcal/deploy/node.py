@@ -714,16 +714,19 @@ class InProcessTeam:
         self.iterate(settle)
         return gather([n.estimate() for n in self.nodes], self.ds)
 
-    def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = ()) -> list:
+    def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = (),
+                         encoding: Encoding | None = None) -> list:
         """Every node's covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`, all robots its members) over
         the in-process network, until each has its covariances or gave up; the robots in ``silent`` never
-        take part (crashed peers: the others give up after ``timeout`` s). Their estimates then carry them."""
+        take part (crashed peers: the others give up after ``timeout`` s); ``encoding``: of the values
+        (default each node's wire encoding). Their estimates then carry them."""
         from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase
 
         members = [n.id for n in self.nodes]
         active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent]
         for node, _ in active:
-            node.pam = PamPhase(node, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout)
+            node.pam = PamPhase(node, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout,
+                                encoding=encoding)
         while True:
             for node, link in active:
                 node.receive_many(link.receive())

@@ -17,7 +17,8 @@ index, so they are the ones :func:`~swarmcal.marginals.perturb_and_map` draws fo
   and sends its neighbours the new preconditioned residual ``z`` on their shared edges (an observer its
   ``T_WS(t)``, a target its ``t_WM(t)``). With the sum each robot forms its neighbours' next search
   direction ``p = z + beta p`` on those edges itself, bit for bit as they do, so the directions need no
-  round of their own. It stops when every lane has converged or after ``iterations``.
+  round of their own. The values go in the node's wire floats (float32 by default: each robot holds
+  the ``z`` it shares at that precision itself); setups and sums are float64. It stops when every lane has converged or after ``iterations``.
 
 Synchronous rounds with a timeout: a robot that waits ``timeout`` s for a member's batch (a crash, a
 partition), sees a member's liveliness token go, gets a batch that does not fit (another phase, other
@@ -35,7 +36,7 @@ from collections.abc import Collection
 import numpy as np
 import scipy.sparse as sp
 
-from swarmcal.deploy.messages import MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
+from swarmcal.deploy.messages import Encoding, MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
 from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _jittered, _total, local_system
 from swarmcal.team import split_edge_id
 
@@ -51,15 +52,18 @@ class PamPhase:
     """One robot's share of the team's Perturb-and-MAP (see the module docstring): ``node`` a
     :class:`~swarmcal.deploy.node.RobotNode` after its final phase, ``members`` the robot ids in the
     phase (itself included; every member must name the same ones), ``samples`` lanes, at most
-    ``iterations`` CG iterations to ``tol`` (as :func:`~swarmcal.marginals.perturb_and_map`).
+    ``iterations`` CG iterations to ``tol`` (as :func:`~swarmcal.marginals.perturb_and_map`); ``encoding``:
+    the floats of the values it sends (default the node's wire encoding; F4 halves the phase's bytes, and
+    the robot keeps its own shared values at that precision, so that its neighbours hold its bits).
 
     Drive it with :meth:`poll` (what to send now) while the node routes the covariance-phase batches it
     receives to it; :attr:`finished` once it has its covariances (:attr:`marginals`) or gave up
     (:attr:`fallback`, the reason)."""
 
     def __init__(self, node, members: Collection[str], samples: int = 32, iterations: int = 100, tol: float = 1e-4,
-                 timeout: float = DEFAULT_TIMEOUT_S) -> None:
+                 timeout: float = DEFAULT_TIMEOUT_S, encoding: Encoding | None = None) -> None:
         self.node, self.K, self.iterations, self.tol, self.timeout = node, samples, iterations, tol, timeout
+        self.encoding = Encoding(node.wire.encoding if encoding is None else encoding)
         unknown = sorted(set(members) - set(node.robots))
         if unknown or node.id not in members:
             raise ValueError(f"covariance phase members {sorted(members)} must include {node.id!r} and be on the "
@@ -188,7 +192,10 @@ class PamPhase:
         H = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(colx))),
                           shape=(n_own, n_own + n_a + n_b))
         H = sp.hstack([_jittered(H[:, :n_own]), H[:, n_own:]]).tocsr()
-        self.owner = PamOwner(H, np.arange(n_own), g, self.tol)
+        shared = np.concatenate([(self.local[self.c0][:, None] + np.arange(ds)).ravel(),
+                                 (self.tgt_first[:, None] + np.arange(dt)).ravel()])
+        self.owner = PamOwner(H, np.arange(n_own), g, self.tol, shared,
+                              np.float32 if self.encoding == Encoding.F4 else np.float64)
         self.targets, self.observers = sorted(set(self.obs_target.tolist())), sorted(set(self.tgt_obs.tolist()))
         self.neighbours = sorted(set(self.targets) | set(self.observers))
         self.sum_order = list(self.members)
@@ -199,7 +206,8 @@ class PamPhase:
         self._stamp = max(time.time_ns(), self._stamp + 1)
         node = self.node
         payload = encode_pam(kind, node.id, node.robots[m], self._stamp, self._position, self.session, self.K,
-                             self.round, self.members, self.dims, which, side, records, sums)
+                             self.round, self.members, self.dims, which, side, records, sums,
+                             encoding=self.encoding)
         self.outbox.append((node.robots[m], payload))
         self.bytes_sent += len(payload)
         self.batches_sent += 1
@@ -220,7 +228,7 @@ class PamPhase:
             for side, ids, peer, vals in ((0, self.obs_ids, self.obs_target, pose), (1, self.tgt_ids, self.tgt_obs, point)):
                 sel = np.flatnonzero(peer == m)
                 if len(sel):
-                    rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_VALUES, self.dims, self.K, side))
+                    rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_VALUES, self.dims, self.K, side, self.encoding))
                     rec["edge"], rec["values"] = ids[sel], vals[sel].reshape(len(sel), -1)
                     self._send(MessageKind.PAM_VALUES, m, side=side, records=rec)
 
