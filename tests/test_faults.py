@@ -134,6 +134,9 @@ def test_kill_partition_and_leave_are_applied(team4, tmp_path):
         assert [c["cut"] for c in stats[me]["cuts"]] in ([[other]], [[other], []])
     events = {(e["robot"], e["event"]) for e in stats[r0]["membership"]}
     assert {(r1, "leave"), (r1, "join"), (r3, "leave")} <= events
+    for r in (r0, r1, r2):   # their covariance phase summarises the robot that left by its last messages
+        c = stats[r]["covariance"]
+        assert c["method"] == "pam" and c["phase"]["summarised"]["robots"] == [r3], c
     reference = InProcessTeam(ds, cfg).run(settle=100)
     truth = ds.groundtruth.poses[:3, :, :3, 3]
 

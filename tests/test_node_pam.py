@@ -9,7 +9,7 @@ from swarmcal.deploy.messages import (Encoding, InvalidMessage, MessageKind, Pam
                                       pam_dtype)
 from swarmcal.deploy.node import InProcessTeam, WireConfig
 from swarmcal.deploy.pam import PamPhase
-from swarmcal.marginals import perturb_and_map
+from swarmcal.marginals import local_marginals, perturb_and_map
 from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig
 from swarmcal.team.dataset import Team
@@ -133,6 +133,38 @@ def test_a_member_that_leaves_or_gives_up_ends_the_phase_for_all(team):
                 link.send(receiver, payload)
     assert "r003 left" in phases[0].fallback
     assert all(p.finished and p.marginals is None and "r000 gave the phase up" in p.fallback for p in phases[1:])
+
+
+def test_a_robot_gone_before_the_phase_is_summarised_by_its_last_messages():
+    """The members of a phase without a robot that left for good take its last GBP messages as priors (with
+    their perturbations): every member writes ``pam``, those that shared edges with it too, and their
+    ``T_WB`` covariances stay near the whole team's phase (mean |log det| difference 0.062 measured) where
+    each robot's ``local`` ones are 0.379 away; ``t_BM`` 0.053 against 0.182."""
+    ds6 = simulate(SimConfig(robots=6, steps=8, seed=1))
+    team6 = InProcessTeam(ds6, CFG, wire=WireConfig(encoding=Encoding.F8, threshold=0.0))
+    team6.run(settle=100)
+    whole = {p.node.id: p for p in team6.covariance_phase()}
+    fresh(team6)
+    gone = "r001"
+    phases = team6.covariance_phase(absent=[gone])
+    assert all(p.fallback is None and p.summarised["robots"] == [gone] for p in phases)
+    assert sum(p.summarised["priors"] for p in phases) > 0
+    assert phases[0].report()["summarised"]["robots"] == [gone]
+
+    def logdet(c):
+        return np.linalg.slogdet(c)[1]
+
+    for name, most in (("T_WB", 0.12), ("t_BM", 0.1)):
+        summarised, local = [], []
+        for p in phases:
+            node = p.node
+            st = node.graph.stores[name]
+            own = np.flatnonzero(~st.remote[:st.n] & (st.owner[:st.n] == node.i))
+            loc = local_marginals(node.graph, [name]).cov[name]
+            ref = [logdet(whole[node.id].marginals.cov[name][k]) for k in own]
+            summarised += [logdet(p.marginals.cov[name][k]) - r for k, r in zip(own, ref)]
+            local += [logdet(loc[k]) - r for k, r in zip(own, ref)]
+        assert np.mean(np.abs(summarised)) < most and np.mean(np.abs(summarised)) < 0.5 * np.mean(np.abs(local)), name
 
 
 def pam_batch(kind=MessageKind.PAM_SUMS, which=PamSum.RZ, records=None, sums=None, lanes=4, members=(0, 1),

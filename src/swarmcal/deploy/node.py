@@ -715,15 +715,16 @@ class InProcessTeam:
         return gather([n.estimate() for n in self.nodes], self.ds)
 
     def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = (),
-                         encoding: Encoding | None = None) -> list:
-        """Every node's covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`, all robots its members) over
-        the in-process network, until each has its covariances or gave up; the robots in ``silent`` never
-        take part (crashed peers: the others give up after ``timeout`` s); ``encoding``: of the values
-        (default each node's wire encoding). Their estimates then carry them."""
+                         encoding: Encoding | None = None, absent: Collection[str] = ()) -> list:
+        """Every node's covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`, the robots not ``absent`` its
+        members) over the in-process network, until each has its covariances or gave up; the robots in
+        ``silent`` never take part (crashed peers: the others give up after ``timeout`` s), those ``absent``
+        neither (gone for good: the members summarise them by their last messages); ``encoding``: of the
+        values (default each node's wire encoding). Their estimates then carry them."""
         from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase
 
-        members = [n.id for n in self.nodes]
-        active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent]
+        members = [n.id for n in self.nodes if n.id not in absent]
+        active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent and n.id not in absent]
         for node, _ in active:
             node.pam = PamPhase(node, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout,
                                 encoding=encoding)

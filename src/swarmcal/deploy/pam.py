@@ -40,6 +40,8 @@ from swarmcal.deploy.messages import Encoding, MessageKind, PamBatch, PamSum, en
 from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _jittered, _total, local_system
 from swarmcal.team import split_edge_id
 
+_KIND_NAME = {MessageKind.PAM_SETUP: "setup", MessageKind.PAM_VALUES: "values", MessageKind.PAM_SUMS: "sums"}
+
 #: Seconds a robot waits for a member's batch before it gives the phase up.
 DEFAULT_TIMEOUT_S = 30.0
 
@@ -79,6 +81,7 @@ class PamPhase:
         self.inbox: dict[tuple[int, int, int, int], PamBatch] = {}
         self.outbox: list[tuple[str, bytes]] = []
         self.bytes_sent = self.batches_sent = self.refused = 0
+        self.bytes_by_kind = {"setup": 0, "values": 0, "sums": 0}
         self.cpu_s, self.wall_s, self._t0 = 0.0, 0.0, time.perf_counter()
         self._stamp = 0
         self._position = node.position()
@@ -97,39 +100,73 @@ class PamPhase:
 
     # -- the robot's own share ----------------------------------------------------------------
     def _build(self) -> None:
-        """Linearise its own factors at the current point with its own draws; the edges it observes."""
+        """Linearise its own factors at the current point with its own draws; the edges it observes; what
+        the robots outside the phase said last, as priors (:meth:`_summaries`)."""
         node, K = self.node, self.K
         g = node.graph
         cols, M, G = local_system(g, True, (OwnerDraws(node.config.seed), K), messages=False)
+        rb = g.batches["range_bearing"]
+        n = rb.n
+        ids = rb.tag[:n].astype(np.uint64)
+        _, _, target = split_edge_id(ids)
+        absent = np.setdiff1d(np.arange(len(node.robots)), self.members)
+        me = np.full(n, node.i)
+        ws, wm = cols.names.index(rb.edges[0].store.name), cols.names.index(rb.edges[1].store.name)
+        c0, c1 = cols.col(me, ws, rb.edges[0].var[:n]), cols.col(me, wm, rb.edges[1].var[:n])
         self.cols, self.M, self.G = cols, M.tocsr(), G
+        summarised, priors = self._summaries(c1, np.isin(target, absent), absent, wm)
         remote = np.zeros(len(cols.code), dtype=bool)
         for w, name in enumerate(cols.names):
             sel = cols.which_of == w
             remote[sel] = g.stores[name].remote[cols.var_of[sel]]
+        remote[np.searchsorted(cols.start[:-1], summarised)] = False   # their mirrors are this robot's now
         self.own_cols = np.flatnonzero(np.repeat(~remote, np.diff(cols.start)))   # each key's columns in a row
         self.local = np.full(cols.total, -1)
         self.local[self.own_cols] = np.arange(len(self.own_cols))
-        rb = g.batches["range_bearing"]
-        n = rb.n
-        ids = rb.tag[:n].astype(np.uint64)
-        order = np.argsort(ids)
-        self.obs_ids = ids[order]
-        me = np.full(n, node.i)
-        ws, wm = cols.names.index(rb.edges[0].store.name), cols.names.index(rb.edges[1].store.name)
-        self.c0 = cols.col(me, ws, rb.edges[0].var[:n])[order]   # my T_WS(t)
-        self.c1 = cols.col(me, wm, rb.edges[1].var[:n])[order]   # my mirror of the target's t_WM(t)
+        shared = np.flatnonzero(~np.isin(target, absent))
+        order = shared[np.argsort(ids[shared])]
+        self.obs_ids, self.obs_target, self.c0, self.c1 = ids[order], target[order], c0[order], c1[order]
         if (self.c0 < 0).any() or (self.c1 < 0).any() or (self.local[self.c0] < 0).any():
             raise ValueError("an observed edge's pose or marker has no column")
-        if len(np.unique(self.c1)) != n or (self.local[self.c1] >= 0).any():
+        if len(np.unique(self.c1)) != len(order) or (self.local[self.c1] >= 0).any():
             raise ValueError("a mirrored marker is not one edge's")
-        _, _, self.obs_target = split_edge_id(self.obs_ids)
-        outside = sorted(set(self.obs_target.tolist()) - set(self.members))
-        if outside:
-            raise PamAborted(f"it observes {', '.join(node.robots[m] for m in outside)}, not in the phase")
+        self.summarised = {"robots": [node.robots[m] for m in absent], "priors": priors}
         self.wm_name = rb.edges[1].store.name
+
+    def _summaries(self, c1: np.ndarray, gone: np.ndarray, absent: np.ndarray, wm: int) -> tuple[np.ndarray, int]:
+        """The robots outside the phase (they left for good) summarised by their last GBP messages, as priors
+        ``Lambda`` with their perturbations ``L z`` (``Lambda = L L^T``, this robot's own draws): on the mirror
+        of each marker of theirs it observes (``gone (n,)`` of its range-bearing edges, first columns ``c1``),
+        that marker's message to its factor (the owner's belief without it); on each of its markers they
+        observe, their factor's message. Adds them to ``M`` and ``G``; the mirrors' first columns, and how
+        many priors."""
+        g, node = self.node.graph, self.node
+        rb = g.batches["range_bearing"]
+        cols = [c1[gone]]
+        lams = [rb.edges[1].v2f_lam[:rb.n][gone]]
+        ob = g.batches.get("observed_by")
+        if ob is not None and ob.n:
+            theirs = np.isin(ob.owner[:ob.n], absent)
+            cols.append(self.cols.col(np.full(int(theirs.sum()), node.i), wm, ob.edges[0].var[:ob.n][theirs]))
+            lams.append(ob.edges[0].f2v_lam[:ob.n][theirs])
+        c, lam = np.concatenate(cols), np.concatenate(lams)
+        keep = (c >= 0) & lam.any(axis=(1, 2))
+        c, lam = c[keep], lam[keep]
+        if len(c):
+            d = lam.shape[1]
+            r = c[:, None] + np.arange(d)                                   # (k, d) the prior's rows
+            self.M = self.M + sp.csr_matrix((lam.ravel(), (np.repeat(r, d, axis=1).ravel(), np.tile(r, (1, d)).ravel())),
+                                            shape=self.M.shape)
+            L = np.linalg.cholesky(lam + 1e-12 * np.eye(d))
+            z = OwnerDraws(node.config.seed).normal("summary", np.full(len(c), node.i), (d, self.K))
+            np.add.at(self.G, r, L @ z)
+        mirrors = c1[gone]
+        return mirrors[mirrors >= 0], len(c)
 
     def _blocks(self, rows: np.ndarray, cols_: np.ndarray, a: int, b: int) -> np.ndarray:
         """Blocks ``(k, a, b)`` of the robot's own share ``M`` at first rows ``rows (k,)``, first columns ``cols_ (k,)``."""
+        if not len(rows):   # (scipy gives a scalar for an empty selection)
+            return np.zeros((0, a, b))
         r = (rows[:, None, None] + np.arange(a)[:, None]) + np.zeros(b, dtype=np.int64)
         c = (cols_[:, None, None] + np.arange(b)) + np.zeros((a, 1), dtype=np.int64)
         return np.asarray(self.M[r.ravel(), c.ravel()]).reshape(len(rows), a, b)
@@ -210,6 +247,7 @@ class PamPhase:
                              encoding=self.encoding)
         self.outbox.append((node.robots[m], payload))
         self.bytes_sent += len(payload)
+        self.bytes_by_kind[_KIND_NAME[kind]] += len(payload)
         self.batches_sent += 1
 
     def _publish(self, which: PamSum, part: np.ndarray) -> None:
@@ -399,8 +437,10 @@ class PamPhase:
         setup was there: the members start the phase as they finish), what it sent."""
         o = getattr(self, "owner", None)
         return {"method": "pam" if self.fallback is None and self.finished else "local",
-                "fallback": self.fallback, "members": len(self.members), "samples": self.K,
+                "fallback": self.fallback, "members": len(self.members),
+                "summarised": getattr(self, "summarised", None), "samples": self.K,
                 "iterations": self.round, "residual": None if o is None else o.residual,
                 "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),
                 "setup_wait_s": None if self._joined is None else round(self._joined - self._t0, 3),
-                "bytes_sent": self.bytes_sent, "batches_sent": self.batches_sent, "refused_batches": self.refused}
+                "bytes_sent": self.bytes_sent, "bytes_by_kind": dict(self.bytes_by_kind),
+                "batches_sent": self.batches_sent, "refused_batches": self.refused}
