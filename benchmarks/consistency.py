@@ -25,6 +25,9 @@ covariance of every step (:class:`swarmcal.team.Recorder`: the filter's after it
 lagged one's when it leaves the window; the smoothed one's carried back through the conditionals), against the
 Vicon ground truth; ``--exact`` adds the union graph's exact marginals at the same points
 (``local_marginals(..., merged=True)`` on every step, a reference no robot can compute alone).
+Every ``--mrclam`` run also reports the odometry's actual per-step error against Vicon (a diagnosis of
+the model, no solver reads it): std and lag-1 correlation of (x, y, theta); ``--mrclam-odometry-sigma
+X,Y,DEG`` replaces the model's odometry sigmas (the paper's 0.05 m, 0.01 m, 5 deg per step) by these.
 
 Per seed: ``swarmcal.team.solve(simulate(SimConfig(robots=N, steps=50, seed=s)), SolverConfig(seed=s,
 covariance="beliefs"))``, then every method on the same converged graph; ``--lm`` adds
@@ -46,6 +49,17 @@ from swarmcal.consistency import QUANTITIES, evaluate_consistency, summarise
 from swarmcal.marginals import team_covariance
 from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig, solve
+
+
+def odometry_sigmas(text: str) -> list[float]:
+    """``X,Y,DEG`` -> three positive floats (argparse type)."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(x > 0 for x in v):
+        raise argparse.ArgumentTypeError(f"want three positive numbers X,Y,DEG, got {text!r}")
+    return v
 
 
 def seeds(text: str) -> list[int]:
@@ -107,10 +121,29 @@ def planar_consistency(poses: np.ndarray, cov: np.ndarray, gt: np.ndarray) -> di
             "rotation": consistency(e[:, 2:], W[:, 2:, 2:]).summary()}
 
 
+def odometry_error(problem) -> dict:
+    """The odometry's per-step error against the ground truth: std and lag-1 correlation of (x, y, theta)."""
+    from swarmcal.lie import wrap_angle
+
+    gt = problem.groundtruth
+    d = gt[:, 1:, :2] - gt[:, :-1, :2]
+    c, s = np.cos(gt[:, :-1, 2]), np.sin(gt[:, :-1, 2])
+    inc = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
+                    wrap_angle(gt[:, 1:, 2] - gt[:, :-1, 2])], axis=-1)
+    err = inc - problem.odometry
+    err[..., 2] = wrap_angle(err[..., 2])
+    ok = np.isfinite(err).all(axis=-1)
+    pair = ok[:, 1:] & ok[:, :-1]
+    lag1 = [float(np.corrcoef(err[:, :-1, c][pair], err[:, 1:, c][pair])[0, 1]) for c in range(3)]
+    std = err[ok].std(axis=0)
+    return {"std_x_y_m_theta_deg": [float(std[0]), float(std[1]), float(np.degrees(std[2]))], "lag1_correlation": lag1}
+
+
 def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = ("beliefs", "local", "pam"),
-           exact: bool = False, settings: dict | None = None) -> dict:
+           exact: bool = False, settings: dict | None = None, odometry_sigma: list[float] | None = None) -> dict:
     """The MR.CLAM run of ``--mrclam`` (see the module docstring), on the first ``steps`` steps (all),
-    with ``settings`` (:class:`~swarmcal.mrclam.config.PlanarConfig` fields) changed from the defaults."""
+    with ``settings`` (:class:`~swarmcal.mrclam.config.PlanarConfig` fields) changed from the defaults and
+    the odometry sigmas ``odometry_sigma`` (x m, y m, theta deg) when given."""
     from dataclasses import replace
 
     from swarmcal.marginals import local_marginals
@@ -125,9 +158,13 @@ def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = 
     problem = prepare(read_mrclam(directory, allow_missing_robots=True), config)
     t0 = time.process_time()
     noise = noise_model(problem, config)
+    if odometry_sigma is not None:
+        noise.odometry = np.array([odometry_sigma[0], odometry_sigma[1], np.radians(odometry_sigma[2])])
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
     out = {"dataset": directory, "steps": K, "window": config.window, "noise": noise.source, "settings": settings or {},
-           "noise_fit_cpu_s": time.process_time() - t0}
+           "odometry_sigma_x_y_m_theta_deg": [float(noise.odometry[0]), float(noise.odometry[1]),
+                                              float(np.degrees(noise.odometry[2]))],
+           "odometry_error_vs_truth": odometry_error(problem), "noise_fit_cpu_s": time.process_time() - t0}
     gt = problem.groundtruth[:, :K]
     for method in methods + (("exact",) if exact else ()):
         cfg = replace(config, covariance="beliefs" if method == "exact" else method)
@@ -366,6 +403,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--exact", action="store_true", help="--mrclam: also the union graph's exact marginals")
     p.add_argument("--mrclam-settings", type=json.loads, default=None, metavar="JSON",
                    help='--mrclam: PlanarConfig fields changed from the defaults, e.g. \'{"fit_correlation": false}\'')
+    p.add_argument("--mrclam-odometry-sigma", type=odometry_sigmas, default=None, metavar="X,Y,DEG",
+                   help="--mrclam: the model's odometry sigmas per step (m, m, deg) instead of the paper's")
     p.add_argument("--nodes-table", metavar="JSONL", help="print the markdown table of --nodes rows")
     p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
     a = p.parse_args(argv)
@@ -386,7 +425,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     if a.mrclam:
         text = json.dumps(mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact,
-                                 a.mrclam_settings), indent=1)
+                                 a.mrclam_settings, a.mrclam_odometry_sigma), indent=1)
         if a.out:
             open(a.out, "w").write(text + "\n")
         print(text)
