@@ -118,7 +118,8 @@ def planar_consistency(poses: np.ndarray, cov: np.ndarray, gt: np.ndarray) -> di
     W = A @ C[ok] @ np.swapaxes(A, 1, 2)
     e = np.column_stack([g[ok, :2] - est[ok, :2], wrap_angle(g[ok, 2] - est[ok, 2])])
     return {"translation": consistency(e[:, :2], W[:, :2, :2]).summary(),
-            "rotation": consistency(e[:, 2:], W[:, 2:, 2:]).summary()}
+            "rotation": consistency(e[:, 2:], W[:, 2:, 2:]).summary(),
+            "ate_m": float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))}
 
 
 def odometry_error(problem) -> dict:

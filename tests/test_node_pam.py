@@ -135,6 +135,47 @@ def test_a_member_that_leaves_or_gives_up_ends_the_phase_for_all(team):
     assert all(p.finished and p.marginals is None and "r000 gave the phase up" in p.fallback for p in phases[1:])
 
 
+def test_a_phase_given_up_because_a_member_left_is_run_again_without_it(team):
+    """A member leaves in the middle of the CG: the first robot to see it go gives up, tells the others and
+    regroups at once; its new phase's setups reach the others before they have seen the abort (they keep
+    them for their own next attempt). Everyone regroups without it and writes ``pam``, the departed robot
+    summarised by its last messages."""
+    fresh(team)
+    ids = [n.id for n in team.nodes]
+    phases = {n.id: PamPhase(n, ids, timeout=60.0) for n in team.nodes}
+    for n in team.nodes:
+        n.pam = phases[n.id]
+
+    def poll(nodes):
+        for node in nodes:
+            link = team.links[team.nodes.index(node)]
+            node.receive_many(link.receive())
+            for receiver, payload in node.pam.poll():
+                link.send(receiver, payload)
+
+    for _ in range(4):   # into the CG rounds
+        poll(team.nodes)
+    assert all(p.round >= 1 and not p.finished for p in phases.values())
+    first, rest = team.nodes[0], team.nodes[1:3]   # r003 leaves
+    first.pam.gone({"r003"})
+    poll([first])
+    assert "r003 left" in first.pam.fallback
+    first.pam = first.pam.regroup(ids[:3])
+    poll([first])                                   # its new setups go out before the others poll again
+    for node in rest:
+        poll([node])
+        assert node.pam.finished and "r000 gave the phase up" in node.pam.fallback and node.pam.early
+        node.pam = node.pam.regroup(ids[:3])
+    for _ in range(200):
+        poll(team.nodes[:3])
+        if all(n.pam.finished for n in team.nodes[:3]):
+            break
+    for node in team.nodes[:3]:
+        assert node.pam.fallback is None and node.pam.attempt == 1, node.pam.fallback
+        assert node.pam.summarised["robots"] == ["r003"] and node.pam.marginals is not None
+        assert node.pam.report()["attempt"] == 1
+
+
 def test_a_robot_gone_before_the_phase_is_summarised_by_its_last_messages():
     """The members of a phase without a robot that left for good take its last GBP messages as priors (with
     their perturbations): every member writes ``pam``, those that shared edges with it too, and their

@@ -24,7 +24,9 @@ Synchronous rounds with a timeout: a robot that waits ``timeout`` s for a member
 partition), sees a member's liveliness token go, gets a batch that does not fit (another phase, other
 members, unknown edges) or is told by a member that it gave up, gives up itself: it tells the members
 (an abort), and its estimate keeps the "local" covariances, with the reason in ``stats.json``. Nothing
-of a phase touches the graph: a phase that gives up leaves the robot as it was.
+of a phase touches the graph: a phase that gives up leaves the robot as it was. When it gave up because
+a member left, the robot runs the phase again (:meth:`PamPhase.regroup`, a new session) with the robots
+still alive, the departed one summarised by its last messages, as a robot gone before the phase is.
 """
 
 from __future__ import annotations
@@ -63,8 +65,9 @@ class PamPhase:
     (:attr:`fallback`, the reason)."""
 
     def __init__(self, node, members: Collection[str], samples: int = 32, iterations: int = 100, tol: float = 1e-4,
-                 timeout: float = DEFAULT_TIMEOUT_S, encoding: Encoding | None = None) -> None:
+                 timeout: float = DEFAULT_TIMEOUT_S, encoding: Encoding | None = None, attempt: int = 0) -> None:
         self.node, self.K, self.iterations, self.tol, self.timeout = node, samples, iterations, tol, timeout
+        self.attempt = attempt
         self.encoding = Encoding(node.wire.encoding if encoding is None else encoding)
         unknown = sorted(set(members) - set(node.robots))
         if unknown or node.id not in members:
@@ -72,7 +75,9 @@ class PamPhase:
                              f"team (unknown: {unknown})")
         self.members = tuple(sorted(node.robots.index(r) for r in set(members)))
         self.others = [m for m in self.members if m != node.i]
-        self.session = zlib.crc32(f"pam:{node.config.seed}:{samples}:{iterations}:{tol!r}".encode())
+        self.session, self._next_session = (zlib.crc32(f"pam:{node.config.seed}:{samples}:{iterations}:{tol!r}:{a}".encode())
+                                            for a in (attempt, attempt + 1))
+        self.early: list[PamBatch] = []   # batches of the next attempt (members that regrouped first)
         self.dims = (node.team.group.tangent_dim, node.team.d)
         self.marginals: Marginals | None = None
         self.fallback: str | None = None
@@ -398,6 +403,20 @@ class PamPhase:
         if not self.finished:
             self._give_up(why)
 
+    def regroup(self, members: Collection[str]) -> "PamPhase":
+        """The next attempt after this one gave up because a member left: a phase of ``members`` (the robots
+        alive now; the departed ones are summarised by their last messages, :meth:`_summaries`), with the
+        batches of it that came early, from members that regrouped first."""
+        nxt = PamPhase(self.node, members, self.K, self.iterations, self.tol, self.timeout, self.encoding,
+                       self.attempt + 1)
+        try:
+            for batch in self.early:
+                nxt.take(batch)
+                nxt._news = True
+        except PamAborted as exc:
+            nxt._give_up(str(exc))
+        return nxt
+
     def gone(self, robots: Collection[str]) -> None:
         """Members that left (their liveliness token went): the phase cannot finish."""
         left = sorted(set(robots) & {self.node.robots[m] for m in self.others})
@@ -411,8 +430,11 @@ class PamPhase:
         if not self.finished:
             c0 = time.process_time()
             try:
-                for batch in self.node.take_pam():
-                    self.take(batch)
+                batches = self.node.take_pam()   # those of the next attempt first: an abort ends this one
+                self.early += [b for b in batches if b.session == self._next_session]
+                for batch in batches:
+                    if batch.session != self._next_session:
+                        self.take(batch)
                     self._news = True
                 with np.errstate(over="ignore", invalid="ignore"):   # a sum or a covariance that is not
                     while self._news and not self.finished and self._advance():   # finite ends the phase
@@ -437,7 +459,7 @@ class PamPhase:
         setup was there: the members start the phase as they finish), what it sent."""
         o = getattr(self, "owner", None)
         return {"method": "pam" if self.fallback is None and self.finished else "local",
-                "fallback": self.fallback, "members": len(self.members),
+                "fallback": self.fallback, "members": len(self.members), "attempt": self.attempt,
                 "summarised": getattr(self, "summarised", None), "samples": self.K,
                 "iterations": self.round, "residual": None if o is None else o.residual,
                 "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),

@@ -67,7 +67,9 @@ class RobotProcessConfig:
     ``final_threshold``: the wire's change threshold in the final iterations (0: every record every
     iteration; None: the wire's own, :class:`~swarmcal.deploy.node.WireConfig`).
     ``pam_timeout``: seconds the covariance phase waits for a member's batch before it gives up
-    (:class:`~swarmcal.deploy.pam.PamPhase`).
+    (:class:`~swarmcal.deploy.pam.PamPhase`); ``pam_attempts``: phases at most, when members leave
+    during one; ``pam_regroup_seconds``: how long a robot whose phase was given up waits to see a
+    member go before it runs the phase again without it.
     """
 
     dataset: Path
@@ -93,6 +95,8 @@ class RobotProcessConfig:
     steps: int | None = None
     final_threshold: float | None = None
     pam_timeout: float = 30.0
+    pam_attempts: int = 3
+    pam_regroup_seconds: float = 5.0
 
 
 def write_solver_config(config: SolverConfig, path: Path) -> Path:
@@ -397,27 +401,45 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
 def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict) -> None:
     """The team's Perturb-and-MAP over the links (:class:`~swarmcal.deploy.pam.PamPhase`), its members this
     robot and the peers alive on the roster; ``node.pam`` holds it (its covariances, or why it gave up
-    and the estimate keeps "local"). Polls the link until the phase ends; a stop request gives it up."""
+    and the estimate keeps "local"). Polls the link until the phase ends; a stop request gives it up.
+    A phase given up while a member left is run again without it (:meth:`PamPhase.regroup`), up to
+    ``cfg.pam_attempts`` phases: the robot waits up to ``cfg.pam_regroup_seconds`` to see the member go."""
     from swarmcal.deploy.pam import PamPhase
 
-    alive = (members.alive - members.left) & node.roster
-    node.pam = phase = PamPhase(node, sorted(alive | {node.id}), timeout=cfg.pam_timeout)
-    while True:
-        if stop["now"]:
-            phase.abort("the robot was told to stop")
+    def alive() -> set[str]:
+        return ((members.alive - members.left) & node.roster) | {node.id}
+
+    def exchange(phase: PamPhase | None) -> bool:
+        """One pass over the link: presence, the batches in (to the node), the phase's out; whether any moved."""
         members.update(link.presence())
-        phase.gone(members.left)
         batches = link.receive()
         for sender, payload in batches:
             node.receive(sender, payload)
-        out = phase.poll()
+        out = [] if phase is None else phase.poll()
         for receiver, payload in out:
             if receiver not in node.blocked:
                 link.send(receiver, payload)
-        if phase.finished:
+        return bool(batches or out)
+
+    node.pam = phase = PamPhase(node, sorted(alive()), timeout=cfg.pam_timeout)
+    while True:
+        while not phase.finished:
+            if stop["now"]:
+                phase.abort("the robot was told to stop")
+            phase.gone(members.left)
+            if not exchange(phase) and not phase.finished:
+                time.sleep(cfg.iteration_period)
+        if phase.fallback is None or stop["now"] or phase.attempt + 1 >= cfg.pam_attempts:
             break
-        if not batches and not out:
-            time.sleep(cfg.iteration_period)
+        deadline = time.monotonic() + cfg.pam_regroup_seconds
+        while not set(node.robots[m] for m in phase.members) - alive() and time.monotonic() < deadline:
+            if not exchange(None):
+                time.sleep(cfg.iteration_period)
+        if not set(node.robots[m] for m in phase.members) - alive():
+            break   # no member left: it gave up for another reason
+        print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); again without "
+              f"{', '.join(sorted(set(node.robots[m] for m in phase.members) - alive()))}", file=sys.stderr)
+        node.pam = phase = phase.regroup(sorted(alive()))
     if phase.fallback is not None:
         print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); writing the local "
               "covariances", file=sys.stderr)
