@@ -176,6 +176,72 @@ def test_a_phase_given_up_because_a_member_left_is_run_again_without_it(team):
         assert node.pam.report()["attempt"] == 1
 
 
+def test_robot_loops_over_zenoh_regroup_when_a_member_leaves_mid_phase(team):
+    """The robot processes' covariance loop (``deploy.process.covariance_phase``), one thread per robot with
+    its own Zenoh session and membership: r003 hangs in the CG's second round (sends nothing more), is
+    stopped and closes its session (its liveliness token goes); the other three give the phase up, see it
+    go, run it again without it and write ``pam`` (attempt 1, r003 summarised)."""
+    pytest.importorskip("zenoh")
+    import socket
+    import threading
+    from pathlib import Path
+
+    from swarmcal.deploy.process import Membership, RobotProcessConfig, covariance_phase
+    from swarmcal.deploy.transport import ZenohTransport
+
+    fresh(team)
+    eps = []
+    for _ in team.nodes:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            eps.append(f"tcp/127.0.0.1:{sock.getsockname()[1]}")
+    team_name = f"regroup{time.time_ns() % 10**9}"
+    links = [ZenohTransport(n.id, team=team_name, listen=[eps[k]], connect=eps[:k])   # a full mesh, as swarm
+             for k, n in enumerate(team.nodes)]
+    members = [Membership(time.time()) for _ in team.nodes]
+    try:
+        for link in links:
+            link.watch("alive")
+            link.announce("alive")
+        deadline = time.monotonic() + 10
+        while any(len(m.alive) < 3 for m in members) and time.monotonic() < deadline:
+            for m, link in zip(members, links):
+                m.update(link.presence())
+            time.sleep(0.02)
+        assert all(len(m.alive) == 3 for m in members), [m.alive for m in members]
+        cfg = RobotProcessConfig(dataset=Path("."), robot_id="-", out=Path("."), pam_timeout=30.0)
+        stops = [{"now": False} for _ in team.nodes]
+        leaver, stalled = team.nodes[3], threading.Event()
+
+        class Hangs:   # r003's link: from the CG's second round on, it sends nothing
+            def __getattr__(self, name):
+                return getattr(links[3], name)
+
+            def send(self, receiver, payload):
+                if leaver.pam is not None and leaver.pam.round >= 2:
+                    stalled.set()
+                    return
+                links[3].send(receiver, payload)
+
+        threads = [threading.Thread(target=covariance_phase, args=(n, link, m, cfg, st), daemon=True)
+                   for n, link, m, st in zip(team.nodes, links[:3] + [Hangs()], members, stops)]
+        for t in threads:
+            t.start()
+        assert stalled.wait(60) and not leaver.pam.finished
+        stops[3]["now"] = True
+        threads[3].join(30)
+        links[3].close()
+        for t in threads[:3]:
+            t.join(90)
+        assert not any(t.is_alive() for t in threads)
+        for node in team.nodes[:3]:
+            p = node.pam
+            assert p.fallback is None and p.attempt == 1 and p.summarised["robots"] == ["r003"], p.report()
+    finally:
+        for link in links[:3]:
+            link.close()
+
+
 def test_a_robot_gone_before_the_phase_is_summarised_by_its_last_messages():
     """The members of a phase without a robot that left for good take its last GBP messages as priors (with
     their perturbations): every member writes ``pam``, those that shared edges with it too, and their
