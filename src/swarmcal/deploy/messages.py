@@ -34,7 +34,7 @@ Layout, little-endian, no padding::
              floats are f8 in F8 and f4 in F4
     nothing after the last section
 
-    covariance-phase bodies (kinds 16 setup, 17 values, 18 sums; encoding F8 only, zlib allowed)
+    covariance-phase bodies (kinds 16 setup, 17 values, 18 sums; encoding F8, values F8 or F4; zlib allowed)
       u4   session (the phase's seed and settings), u2 K lanes (1..1024), u4 round (CG iteration),
       u1   which sum (kind 18: 0 = r^T z, 1 = p^T H p, 2 = abort; else 0), u1 pose dim ds, u1 point dim dt
            ((6, 3) in 3D, (3, 2) in 2D), u2 B, then B bytes: the phase's members, a bitmask of roster
@@ -42,7 +42,7 @@ Layout, little-endian, no padding::
       setup:  u4 count, records: u8 edge id, f8 x dt(dt+1)/2 the target's diagonal block (upper triangle),
               f8 x dt*ds its coupling to the observer's pose, f8 x dt*K the right-hand sides (row-major)
       values: u1 side (0: the observer's pose values, ds x K; 1: the target's point values, dt x K),
-              u4 count, records: u8 edge id, f8 x d*K
+              u4 count, records: u8 edge id, d*K floats (f8 in F8, f4 in F4)
       sums:   f8 x K (nothing for an abort)
 
 An F8 record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 104 for R^3, 128 for SE(2) and 64 for
