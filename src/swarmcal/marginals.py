@@ -546,7 +546,8 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     g_o,k``, exact within the owner and sampled only for what the other owners add. ``draws``: "team",
     one generator over the whole graph; "owner", each owner's own (:class:`OwnerDraws`), what the robot
     nodes draw. Returns per owner its share of the wall time (block work timed per owner, the rest
-    divided evenly) and the bytes it sent (``extra_bytes``: boundary values and sums, 8 bytes a number).
+    divided evenly) and the bytes it sent (``extra_bytes``: boundary values at :data:`PAM_VALUE_BYTES` and
+    sums at 8 bytes a number).
     """
     start = time.perf_counter()
     if draws == "team":
@@ -613,12 +614,15 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     cross = col_owner[coo.row] != col_owner[coo.col]
     pairs = np.unique(np.stack([coo.col[cross], col_owner[coo.row[cross]]]), axis=1)   # (column, receiver)
     boundary = np.bincount(np.searchsorted(owners, col_owner[pairs[0]]), minlength=len(owners))
-    sent = done * 8 * samples * (boundary + 2)
+    sent = done * samples * (PAM_VALUE_BYTES * boundary + 8 * 2)
     return Marginals(cov, owners, seconds, np.array([len(i) for i in idx]), sent.astype(np.int64),
                      {"iterations": done, "samples": samples, "wall_s": wall, "residual": team[0].residual})
 
 
 METHODS = ("pam", "local", "beliefs")
+#: Bytes of a boundary value of Perturb-and-MAP on the wire: float32, as the robot nodes send them by default
+#: (:class:`swarmcal.deploy.node.WireConfig`; their sums are float64).
+PAM_VALUE_BYTES = 4
 
 
 def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[str], seed: int = 0,
