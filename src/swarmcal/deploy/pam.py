@@ -18,7 +18,8 @@ index, so they are the ones :func:`~swarmcal.marginals.perturb_and_map` draws fo
   ``T_WS(t)``, a target its ``t_WM(t)``). With the sum each robot forms its neighbours' next search
   direction ``p = z + beta p`` on those edges itself, bit for bit as they do, so the directions need no
   round of their own. The values go in the node's wire floats (float32 by default: each robot holds
-  the ``z`` it shares at that precision itself); setups and sums are float64. It stops when every lane has converged or after ``iterations``.
+  the ``z`` it shares at that precision itself); setups and sums are float64. It stops when every lane
+  has converged or after ``iterations``.
 
 Synchronous rounds with a timeout: a robot that waits ``timeout`` s for a member's batch (a crash, a
 partition), sees a member's liveliness token go, gets a batch that does not fit (another phase, other
@@ -80,6 +81,7 @@ class PamPhase:
         self.early: list[PamBatch] = []   # batches of the next attempt (members that regrouped first)
         self.dims = (node.team.group.tangent_dim, node.team.d)
         self.marginals: Marginals | None = None
+        self.summarised: dict | None = None   # the robots outside the phase and how many priors they gave
         self.fallback: str | None = None
         self.finished = False
         self.round, self.state = 0, "setup"
@@ -119,12 +121,12 @@ class PamPhase:
         ws, wm = cols.names.index(rb.edges[0].store.name), cols.names.index(rb.edges[1].store.name)
         c0, c1 = cols.col(me, ws, rb.edges[0].var[:n]), cols.col(me, wm, rb.edges[1].var[:n])
         self.cols, self.M, self.G = cols, M.tocsr(), G
-        summarised, priors = self._summaries(c1, np.isin(target, absent), absent, wm)
+        mirrors, priors = self._summaries(c1, np.isin(target, absent), absent, wm)
         remote = np.zeros(len(cols.code), dtype=bool)
         for w, name in enumerate(cols.names):
             sel = cols.which_of == w
             remote[sel] = g.stores[name].remote[cols.var_of[sel]]
-        remote[np.searchsorted(cols.start[:-1], summarised)] = False   # their mirrors are this robot's now
+        remote[np.searchsorted(cols.start[:-1], mirrors)] = False   # their mirrors are this robot's now
         self.own_cols = np.flatnonzero(np.repeat(~remote, np.diff(cols.start)))   # each key's columns in a row
         self.local = np.full(cols.total, -1)
         self.local[self.own_cols] = np.arange(len(self.own_cols))
@@ -147,14 +149,14 @@ class PamPhase:
         many priors."""
         g, node = self.node.graph, self.node
         rb = g.batches["range_bearing"]
-        cols = [c1[gone]]
+        firsts = [c1[gone]]
         lams = [rb.edges[1].v2f_lam[:rb.n][gone]]
         ob = g.batches.get("observed_by")
         if ob is not None and ob.n:
             theirs = np.isin(ob.owner[:ob.n], absent)
-            cols.append(self.cols.col(np.full(int(theirs.sum()), node.i), wm, ob.edges[0].var[:ob.n][theirs]))
+            firsts.append(self.cols.col(np.full(int(theirs.sum()), node.i), wm, ob.edges[0].var[:ob.n][theirs]))
             lams.append(ob.edges[0].f2v_lam[:ob.n][theirs])
-        c, lam = np.concatenate(cols), np.concatenate(lams)
+        c, lam = np.concatenate(firsts), np.concatenate(lams)
         keep = (c >= 0) & lam.any(axis=(1, 2))
         c, lam = c[keep], lam[keep]
         if len(c):
@@ -412,7 +414,6 @@ class PamPhase:
         try:
             for batch in self.early:
                 nxt.take(batch)
-                nxt._news = True
         except PamAborted as exc:
             nxt._give_up(str(exc))
         return nxt
@@ -460,7 +461,7 @@ class PamPhase:
         o = getattr(self, "owner", None)
         return {"method": "pam" if self.fallback is None and self.finished else "local",
                 "fallback": self.fallback, "members": len(self.members), "attempt": self.attempt,
-                "summarised": getattr(self, "summarised", None), "samples": self.K,
+                "summarised": self.summarised, "samples": self.K,
                 "iterations": self.round, "residual": None if o is None else o.residual,
                 "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),
                 "setup_wait_s": None if self._joined is None else round(self._joined - self._t0, 3),
