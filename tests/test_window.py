@@ -97,13 +97,14 @@ def test_mrclam_robots_as_nodes_match_the_in_process_team():
 
 @pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")
 def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
-    """Five robot processes over Zenoh on loopback on the first 15 s of dataset 6: the files of
-    ``swarmcal mrclam`` and a smoothed ATE within 10% of it."""
+    """Five robot processes over Zenoh on loopback on the first 40 s of dataset 6 (10 steps leave the
+    window of 30): the files of ``swarmcal mrclam``, a smoothed ATE within 10% of it, and the smoothed
+    covariances carried back through each robot's conditionals."""
     import json
 
     from swarmcal.cli import main
 
-    flags = ["--duration", "15", "--noise", "paper", "--no-plot", "--quiet"]
+    flags = ["--duration", "40", "--noise", "paper", "--no-plot", "--quiet"]
     assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "m"), *flags]) == 0
     assert main(["swarm", str(DATASET6), "--out", str(tmp_path / "s"), *flags]) == 0
     for name in ("Robot1.tum", "Robot5.tum", "calibration.csv", "metrics.json"):
@@ -111,7 +112,12 @@ def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
     ref, swarm = (json.loads((tmp_path / d / "metrics.json").read_text())["metrics"] for d in ("m", "s"))
     assert swarm["smoothed_T_WB_ate_m"] <= 1.10 * ref["smoothed_T_WB_ate_m"]
     rows = np.loadtxt(tmp_path / "s" / "Robot3.tum")
-    assert rows.shape == (16, 8) and np.isfinite(rows).all()
+    assert rows.shape == (41, 8) and np.isfinite(rows).all()
+    # each robot's smoothed covariances are carried back through its conditionals, as in-process:
+    # never wider than the lagged ones, narrower for the steps that left the window
+    robot = np.load(tmp_path / "s" / "robots" / "Robot3" / "robot.npz")
+    smoothed, lagged = (np.trace(robot[k], axis1=1, axis2=2) for k in ("smoothed_cov", "lagged_cov"))
+    assert (smoothed <= lagged * (1 + 1e-9)).all() and (smoothed < lagged * (1 - 1e-3)).any()
 
 
 def test_a_given_noise_model_is_used_as_given():

@@ -81,6 +81,8 @@ def write_robot(node, out: Path) -> None:
     arrays |= {"times": times, "T_BS": T_BS[0], "t_BM": t_BM[0], "filter_cov": run.filter_cov[0],
                "lagged_cov": run.lagged_cov[0], "range_bearing_sigma": node.team.noise.range_bearing[node.i],
                "iterations": run.iterations}
+    if run.smoothed_cov is not None:   # carried back through the window's conditionals, as in-process
+        arrays["smoothed_cov"] = run.smoothed_cov[0]
     np.savez(out / ROBOT_FILE, **arrays)
     poses = xyt[node.config.output]
     ok = np.isfinite(poses).all(axis=-1)
@@ -127,7 +129,8 @@ def gather_mrclam(directory: Path, config, out: Path, robot_dirs: dict[str, Path
                "iterations": int(stack["iterations"].sum())},
         metrics=mrclam_metrics(sub, stack["poses_filter"], stack["poses_lagged"], stack["T_BS"], stack["t_BM"], dr,
                                smoothed),
-        pose_covariance={"filter": stack["filter_cov"], "lagged": stack["lagged_cov"]})
+        pose_covariance={"filter": stack["filter_cov"], "lagged": stack["lagged_cov"]}
+        | ({"smoothed": stack["smoothed_cov"]} if "smoothed_cov" in stack else {}))
     write_mrclam_estimate(result, out, plot=plot)
     (out / "robots.json").write_text(json.dumps(stats, indent=1, default=str) + "\n")
     return result.metrics
