@@ -106,7 +106,7 @@ def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
 
     flags = ["--duration", "40", "--noise", "paper", "--no-plot", "--quiet"]
     assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "m"), *flags]) == 0
-    assert main(["swarm", str(DATASET6), "--out", str(tmp_path / "s"), *flags]) == 0
+    assert main(["swarm", str(DATASET6), "--out", str(tmp_path / "s"), *flags, "--covariance", "pam"]) == 0
     for name in ("Robot1.tum", "Robot5.tum", "calibration.csv", "metrics.json"):
         assert (tmp_path / "s" / name).is_file(), name
     ref, swarm = (json.loads((tmp_path / d / "metrics.json").read_text())["metrics"] for d in ("m", "s"))
@@ -118,6 +118,9 @@ def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
     robot = np.load(tmp_path / "s" / "robots" / "Robot3" / "robot.npz")
     smoothed, lagged = (np.trace(robot[k], axis1=1, axis2=2) for k in ("smoothed_cov", "lagged_cov"))
     assert (smoothed <= lagged * (1 + 1e-9)).all() and (smoothed < lagged * (1 - 1e-3)).any()
+    # asked for Perturb-and-MAP, a MR.CLAM robot says it writes its local covariances, and why
+    cov = json.loads((tmp_path / "s" / "robots" / "Robot3" / "stats.json").read_text())["covariance"]
+    assert cov["method"] == "local" and cov["requested"] == "pam" and "MR.CLAM" in cov["reason"]
 
 
 def test_a_given_noise_model_is_used_as_given():

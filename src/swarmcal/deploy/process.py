@@ -373,6 +373,12 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             time.sleep(cfg.iteration_period)
         if not stop["now"] and node.ds is not None and solver.covariance == "pam" and node.steps_added == node.steps:
             covariance_phase(node, link, members, cfg, stop)
+        elif node.ds is None and solver.covariance == "pam":   # MR.CLAM: the per-step covariances it recorded
+            node.covariance_cost = {"method": node.covariance, "requested": "pam",
+                                    "reason": "MR.CLAM robots record their per-step local covariances; the "
+                                              "covariance phase runs for a dataset's robots"}
+            print(f"swarmcal robot {node.id}: {node.covariance_cost['reason']}: writing {node.covariance}",
+                  file=sys.stderr)
     finally:
         replay.interrupt()
         saver.save()
