@@ -415,6 +415,9 @@ def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProce
     def alive() -> set[str]:
         return ((members.alive - members.left) & node.roster) | {node.id}
 
+    def departed(phase: PamPhase) -> set[str]:
+        return {node.robots[m] for m in phase.members} - alive()
+
     def exchange(phase: PamPhase | None) -> bool:
         """One pass over the link: presence, the batches in (to the node), the phase's out; whether any moved."""
         members.update(link.presence())
@@ -438,13 +441,13 @@ def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProce
         if phase.fallback is None or stop["now"] or phase.attempt + 1 >= cfg.pam_attempts:
             break
         deadline = time.monotonic() + cfg.pam_regroup_seconds
-        while not set(node.robots[m] for m in phase.members) - alive() and time.monotonic() < deadline:
+        while not departed(phase) and time.monotonic() < deadline:
             if not exchange(None):
                 time.sleep(cfg.iteration_period)
-        if not set(node.robots[m] for m in phase.members) - alive():
+        if not departed(phase):
             break   # no member left: it gave up for another reason
         print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); again without "
-              f"{', '.join(sorted(set(node.robots[m] for m in phase.members) - alive()))}", file=sys.stderr)
+              f"{', '.join(sorted(departed(phase)))}", file=sys.stderr)
         node.pam = phase = phase.regroup(sorted(alive()))
     if phase.fallback is not None:
         print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); writing the local "
