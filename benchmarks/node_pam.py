@@ -42,14 +42,6 @@ def members_z2(team: InProcessTeam, absent: list[str]) -> list[float]:
     return [round(c.mean_z2, 3) for c in evaluate_consistency(est, gt).values()]
 
 
-def fresh(team: InProcessTeam) -> None:
-    """Nothing of an earlier phase: its last batches, the nodes' phases."""
-    for node, link in zip(team.nodes, team.links):
-        link.receive()
-        node.take_pam()
-        node.pam = None
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--robots", type=int, default=16)
@@ -58,21 +50,27 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--encodings", default="F8,F4", help="values encodings, comma-separated (F8, F4)")
     p.add_argument("--absent", action="append", default=[], metavar="ID", help="a robot gone for good (repeatable)")
     a = p.parse_args(argv)
-    encodings = [Encoding[e.strip().upper()] for e in a.encodings.split(",")]
+    names = [e.strip().upper() for e in a.encodings.split(",")]
+    if not names or any(e not in Encoding.__members__ for e in names):
+        p.error(f"--encodings {a.encodings!r}: want F8 and/or F4, comma-separated")
+    encodings = [Encoding[e] for e in names]
     ds = simulate(SimConfig(robots=a.robots, steps=a.steps, seed=a.seed))
+    unknown = sorted(set(a.absent) - set(ds.robots))
+    if unknown:
+        p.error(f"--absent {', '.join(unknown)}: not robots of the dataset ({ds.robots[0]}..{ds.robots[-1]})")
     team = InProcessTeam(ds, SolverConfig(seed=a.seed))
     t0 = time.perf_counter()
     team.run()
     print(f"protocol: {time.perf_counter() - t0:.1f} s wall for {a.robots} robots")
     out, first = {"robots": a.robots, "steps": a.steps, "seed": a.seed, "absent": a.absent}, None
     if a.absent:
-        fresh(team)
+        team.forget_phases()
         out["local_z2"] = members_z2(team, a.absent)
         team.covariance_phase(encoding=encodings[-1])
         out["whole_team_z2"] = members_z2(team, a.absent)
         print(f"members' z^2 with local: {out['local_z2']}, with the whole team's phase: {out['whole_team_z2']}")
     for enc in encodings:
-        fresh(team)
+        team.forget_phases()
         phases = team.covariance_phase(encoding=enc, absent=a.absent)
         reports = [ph.report() for ph in phases]
         kinds = {k: float(np.mean([r["bytes_by_kind"][k] for r in reports])) / 1e6 for k in reports[0]["bytes_by_kind"]}

@@ -40,12 +40,6 @@ def union(ds):
     return u
 
 
-def fresh(team: InProcessTeam) -> None:
-    """Forget an earlier phase (its last batches, the nodes' phases)."""
-    for node, link in zip(team.nodes, team.links):
-        link.receive()
-        node.take_pam()
-        node.pam = None
 
 
 def blocks(node_or_team, cov: dict, i: int) -> dict:
@@ -58,7 +52,7 @@ def test_the_nodes_pam_equals_perturb_and_map_on_the_union_graph(team, union):
     Perturb-and-MAP over the in-process byte network gives the in-process ``perturb_and_map`` of the union
     graph, to 1e-8 relative (measured: 1.3e-11; the nodes' point is the union's to 1e-6), in as many CG
     iterations; the estimates carry those covariances and the phase's cost."""
-    fresh(team)
+    team.forget_phases()
     phases = team.covariance_phase()
     ref = perturb_and_map(union.graph, stores=list(STORES), seed=CFG.seed, draws="owner")
     assert all(p.fallback is None and p.marginals is not None for p in phases)
@@ -82,10 +76,10 @@ def test_float32_values_keep_the_nodes_pam_at_the_cg_tolerance(team, union):
     neighbours still form its bits, and the covariances stay those of ``perturb_and_map`` to 1e-4
     relative, the CG's own tolerance (measured: 5.8e-11: the CG is exact to its tolerance whatever the
     search directions, as long as every robot uses the same bits of them), for fewer bytes."""
-    fresh(team)
+    team.forget_phases()
     f8 = team.covariance_phase()
     bytes_f8 = sum(p.bytes_sent for p in f8)
-    fresh(team)
+    team.forget_phases()
     phases = team.covariance_phase(encoding=Encoding.F4)
     ref = perturb_and_map(union.graph, stores=list(STORES), seed=CFG.seed, draws="owner")
     assert all(p.fallback is None for p in phases)
@@ -102,7 +96,7 @@ def test_float32_values_keep_the_nodes_pam_at_the_cg_tolerance(team, union):
 def test_a_silent_peer_makes_the_others_fall_back_to_local(team):
     """A member that never answers (crashed before the phase): the others give up after the timeout (the
     first names it and tells the rest) and write the "local" covariances, their estimates otherwise unchanged."""
-    fresh(team)
+    team.forget_phases()
     before = [n.estimate() for n in team.nodes]
     phases = team.covariance_phase(timeout=0.3, silent={"r002"})
     assert len(phases) == 3
@@ -121,7 +115,7 @@ def test_a_silent_peer_makes_the_others_fall_back_to_local(team):
 def test_a_member_that_leaves_or_gives_up_ends_the_phase_for_all(team):
     """A member whose liveliness token goes gives the phase up at once and tells the others, who give it
     up too (no one waits for the timeout)."""
-    fresh(team)
+    team.forget_phases()
     phases = [PamPhase(n, [m.id for m in team.nodes], timeout=60.0) for n in team.nodes]
     for node, p in zip(team.nodes, phases):
         node.pam = p
@@ -140,7 +134,7 @@ def test_a_phase_given_up_because_a_member_left_is_run_again_without_it(team):
     regroups at once; its new phase's setups reach the others before they have seen the abort (they keep
     them for their own next attempt). Everyone regroups without it and writes ``pam``, the departed robot
     summarised by its last messages."""
-    fresh(team)
+    team.forget_phases()
     ids = [n.id for n in team.nodes]
     phases = {n.id: PamPhase(n, ids, timeout=60.0) for n in team.nodes}
     for n in team.nodes:
@@ -189,7 +183,7 @@ def test_robot_loops_over_zenoh_regroup_when_a_member_leaves_mid_phase(team):
     from swarmcal.deploy.process import Membership, RobotProcessConfig, covariance_phase
     from swarmcal.deploy.transport import ZenohTransport
 
-    fresh(team)
+    team.forget_phases()
     eps = []
     for _ in team.nodes:
         with socket.socket() as sock:
@@ -251,7 +245,7 @@ def test_a_robot_gone_before_the_phase_is_summarised_by_its_last_messages():
     team6 = InProcessTeam(ds6, CFG, wire=WireConfig(encoding=Encoding.F8, threshold=0.0))
     team6.run(settle=100)
     whole = {p.node.id: p for p in team6.covariance_phase()}
-    fresh(team6)
+    team6.forget_phases()
     gone = "r001"
     phases = team6.covariance_phase(absent=[gone])
     assert all(p.fallback is None and p.summarised["robots"] == [gone] for p in phases)
@@ -328,7 +322,7 @@ def test_f4_sums_are_refused_f4_values_and_good_batches_round_trip():
 def test_bad_or_foreign_batches_never_crash_a_node_nor_move_its_phase(team):
     """Garbage and forged covariance-phase batches are counted and dropped by the node; a batch of
     another phase (other settings) is refused by the phase; one naming other members ends it, saying so."""
-    fresh(team)
+    team.forget_phases()
     node = team.nodes[1]
     node.pam = p = PamPhase(node, [n.id for n in team.nodes])
     invalid = node.stats.invalid_batches
@@ -350,7 +344,7 @@ def test_bad_or_foreign_batches_never_crash_a_node_nor_move_its_phase(team):
 def test_mangled_covariance_batches_never_crash_the_decoder_the_node_or_its_phase(team):
     """Valid covariance-phase batches with bytes changed, cut short or extended: the decoder raises only
     InvalidMessage, the node never raises, and whatever reaches the phase ends, at worst, in its giving up."""
-    fresh(team)
+    team.forget_phases()
     node = team.nodes[1]
     node.pam = p = PamPhase(node, [n.id for n in team.nodes], timeout=60.0)
     rng = np.random.default_rng(0)
@@ -385,7 +379,7 @@ def test_mangled_covariance_batches_never_crash_the_decoder_the_node_or_its_phas
 def test_sums_that_overflow_end_the_phase_not_the_estimate(team):
     """A member's partial sums that overflow the total (finite on the wire, a lying or broken member):
     the phase gives up instead of writing non-finite covariances."""
-    fresh(team)
+    team.forget_phases()
     phases = [PamPhase(n, [m.id for m in team.nodes]) for n in team.nodes]
     for node, p in zip(team.nodes, phases):
         node.pam = p

@@ -124,10 +124,11 @@ def _foreign(batch: FactorBatch, slot: int, merged: bool) -> tuple[np.ndarray, n
 
 
 class _Blocks:
-    """COO triplets of the stacked local systems, built block by block (positions as flat ``row * n + col``)."""
+    """COO triplets of an ``(n, columns)`` matrix (default square: the stacked local systems), built block by
+    block (positions as flat ``row * columns + col``)."""
 
-    def __init__(self, n: int) -> None:
-        self.n = n
+    def __init__(self, n: int, columns: int | None = None) -> None:
+        self.n, self.m = n, n if columns is None else columns
         self.flat: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
 
@@ -139,13 +140,18 @@ class _Blocks:
         if not len(ca):
             return
         da, db = blocks.shape[1], blocks.shape[2]
-        self.flat.append(((ca * self.n + cb)[:, None, None] + (np.arange(da) * self.n)[:, None]
+        self.flat.append(((ca * self.m + cb)[:, None, None] + (np.arange(da) * self.m)[:, None]
                           + np.arange(db)).ravel())
         self.vals.append(blocks.ravel())
 
+    def add_coo(self, M: sp.coo_matrix, column: int = 0) -> None:
+        """Add the entries of ``M``, its columns from ``column`` on."""
+        self.flat.append(M.row.astype(np.int64) * self.m + M.col + column)
+        self.vals.append(M.data)
+
     def add_joint(self, c: np.ndarray, blocks: np.ndarray) -> None:
         """Add ``blocks (k, D, D)`` at rows and columns ``c (k, D)`` (``-1``: a row and column left out)."""
-        flat = c[:, :, None] * self.n + c[:, None, :]
+        flat = c[:, :, None] * self.m + c[:, None, :]
         ok = c >= 0
         if ok.all():
             self.flat.append(flat.ravel())
@@ -156,16 +162,17 @@ class _Blocks:
             self.vals.append(blocks[both])
 
     def matrix(self) -> sp.csr_matrix:
-        n = self.n
+        n, m = self.n, self.m
         if not self.flat:
-            return sp.csr_matrix((n, n))
+            return sp.csr_matrix((n, m))
         flat = np.concatenate(self.flat)
-        return sp.csr_matrix((np.concatenate(self.vals), (flat // n, flat % n)), shape=(n, n))
+        return sp.csr_matrix((np.concatenate(self.vals), (flat // m, flat % m)), shape=(n, m))
 
     def jittered(self) -> sp.csc_matrix:
         """The matrix of :func:`_jittered` (``H + JITTER |diag(H)| + tiny I``), as CSC without explicit zeros,
-        in one pass: the diagonal is summed from the triplets and added as more of them."""
+        in one pass: the diagonal is summed from the triplets and added as more of them (square only)."""
         n = self.n
+        assert self.m == n, "a jittered matrix is square"
         flat = np.concatenate(self.flat) if self.flat else np.zeros(0, dtype=np.int64)
         vals = np.concatenate(self.vals) if self.vals else np.zeros(0)
         on = flat % (n + 1) == 0   # row == column
@@ -233,11 +240,8 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
         st = graph.stores[name]
         var = np.flatnonzero(_owned(st, np.arange(st.n)))
         if len(var) and st.prior_lam[var].any():
-            c = cols.col(_owner(st.owner[var], merged), w, var)
-            blocks.add(c, c, st.prior_lam[var])
-            if G is not None:
-                L = np.linalg.cholesky(st.prior_lam[var] + 1e-12 * np.eye(st.dim))
-                _scatter(G, c, L @ _normal(rng, f"prior/{name}", st.owner[var], (st.dim, K)))
+            _add_priors(blocks, G, cols.col(_owner(st.owner[var], merged), w, var), st.prior_lam[var], rng,
+                        f"prior/{name}", st.owner[var])
     for batch in graph.batches.values():
         n = batch.n
         if not n:
@@ -282,6 +286,16 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 first = np.unique(c, return_index=True)[1]
                 blocks.add(c[first], c[first], e.v2f_lam[f[first]] + e.f2v_lam[f[first]])
     return cols, blocks.jittered() if jitter else blocks.matrix(), G
+
+
+def _add_priors(blocks: _Blocks, G: np.ndarray | None, c: np.ndarray, lam: np.ndarray, rng, what: str,
+                owners: np.ndarray) -> None:
+    """Unary priors ``lam (k, d, d)`` at first columns ``c (k,)`` into ``blocks`` and, with ``G``, their
+    Perturb-and-MAP perturbations ``L z`` (``lam = L L^T``; ``z`` the draws ``what`` of ``owners (k,)``)."""
+    blocks.add(c, c, lam)
+    if G is not None:
+        L = np.linalg.cholesky(lam + 1e-12 * np.eye(lam.shape[1]))
+        _scatter(G, c, L @ _normal(rng, what, owners, (lam.shape[1], G.shape[1])))
 
 
 def _scatter(G: np.ndarray, c: np.ndarray, g: np.ndarray) -> None:

@@ -714,6 +714,13 @@ class InProcessTeam:
         self.iterate(settle)
         return gather([n.estimate() for n in self.nodes], self.ds)
 
+    def forget_phases(self) -> None:
+        """Forget an earlier covariance phase: the batches still on the network, the nodes' phases."""
+        for node, link in zip(self.nodes, self.links):
+            link.receive()
+            node.take_pam()
+            node.pam = None
+
     def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = (),
                          encoding: Encoding | None = None, absent: Collection[str] = ()) -> list:
         """Every node's covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`, the robots not ``absent`` its
@@ -723,6 +730,9 @@ class InProcessTeam:
         values (default each node's wire encoding). Their estimates then carry them."""
         from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase
 
+        unknown = sorted(set(absent) - {n.id for n in self.nodes})
+        if unknown:
+            raise ValueError(f"absent robots {', '.join(unknown)} are not on the team")
         members = [n.id for n in self.nodes if n.id not in absent]
         active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent and n.id not in absent]
         for node, _ in active:

@@ -40,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from swarmcal.deploy.messages import Encoding, MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
-from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _jittered, _total, local_system
+from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _add_priors, _Blocks, _jittered, _total, local_system
 from swarmcal.team import split_edge_id
 
 _KIND_NAME = {MessageKind.PAM_SETUP: "setup", MessageKind.PAM_VALUES: "values", MessageKind.PAM_SUMS: "sums"}
@@ -160,13 +160,9 @@ class PamPhase:
         keep = (c >= 0) & lam.any(axis=(1, 2))
         c, lam = c[keep], lam[keep]
         if len(c):
-            d = lam.shape[1]
-            r = c[:, None] + np.arange(d)                                   # (k, d) the prior's rows
-            self.M = self.M + sp.csr_matrix((lam.ravel(), (np.repeat(r, d, axis=1).ravel(), np.tile(r, (1, d)).ravel())),
-                                            shape=self.M.shape)
-            L = np.linalg.cholesky(lam + 1e-12 * np.eye(d))
-            z = OwnerDraws(node.config.seed).normal("summary", np.full(len(c), node.i), (d, self.K))
-            np.add.at(self.G, r, L @ z)
+            priors = _Blocks(self.cols.total)
+            _add_priors(priors, self.G, c, lam, OwnerDraws(node.config.seed), "summary", np.full(len(c), node.i))
+            self.M = self.M + priors.matrix()
         mirrors = c1[gone]
         return mirrors[mirrors >= 0], len(c)
 
@@ -213,10 +209,11 @@ class PamPhase:
         order = np.argsort(ids)
         self.tgt_ids, self.tgt_obs, self.tgt_first = ids[order], obs[order], self.local[first[order]]
         rec = np.concatenate([r for _, r in recs])[order] if recs else None
-        own = self.M[self.own_cols][:, self.own_cols].tocoo()
-        mirror = self.M[self.own_cols][:, (self.c1[:, None] + np.arange(dt)).ravel()].tocoo()
         n_a, n_b = dt * len(self.obs_ids), ds * len(self.tgt_ids)
-        rows, colx, vals = [own.row, mirror.row], [own.col, mirror.col + n_own], [own.data, mirror.data]
+        rows = _Blocks(n_own, n_own + n_a + n_b)
+        mine = self.M[self.own_cols]
+        rows.add_coo(mine[:, self.own_cols].tocoo())
+        rows.add_coo(mine[:, (self.c1[:, None] + np.arange(dt)).ravel()].tocoo(), n_own)   # the targets' markers
         g = self.G[self.own_cols].copy()
         if rec is not None:
             k = len(rec)
@@ -224,17 +221,10 @@ class PamPhase:
             D = np.zeros((k, dt, dt))
             D[:, iu[0], iu[1]] = rec["diag"]
             D[:, iu[1], iu[0]] = rec["diag"]
-            r = self.tgt_first[:, None] + np.arange(dt)           # (k, dt) my marker's rows
-            rows.append(np.repeat(r, dt, axis=1).ravel())
-            colx.append(np.tile(r, (1, dt)).ravel())
-            vals.append(D.ravel())
-            cb = n_own + n_a + np.arange(n_b).reshape(k, ds)      # the observer's pose columns
-            rows.append(np.repeat(r, ds, axis=1).ravel())
-            colx.append(np.tile(cb, (1, dt)).ravel())
-            vals.append(rec["coupling"].ravel())
-            np.add.at(g, r, rec["g"].reshape(k, dt, self.K))
-        H = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(colx))),
-                          shape=(n_own, n_own + n_a + n_b))
+            rows.add(self.tgt_first, self.tgt_first, D)                               # on my markers
+            rows.add(self.tgt_first, n_own + n_a + ds * np.arange(k), rec["coupling"].reshape(k, dt, ds))
+            np.add.at(g, self.tgt_first[:, None] + np.arange(dt), rec["g"].reshape(k, dt, self.K))
+        H = rows.matrix()
         H = sp.hstack([_jittered(H[:, :n_own]), H[:, n_own:]]).tocsr()
         shared = np.concatenate([(self.local[self.c0][:, None] + np.arange(ds)).ravel(),
                                  (self.tgt_first[:, None] + np.arange(dt)).ravel()])
