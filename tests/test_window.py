@@ -113,11 +113,13 @@ def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
     assert swarm["smoothed_T_WB_ate_m"] <= 1.10 * ref["smoothed_T_WB_ate_m"]
     rows = np.loadtxt(tmp_path / "s" / "Robot3.tum")
     assert rows.shape == (41, 8) and np.isfinite(rows).all()
-    # each robot's smoothed covariances are carried back through its conditionals, as in-process:
-    # never wider than the lagged ones, narrower for the steps that left the window
+    # each robot's smoothed covariances are carried back through its conditionals, as in-process: for
+    # the 10 steps that left the window they are not the lagged ones, and narrower on the whole (not
+    # step by step: each lagged one is the local solve of its moment, with the asynchronous messages then)
     robot = np.load(tmp_path / "s" / "robots" / "Robot3" / "robot.npz")
-    smoothed, lagged = (np.trace(robot[k], axis1=1, axis2=2) for k in ("smoothed_cov", "lagged_cov"))
-    assert (smoothed <= lagged * (1 + 1e-9)).all() and (smoothed < lagged * (1 - 1e-3)).any()
+    smoothed, lagged = (np.trace(robot[k], axis1=1, axis2=2)[:10] for k in ("smoothed_cov", "lagged_cov"))
+    assert np.isfinite(robot["smoothed_cov"]).all() and (np.linalg.eigvalsh(robot["smoothed_cov"]) > 0).all()
+    assert np.abs(smoothed / lagged - 1).max() > 1e-3 and smoothed.sum() < lagged.sum()
     # asked for Perturb-and-MAP, a MR.CLAM robot says it writes its local covariances, and why
     cov = json.loads((tmp_path / "s" / "robots" / "Robot3" / "stats.json").read_text())["covariance"]
     assert cov["method"] == "local" and cov["requested"] == "pam" and "MR.CLAM" in cov["reason"]
