@@ -64,6 +64,22 @@ def test_small_team_z2_within_chi_square_bounds(team_run):
     assert runs["pam"].stats["covariance"]["method"] == "pam"
 
 
+@pytest.mark.parametrize("output", ["smoothed", "lagged", "filter"])
+def test_windowed_team_covariances_are_the_estimators_own(output):
+    """With a window of 6 steps the default covariances are the window lanes' (:class:`~swarmcal.marginals.
+    WindowLanes`), the windowed estimator's own error covariance: every quantity's mean z^2 within the
+    must-show range [0.7, 1.5] (measured 0.73-1.29 over the three outputs; plain Perturb-and-MAP of the
+    window's graph, whose marginal factors double count the other robots' messages, gave T_WB translation
+    2.9-3.2 at N=16, ``docs/results.md``), the calibration's also within their 95% chi-square bounds."""
+    ds = simulate(SimConfig(robots=6, steps=24, seed=3))
+    run = solve(ds, SolverConfig(seed=3, window=6, output=output))
+    assert run.stats["covariance"]["lanes"] == "window"
+    for name, c in evaluate_consistency(run.estimate, ds.groundtruth).items():
+        assert 0.7 <= c.mean_z2 <= 1.5, (name, c.mean_z2)
+        if name in ("T_BS", "t_BM"):
+            assert c.mean_z2_bounds[0] <= c.mean_z2 <= c.mean_z2_bounds[1], (name, c.mean_z2)
+
+
 def test_covariance_csv_round_trip(team_run, tmp_path: Path):
     """covariance.csv holds the full blocks; sigma columns are their diagonals; reading gives them back
     to rounding."""

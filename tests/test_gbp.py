@@ -279,12 +279,19 @@ def test_non_finite_messages_never_reach_the_estimate():
     np.testing.assert_allclose(st.values[0], [1.0, 1.0], atol=1e-8)  # the healthy factor still solves
 
 
-def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode: str):
+def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode: str, lanes=None, shift=None):
     """Linear-Gaussian chains ``x_g(t)`` in R^2, one per group, each with a static parameter ``theta_g``
     seen from every step (loops), optionally cross factors between the groups' states of a step;
     solved by sliding-window GBP (``mode``: "joint" or "messages"). Returns the exact solution, the
-    estimates of ``theta`` and of every state (by back-substitution with "joint")."""
+    estimates of ``theta`` and of every state (by back-substitution with "joint").
+
+    ``lanes``: a :class:`~swarmcal.marginals.WindowLanes` solved before each marginalisation and carried
+    by it; each factor's lanes are ``K`` draws of a generator of its own (seeded 99), then the estimates
+    are ``(x, lane steps (K, d))`` (back-substituted through the conditionals' ``offset_lanes``).
+    ``shift``: ``(k, K)``, each factor's whitened residual offset by its lane ``k`` of ``K`` (``b - sigma e_k``)."""
     d = 2
+    draws = np.random.default_rng(99)
+    K = lanes.samples if lanes is not None else shift[1] if shift is not None else 1
     g = FactorGraph(GBPConfig(regulariser=Regulariser.off()))
     st = g.add_store("x", Rn(d))
     unary, pair = LinearFactor((d,), d), LinearFactor((d, d), d)
@@ -295,8 +302,13 @@ def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode
     rows, ids = [], {}            # dense problem over global ids; ids: global id -> store index
 
     def add(batch, factor, gids, A, b, s, own):
-        g.add_factors(batch, [np.array([ids[i]]) for i in gids], factor.pack([a[None] for a in A], b[None]),
-                      s, own)
+        e = draws.standard_normal((d, K))
+        bb = b if shift is None else b - s * e[:, shift[0]]
+        row = g.add_factors(batch, [np.array([ids[i]]) for i in gids], factor.pack([a[None] for a in A], bb[None]),
+                            s, own)
+        if lanes is not None:
+            lanes.factor_lanes(g.batches[batch])
+            g.batches[batch].lanes[row] = e
         rows.append((gids, A, b, s))
 
     theta = [("theta", k) for k in owner]
@@ -310,10 +322,13 @@ def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode
             old = [("x", k, t - window) for k in owner]
             removed = {"x": np.array([ids[i] for i in old])}
             joint = None
+            if lanes is not None:
+                lanes.solve(g, tol=1e-12)
             if mode == "joint":
                 joint = JointMarginal("marginal", [("x", removed["x"])],
                                       [np.array([ids[("x", k, t - window + 1)] for k in owner]),
-                                       np.array([ids[i] for i in theta])], owner)
+                                       np.array([ids[i] for i in theta])], owner,
+                                      lanes=None if lanes is None else lanes.steps)
             remap = g.marginalise(removed, joint)["x"]
             if joint is not None:
                 conditionals.append((old, joint.conditional))
@@ -340,11 +355,20 @@ def _sliding_chains(rng, groups: int, steps: int, window: int, cross: bool, mode
     mean, _ = dense_solution([([index[i] for i in r[0]], *r[1:]) for r in rows], len(order), d)
     exact = {i: mean[index[i]] for i in order}
     estimate = {i: st.values[ids[i]].copy() for i in ids}
+    if lanes is not None:
+        lanes.solve(g, tol=1e-12)
+        lane = {i: lanes.steps["x"][ids[i]] for i in ids}
     for old, c in reversed(conditionals):   # back-substitution, newest first
         d_K = np.concatenate([np.array([estimate[("x", k, old[0][2] + 1)] for k in owner]) - c.x_kept[0],
                               np.array([estimate[i] for i in theta]) - c.x_kept[1]], axis=1)
         x = c.x_removed[0] + c.offset + (c.gain @ d_K[..., None])[..., 0]
         estimate.update(zip(old, x))
+        if lanes is not None:
+            l_K = np.concatenate([np.array([lane[("x", k, old[0][2] + 1)] for k in owner]),
+                                  np.array([lane[i] for i in theta])], axis=1)
+            lane.update(zip(old, c.offset_lanes + c.gain @ l_K))
+    if lanes is not None:
+        estimate = {i: (x, lane[i]) for i, x in estimate.items()}
     return exact, estimate
 
 
@@ -368,3 +392,27 @@ def test_joint_marginalisation_across_groups_beats_folding():
         exact, est = _sliding_chains(np.random.default_rng(6), 3, 12, 3, cross=True, mode=mode)
         errors[mode] = max(np.abs(est[("theta", k)] - exact[("theta", k)]).max() for k in range(3))
     assert errors["joint"] < 0.5 * errors["messages"]
+
+
+def test_window_lanes_are_the_windowed_estimators_response():
+    """Perturb-and-MAP lanes carried through joint marginalisation (:class:`~swarmcal.marginals.WindowLanes`)
+    are the sliding-window estimator's own response to its factors' noise: offsetting every factor's
+    whitened residual by its lane-k draw and solving again moves every estimate, in the window and
+    back-substituted before it, by lane k's step. Exact (1e-7) where the groups share no factor; with
+    factors between the groups, whose messages summarise the other group's states, the lanes move those
+    messages' means with their variables' lane steps rather than the messages' own response (an
+    approximation: measured 0.016 against responses up to 0.41; asserted below 10% of the largest)."""
+    from swarmcal.marginals import WindowLanes
+
+    for groups, cross, tol in ((2, False, 1e-7), (3, True, 0.1)):
+        K = 3
+        _, base = _sliding_chains(np.random.default_rng(5), groups, 12, 3, cross=cross, mode="joint",
+                                  lanes=WindowLanes(K))
+        for k in range(K):
+            _, moved = _sliding_chains(np.random.default_rng(5), groups, 12, 3, cross=cross, mode="joint",
+                                       shift=(k, K))
+            response = {i: moved[i] - x for i, (x, _) in base.items()}
+            largest = max(np.abs(r).max() for r in response.values())
+            assert largest > 0.1
+            worst = max(np.abs(response[i] - lane[:, k]).max() for i, (_, lane) in base.items())
+            assert worst <= tol * (largest if cross else 1.0), (groups, k, worst, largest)

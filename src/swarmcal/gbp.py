@@ -351,6 +351,9 @@ class FactorBatch(_Tracked):
         self.weight = np.ones(capacity)
         #: an opaque id per factor for its builder (a robot node's inter-robot edge id), kept by compaction
         self.tag = np.zeros(capacity, dtype=np.uint64)
+        #: Perturb-and-MAP lanes through a window (:class:`swarmcal.marginals.WindowLanes`): each factor's
+        #: perturbations ``(cap, m, K)`` of its whitened residual, NaN until drawn; None when not tracked
+        self.lanes: np.ndarray | None = None
         self.edges = []
         for store in stores:
             if store.group is not None and store.group.tangent_dim != store.dim:
@@ -377,8 +380,9 @@ class FactorBatch(_Tracked):
             for name in ("sigma", "owner", "lam", "weight", "tag"):
                 setattr(self, name, _grow(getattr(self, name), capacity))
             self.energy = np.concatenate([self.energy, np.full(capacity - len(self.energy), np.nan)])
-            if self.meas is not None:
-                self.meas = _grow(self.meas, capacity)
+            for name in ("meas", "lanes"):
+                if getattr(self, name) is not None:
+                    setattr(self, name, _grow(getattr(self, name), capacity))
             for edge in self.edges:
                 edge.grow(capacity)
         idx = np.arange(self.n, self.n + k)
@@ -393,6 +397,8 @@ class FactorBatch(_Tracked):
         self.energy[idx] = np.nan
         self.weight[idx] = 1.0
         self.tag[idx] = tag
+        if self.lanes is not None:
+            self.lanes[idx] = np.nan
         rows = slice(self.n, self.n + k)
         for edge, var in zip(self.edges, variables):
             var = np.asarray(var, dtype=np.int64)
@@ -410,7 +416,7 @@ class FactorBatch(_Tracked):
         self.n += k
         return idx
 
-    _arrays = ("sigma", "owner", "lam", "energy", "weight", "meas", "tag")
+    _arrays = ("sigma", "owner", "lam", "energy", "weight", "meas", "tag", "lanes")
 
     def compact(self, keep: np.ndarray) -> None:
         """Keep only factors ``keep (n,) bool``, in order, with their messages."""
@@ -504,6 +510,8 @@ class Conditional:
     gain: np.ndarray
     offset: np.ndarray
     covariance: np.ndarray
+    #: the offset's Perturb-and-MAP lanes ``(G, D_R, K)`` (with :attr:`JointMarginal.lanes`), else None
+    offset_lanes: np.ndarray | None = None
 
 
 @dataclass
@@ -515,6 +523,13 @@ class JointMarginal:
     :class:`~swarmcal.factors.Marginal` factors owned by ``owner (G,)``). In a removed factor, the
     variables outside the group (another robot's, or kept ones outside the slots) are summarised
     by their messages to it, as in a GBP message; within the group the elimination is exact.
+
+    ``lanes``: the Perturb-and-MAP lanes' steps ``(n, d, K)`` per store at the current values (every
+    variable's: :class:`swarmcal.marginals.WindowLanes`). With them the elimination carries ``K``
+    more right-hand sides: the removed factors' lane perturbations (``batch.lanes``), and for each
+    summarising message its mean moved by the lane's step of its variable. The new factors' lanes and
+    the conditional's ``offset_lanes`` are their Schur complements: the windowed estimator's own
+    linear response to its measurements' noise, carried past the window.
     """
 
     batch: str
@@ -522,12 +537,13 @@ class JointMarginal:
     kept: list[np.ndarray]
     owner: np.ndarray
     conditional: Conditional | None = None
+    lanes: dict[str, np.ndarray] | None = None
 
 
 class _Elimination:
-    """The groups' joint Gaussians ``d^T A d + 2 b^T d`` (``A (G, D, D)``, ``b (G, D)``; the removed
-    positions first, then the kept slots) built from the removed factors, for
-    :meth:`FactorGraph.marginalise`."""
+    """The groups' joint Gaussians ``d^T A d + 2 b^T d`` (``A (G, D, D)``; the removed positions first,
+    then the kept slots) built from the removed factors, for :meth:`FactorGraph.marginalise`; ``b (G, D,
+    C)`` holds ``b`` and, with lanes, its ``C - 1`` Perturb-and-MAP lanes (:class:`JointMarginal`)."""
 
     def __init__(self, graph: "FactorGraph", joint: JointMarginal) -> None:
         self.graph, self.joint = graph, joint
@@ -538,15 +554,17 @@ class _Elimination:
         start = np.cumsum([0] + dims)
         self.removed_dim = int(start[len(joint.removed)])
         G, D = len(joint.owner), int(start[-1])
+        self.lanes = joint.lanes
+        C = 1 if joint.lanes is None else 1 + next(iter(joint.lanes.values())).shape[-1]
         self.group = {name: np.full(st.n, -1) for name, st in graph.stores.items()}
         self.offset = {name: np.full(st.n, -1) for name, st in graph.stores.items()}
         for (st, idx), o in zip(places, start):
             self.group[st.name][idx] = np.arange(G)
             self.offset[st.name][idx] = o
-        self.A, self.b = np.zeros((G, D, D)), np.zeros((G, D))
+        self.A, self.b = np.zeros((G, D, D)), np.zeros((G, D, C))
         for (st, idx), o, d in zip(places[: len(joint.removed)], start, dims):  # their unary priors
             self.A[:, o:o + d, o:o + d] += st.prior_lam[idx]
-            self.b[:, o:o + d] -= st.prior_eta[idx]
+            self.b[:, o:o + d, 0] -= st.prior_eta[idx]
         self.x_removed = [st.values[idx].copy() for st, idx in places[: len(joint.removed)]]
         self.x_kept = [st.values[idx].copy() for st, idx in places[len(joint.removed):]]
         self.carried = [(np.zeros((G, d)), np.zeros((G, d, d))) for d in dims[len(joint.removed):]]
@@ -566,15 +584,21 @@ class _Elimination:
         if batch.remote:   # another robot's factor: what it said is its message to our variable
             e, g = batch.edges[0], groups[0]
             mine = np.flatnonzero(g >= 0)
+            eta = -e.f2v_eta[rows[mine]][..., None]   # (a remote factor's message has no lanes)
             self._add(g[mine], first_pos[0][mine, None] + np.arange(e.store.dim), e.f2v_lam[rows[mine]],
-                      -e.f2v_eta[rows[mine]])
+                      np.concatenate([eta, np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,))], axis=-1))
             return
         o = batch.offsets
         r, J, _ = batch.linearise([e.store.values[e.var[rows]] for e in batch.edges], rows, self.graph.compiled)
         scale = np.sqrt(batch.weight[rows])[:, None]
         J, r = J * scale[..., None], r * scale
         Jt = np.swapaxes(J, 1, 2)
-        H, h = Jt @ J, (Jt @ r[..., None])[..., 0]
+        H, h = Jt @ J, Jt @ r[..., None]   # h (k, D, C): the linear term, then its lanes J^T e
+        if self.lanes is not None:
+            if batch.lanes is None or np.isnan(batch.lanes[rows]).any():
+                raise ValueError(f"factors of {batch.name} have no lanes drawn")
+            h = np.concatenate([h, Jt @ batch.lanes[rows]], axis=-1)
+        C = h.shape[-1]
         incoming: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         S, bits = len(batch.edges), 1 << np.arange(len(batch.edges))
         for a in range(S):   # rows by the first slot of each group they touch, then by its slots there
@@ -600,12 +624,15 @@ class _Elimination:
                         d = o[i + 1] - o[i]
                         eta, lam = self._incoming(batch, i, rows, incoming)
                         Hoo[:, at:at + d, at:at + d] += lam[sel]
-                        ho[:, at:at + d] -= eta[sel]
+                        ho[:, at:at + d, 0] -= eta[sel]
+                        if self.lanes is not None:   # the message's mean moves with its variable's lane step
+                            e = batch.edges[i]
+                            ho[:, at:at + d, 1:] -= lam[sel] @ self.lanes[e.store.name][e.var[rows[sel]]]
                         at += d
                     Hio = Hs[:, ci[:, None], co]
-                    X = self._pinv(Hoo) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho[..., None]], axis=-1)
-                    Hii = Hii - Hio @ X[..., :-1]
-                    hi = hi - (Hio @ X[..., -1:])[..., 0]
+                    X = self._pinv(Hoo) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho], axis=-1)
+                    Hii = Hii - Hio @ X[..., :-C]
+                    hi = hi - Hio @ X[..., -C:]
                 pos = np.concatenate([first_pos[i][sel, None] + np.arange(o[i + 1] - o[i]) for i in ins], axis=1)
                 self._add(groups[a, sel], pos, Hii, hi)
 
@@ -634,22 +661,22 @@ class _Elimination:
         return cache[slot]
 
     def _add(self, g: np.ndarray, pos: np.ndarray, Hii: np.ndarray, hi: np.ndarray) -> None:
-        """Queue ``Hii (k, p, p)``, ``hi (k, p)`` for groups ``g (k,)`` at positions ``pos (k, p)`` (summed into
-        ``A``, ``b`` by :meth:`_sum`, one scatter for all)."""
-        G, D = self.b.shape
+        """Queue ``Hii (k, p, p)``, ``hi (k, p, C)`` for groups ``g (k,)`` at positions ``pos (k, p)`` (summed
+        into ``A``, ``b`` by :meth:`_sum`, one scatter for all)."""
+        G, D, C = self.b.shape
         self._flat_A.append(((g[:, None, None] * D + pos[:, :, None]) * D + pos[:, None, :]).ravel())
         self._vals_A.append(Hii.ravel())
-        self._flat_b.append((g[:, None] * D + pos).ravel())
+        self._flat_b.append(((g[:, None, None] * D + pos[:, :, None]) * C + np.arange(C)).ravel())
         self._vals_b.append(hi.ravel())
 
     def _sum(self) -> None:
         """Add the queued blocks of :meth:`_add` into ``A`` and ``b``."""
         if self._flat_A:
-            G, D = self.b.shape
+            G, D, C = self.b.shape
             self.A += np.bincount(np.concatenate(self._flat_A), np.concatenate(self._vals_A),
                                   minlength=G * D * D).reshape(G, D, D)
             self.b += np.bincount(np.concatenate(self._flat_b), np.concatenate(self._vals_b),
-                                  minlength=G * D).reshape(G, D)
+                                  minlength=G * D * C).reshape(G, D, C)
             self._flat_A, self._vals_A, self._flat_b, self._vals_b = [], [], [], []
 
     def carry(self, e: Edge, fold: np.ndarray) -> np.ndarray:
@@ -672,13 +699,15 @@ class _Elimination:
         """Schur-eliminate the removed positions of every group: the marginals ``(H_K, h_K)`` and the conditional."""
         self._sum()
         Dr, A, b = self.removed_dim, self.A, self.b
+        C = b.shape[2]
         Ark = A[:, :Dr, Dr:]
         # pseudo-inverses: a direction without information is eliminated without a say in the rest
         inverse = self._pinv(A[:, :Dr, :Dr])
-        X = inverse @ np.concatenate([Ark, b[:, :Dr, None]], axis=-1)
-        self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-1])
-        self.h = b[:, Dr:] - (np.swapaxes(Ark, 1, 2) @ X[..., -1:])[..., 0]
-        return Conditional(self.x_removed, self.x_kept, -X[..., :-1], -X[..., -1], _symmetrise(inverse))
+        X = inverse @ np.concatenate([Ark, b[:, :Dr]], axis=-1)
+        self.H = _symmetrise(A[:, Dr:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., :-C])
+        self.h = b[:, Dr:] - np.swapaxes(Ark, 1, 2) @ X[..., -C:]   # (G, D_K, C)
+        return Conditional(self.x_removed, self.x_kept, -X[..., :-C], -X[..., -C], _symmetrise(inverse),
+                           -X[..., 1 - C:] if C > 1 else None)
 
     def add_marginals(self, remaps: dict[str, np.ndarray]) -> None:
         """Add the dense factors ``|R d + c|^2`` (``R^T R = H_K``, ``R^T c = h_K``) on the kept
@@ -687,11 +716,15 @@ class _Elimination:
         informed = w > 1e-12 * np.maximum(w.max(axis=-1, keepdims=True), 1e-300)   # drop null directions
         root = np.sqrt(np.where(informed, w, 1.0))
         R = np.swapaxes(V * np.where(informed, root, 0.0)[:, None, :], 1, 2)
-        c = np.where(informed, (np.swapaxes(V, 1, 2) @ self.h[..., None])[..., 0] / root, 0.0)
+        c = np.where(informed[..., None], (np.swapaxes(V, 1, 2) @ self.h) / root[..., None], 0.0)   # (G, D_K, C)
         graph, batch = self.graph, self.graph.batches[self.joint.batch]
         variables = [remaps[st.name][idx] for st, idx in self.kept_places]
-        rows = graph.add_factors(self.joint.batch, variables, batch.factor.pack(self.x_kept, R, c),
+        rows = graph.add_factors(self.joint.batch, variables, batch.factor.pack(self.x_kept, R, c[..., 0]),
                                  np.ones(batch.factor.residual_dim), self.joint.owner)
+        if self.lanes is not None:   # the new factors' lanes: their residual's response c_k - c
+            if batch.lanes is None:
+                batch.lanes = np.full((len(batch.sigma),) + c[0, :, 1:].shape, np.nan)
+            batch.lanes[rows] = c[..., 1:]
         ws = _Scratch()
         for e, var, (eta, lam) in zip(batch.edges, variables, self.carried):
             e.f2v_eta[rows], e.f2v_lam[rows] = eta, lam

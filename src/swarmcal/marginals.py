@@ -67,6 +67,8 @@ class Marginals:
     dims: np.ndarray
     extra_bytes: np.ndarray
     info: dict = field(default_factory=dict)
+    #: Perturb-and-MAP's lane steps ``steps[store] (n, d, K)`` of every variable (:class:`WindowLanes`), else None
+    steps: dict[str, np.ndarray] | None = None
 
 
 class _Columns:
@@ -257,7 +259,9 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                                    for a, ca in enumerate(c)], axis=1)   # (n, D): each row's column
             blocks.add_joint(rows, np.swapaxes(J, 1, 2) @ J)
             if G is not None:
-                g = -np.swapaxes(J, 1, 2) @ _normal(rng, f"factor/{batch.name}", batch.owner[:n], (J.shape[1], K))
+                draws = (rng.factor_lanes(batch) if isinstance(rng, WindowLanes) else
+                         _normal(rng, f"factor/{batch.name}", batch.owner[:n], (J.shape[1], K)))
+                g = -np.swapaxes(J, 1, 2) @ draws
                 for a in range(len(batch.edges)):
                     _scatter(G, c[a], g[:, o[a]:o[a + 1]])
         if not messages:
@@ -432,10 +436,55 @@ class OwnerDraws:
         return out
 
 
-def _normal(rng: np.random.Generator | OwnerDraws, what: str, owners: np.ndarray, shape: tuple[int, ...]
-            ) -> np.ndarray:
+class WindowLanes:
+    """Perturb-and-MAP through a sliding window: the lanes of the windowed estimator itself.
+
+    A window's marginal factors summarise the steps that left it with the other robots' variables
+    entering as their loopy GBP messages (:class:`~swarmcal.gbp.JointMarginal`), so they double count,
+    and Perturb-and-MAP on the window's graph, which takes them for measurements, inherits that
+    (``docs/results.md``, "With a sliding window"). Here a factor keeps its lane perturbations for as
+    long as it lives (``FactorBatch.lanes``, drawn when it first meets a lane solve), and a marginal
+    factor's are not drawn but carried: the Schur complement of the removed factors' perturbations and
+    of their summarising messages, each moved by its variable's lane step (the elimination's
+    ``lanes``). A lane is then the linear response of the windowed estimator, as it is, to one draw of
+    all the noise it has seen, and the lanes' spread is that estimator's error covariance, double
+    counting and all: the linearised estimator's ``Cov(L e) = L Sigma L^T`` sampled by ``L e_k``.
+    The plain sample covariance of the ``samples`` lanes (their right-hand sides are no draws from
+    ``N(0, H)``, so the Rao-Blackwellisation of :func:`perturb_and_map` does not apply). ``steps``: the
+    lane steps of every variable from the last :meth:`solve`, what the next marginalisation carries.
+    Unary store priors (folded messages: ``marginalisation="messages"``) have no lanes: refused."""
+
+    def __init__(self, samples: int = 32, seed: int = 0) -> None:
+        self.samples = samples
+        self.rng = np.random.default_rng([int(seed), zlib.crc32(b"window lanes")])
+        self.steps: dict[str, np.ndarray] | None = None
+
+    def factor_lanes(self, batch: FactorBatch) -> np.ndarray:
+        """The lanes ``(n, m, K)`` of ``batch``'s factors, drawing standard normals for those without."""
+        n, K = batch.n, self.samples
+        if batch.lanes is None or batch.lanes.shape[2] != K:
+            batch.lanes = np.full((len(batch.sigma), batch.factor.residual_dim, K), np.nan)
+        new = np.flatnonzero(np.isnan(batch.lanes[:n, 0, 0]))
+        if len(new):
+            batch.lanes[new] = self.rng.standard_normal((len(new), batch.factor.residual_dim, K))
+        return batch.lanes[:n]
+
+    def normal(self, what: str, owners: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        raise ValueError(f"{what}: unary priors have no window lanes (use joint marginalisation)")
+
+    def solve(self, graph: FactorGraph, stores: list[str] | None = None, iterations: int = 100,
+              tol: float = 1e-4) -> Marginals:
+        """The lanes' covariances of ``stores`` at the graph's current point (:func:`perturb_and_map`)
+        and their :attr:`steps`."""
+        res = perturb_and_map(graph, self.samples, iterations, tol, stores=stores, draws=self)
+        self.steps = res.steps
+        return res
+
+
+def _normal(rng: np.random.Generator | OwnerDraws | WindowLanes, what: str, owners: np.ndarray,
+            shape: tuple[int, ...]) -> np.ndarray:
     """Standard normal draws ``(len(owners), *shape)``: from one generator in the graph's order, or per owner."""
-    if isinstance(rng, OwnerDraws):
+    if isinstance(rng, (OwnerDraws, WindowLanes)):
         return rng.normal(what, np.asarray(owners), shape)
     return rng.standard_normal((len(owners), *shape))
 
@@ -510,10 +559,14 @@ class PamOwner:
         self.rz = rz
         return False
 
-    def finish(self, first: np.ndarray, dim: int) -> np.ndarray:
+    def finish(self, first: np.ndarray, dim: int, rao_blackwell: bool = True) -> np.ndarray:
         """Covariances ``(k, dim, dim)`` of its variables whose first own columns are ``first (k,)``:
         ``(H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = d_o,k - H_oo^-1 g_o,k = E[d_o | the rest]``
-        (the law of total covariance: exact within the owner, sampled only for what the others add)."""
+        (the law of total covariance: exact within the owner, sampled only for what the others add);
+        not ``rao_blackwell``: ``mean_k d_o,k d_o,k^T``, the lanes' plain spread."""
+        if not rao_blackwell:
+            d = self.x[_diagonal_columns(first, dim)]
+            return d @ np.swapaxes(d, 1, 2) / self.x.shape[1]
         d = (self.x - self.z0)[_diagonal_columns(first, dim)]   # (k, dim, K)
         return d @ np.swapaxes(d, 1, 2) / self.x.shape[1] + _inverse_blocks(self.lu, _diagonal_columns(first, dim))
 
@@ -542,7 +595,7 @@ def _total(parts: list[np.ndarray]) -> np.ndarray:
 
 def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100, tol: float = 1e-4,
                     seed: int = 0, stores: list[str] | None = None, robust: bool = True,
-                    draws: Literal["team", "owner"] = "team") -> Marginals:
+                    draws: Literal["team", "owner"] | WindowLanes = "team") -> Marginals:
     """Perturb-and-MAP covariances (see the module docstring) of ``stores`` (default: all).
 
     ``samples`` perturbed problems linearised at the current values: each factor's whitened residual
@@ -559,12 +612,16 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     ``Cov(d_o) = (H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = E[d_o | the rest] = d_o,k - H_oo^-1
     g_o,k``, exact within the owner and sampled only for what the other owners add. ``draws``: "team",
     one generator over the whole graph; "owner", each owner's own (:class:`OwnerDraws`), what the robot
-    nodes draw. Returns per owner its share of the wall time (block work timed per owner, the rest
+    nodes draw; a :class:`WindowLanes`, the factors' own lanes (plain sample covariances, and every
+    variable's lane steps in ``steps``). Returns per owner its share of the wall time (block work timed per owner, the rest
     divided evenly) and the bytes it sent (``extra_bytes``: boundary values at :data:`PAM_VALUE_BYTES` and
     sums at 8 bytes a number).
     """
     start = time.perf_counter()
-    if draws == "team":
+    lanes = isinstance(draws, WindowLanes)
+    if lanes:
+        cols, H, G = local_system(graph, robust, (draws, draws.samples), merged=True)
+    elif draws == "team":
         cols, H, G = local_system(graph, robust, (np.random.default_rng(seed), samples), merged=True)
     elif draws == "owner":
         cols, H, G = _owner_shares(graph, robust, seed, samples)
@@ -620,8 +677,20 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
         for k, (worker, i) in enumerate(zip(team, idx)):
             mine = np.flatnonzero(col_owner[first] == owners[k])
             if len(mine):
-                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim)
+                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim,
+                                                  not lanes)
         cov[name] = c
+    steps = None
+    if lanes:
+        X = np.empty_like(G)
+        for worker, i in zip(team, idx):
+            X[i] = worker.x
+        steps = {}
+        for w, name in enumerate(cols.names):
+            st = graph.stores[name]
+            sel = keys[cols.which_of == w]
+            steps[name] = np.zeros((st.n, st.dim, G.shape[1]))
+            steps[name][cols.var_of[sel]] = X[_diagonal_columns(cols.start[sel], st.dim)]
     wall = time.perf_counter() - start
     seconds += (wall - seconds.sum()) / len(owners)
     coo = H.tocoo()
@@ -630,7 +699,8 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     boundary = np.bincount(np.searchsorted(owners, col_owner[pairs[0]]), minlength=len(owners))
     sent = done * samples * (PAM_VALUE_BYTES * boundary + 8 * 2)
     return Marginals(cov, owners, seconds, np.array([len(i) for i in idx]), sent.astype(np.int64),
-                     {"iterations": done, "samples": samples, "wall_s": wall, "residual": team[0].residual})
+                     {"iterations": done, "samples": G.shape[1], "wall_s": wall, "residual": team[0].residual}
+                     | ({"lanes": "window"} if lanes else {}), steps)
 
 
 METHODS = ("pam", "local", "beliefs")

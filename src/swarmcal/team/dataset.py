@@ -76,7 +76,7 @@ class Team(TeamGraph):
         est = Estimate(robots=[self.ds.robots[i] for i in self.mine], poses=result.poses(output).copy(),
                        T_BS=T_BS, t_BM=t_BM)
         self.covariance_cost = team_covariance(est, self, result.covariance(output), self.config.covariance,
-                                               self.config.seed, output)
+                                               self.config.seed, output, result.marginals)
         return est
 
 

@@ -139,6 +139,9 @@ class TeamGraph:
         #: (n, dof, dof))`` of the local robots, the conditional of ``T_WB(k)`` for :meth:`smoothed` and
         #: :meth:`smoothed_covariance`
         self.conditionals: list[tuple] = []
+        #: per eliminated step with lanes (:class:`~swarmcal.marginals.WindowLanes`): its conditional's
+        #: offset lanes ``(n, dof, K)``, for :meth:`smoothed_lanes` (in-process; not in the robot's state)
+        self.conditional_lanes: dict[int, np.ndarray] = {}
 
     # -- building -------------------------------------------------------------------------
     @property
@@ -222,15 +225,19 @@ class TeamGraph:
                                    np.broadcast_to(sigma, z.shape)[mine], self.robot[o])
 
     # -- the window -----------------------------------------------------------------------
-    def marginalise_step(self, k: int) -> dict[str, np.ndarray]:
+    def marginalise_step(self, k: int, lanes: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Eliminate the variables of step ``k`` (every robot's, mirrors included) and remap the index
-        tables; returns :meth:`FactorGraph.marginalise`'s remaps (per store, old index -> new, -1)."""
+        tables; returns :meth:`FactorGraph.marginalise`'s remaps (per store, old index -> new, -1).
+        ``lanes``: Perturb-and-MAP's lane steps to carry (:class:`~swarmcal.gbp.JointMarginal`; joint
+        marginalisation only)."""
         m = self.mine
         removed = {"T_WB": self.wb[m, k], "T_WS": self.ws[m, k], "t_WM": self.wm[m, k]}
         joint = None
         if self.config.marginalisation == "joint":
             kept = [self.wb[m, k + 1], self.bs[m], self.bm[m]] + ([self.oc[m]] if self.calibrated_odometry else [])
-            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot[m])
+            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot[m], lanes=lanes)
+        elif lanes is not None:
+            raise ValueError("lanes are carried by joint marginalisation only")
         mirrors = self.wm[~self.local, k]
         variables = dict(removed, t_WM=np.concatenate([removed["t_WM"], mirrors[mirrors >= 0]]))
         remap = self.graph.marginalise(variables, joint)
@@ -239,6 +246,8 @@ class TeamGraph:
             D = self.group.tangent_dim
             self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :D], c.offset[:, :D],
                                       c.covariance[:, :D, :D]))
+            if c.offset_lanes is not None:
+                self.conditional_lanes[k] = c.offset_lanes[:, :D]
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for i, name in enumerate(("T_WB", "T_WS", "t_WM")):
             table = self._tables[i]
@@ -290,6 +299,21 @@ class TeamGraph:
             J[:, :D, :D] = out[:, k]
             J[:, :D, D:] = cross[:, :, D:]
             J[:, D:, :D] = np.swapaxes(cross[:, :, D:], 1, 2)
+        return out
+
+    def smoothed_lanes(self, last: np.ndarray) -> np.ndarray:
+        """Lane steps ``(n_local, K_before, dof, L)`` of the steps before the window, back-substituted
+        newest first through the conditionals as :meth:`smoothed` does, ``d_k = offset_k + G d_K``, from
+        ``last (n_local, D_K, L)``: the lanes of the window's oldest step and the static variables (the
+        :meth:`separator`). NaN for steps without lanes and before them."""
+        D = self.group.tangent_dim
+        out = np.full((len(self.mine), self.oldest, D, last.shape[-1]), np.nan)
+        d = np.array(last, dtype=float)
+        for k, _, _, gain, _, _ in reversed(self.conditionals):
+            if k not in self.conditional_lanes:
+                break
+            out[:, k] = self.conditional_lanes[k] + gain @ d
+            d = np.concatenate([out[:, k], d[:, D:]], axis=1)
         return out
 
     def separator(self) -> list[tuple[str, np.ndarray]]:

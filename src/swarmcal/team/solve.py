@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from swarmcal.gbp import spd_inverse
-from swarmcal.marginals import local_joint, method_marginals
+from swarmcal.marginals import Marginals, WindowLanes, local_joint, method_marginals
 from swarmcal.team.config import OUTPUTS, Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
 
@@ -38,8 +38,9 @@ class Run:
     whole log smoothed at the end (``smoothed``; None where the window kept no conditionals),
     with the covariances ``(n, K, dof, dof)`` (right tangent) of each (:class:`Recorder`: the
     configured method's or the beliefs; the smoothed ones carried back through the conditionals,
-    :meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`); per step: ``iterations``, ``step_time_s``, ``rss_mib``;
-    ``covariance_s``: CPU time of the recorded covariances."""
+    :meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`, or the lanes' own, :class:`Recorder`); per step:
+    ``iterations``, ``step_time_s``, ``rss_mib``; ``covariance_s``: CPU time of the recorded covariances;
+    ``marginals``: the window lanes' covariances at the end, for the final estimate (else None)."""
 
     filter: np.ndarray
     lagged: np.ndarray
@@ -52,6 +53,7 @@ class Run:
     wall_time_s: float
     covariance_s: float = 0.0
     smoothed_cov: np.ndarray | None = None
+    marginals: Marginals | None = None
 
     def poses(self, output: Output) -> np.ndarray:
         """The trajectory ``(n, K, *G)`` of ``output``."""
@@ -80,7 +82,12 @@ class Recorder:
     :func:`~swarmcal.marginals.team_covariance`). ``outputs``: the outputs whose covariances are the
     method's (default all three); the others record the beliefs' (the smoothed covariances need the
     method's only for the window at the end, the lagged ones at each leaving step, the filter ones at
-    each step's end). ``covariance_s``: CPU time spent on them."""
+    each step's end). ``covariance_s``: CPU time spent on them.
+
+    "pam" in a window with joint marginalisation runs the window's lanes (:class:`~swarmcal.marginals.
+    WindowLanes`): solved at every step that leaves, whatever the outputs, and carried past the window
+    by its marginalisation, so that they stay the windowed estimator's own; the smoothed covariances
+    are then the lanes' back-substituted through the conditionals."""
 
     def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None,
                  outputs: tuple[Output, ...] | None = None) -> None:
@@ -92,6 +99,9 @@ class Recorder:
             raise ValueError(f"unknown outputs {sorted(self.outputs - set(OUTPUTS))}; expected {', '.join(OUTPUTS)}")
         self.covariance_s = 0.0
         self._memo: tuple = (None, set(), None)
+        self.lanes = (WindowLanes(seed=config.seed) if self.method == "pam" and config.window is not None
+                      and config.marginalisation == "joint" else None)
+        self._lanes_result: Marginals | None = None
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
         self.filter, self.lagged = np.full((n, steps) + shape, np.nan), np.full((n, steps) + shape, np.nan)
         self.filter_cov, self.lagged_cov = np.full((n, steps, D, D), np.nan), np.full((n, steps, D, D), np.nan)
@@ -124,11 +134,22 @@ class Recorder:
             t0 = time.process_time()
             steps = ({k, team.oldest, team.steps_added - 1} if self._memo[0] != key and not window
                      else set(range(team.oldest, team.steps_added)) | {k})
-            rows = {"T_WB": team.wb[team.mine][:, sorted(steps)].ravel()}
-            res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
+            if self.lanes is not None:   # every variable's lanes: what the next marginalisation carries
+                steps, res = set(range(team.oldest, team.steps_added)), self._solve_lanes()
+            else:
+                rows = {"T_WB": team.wb[team.mine][:, sorted(steps)].ravel()}
+                res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
             self._memo = (key, steps, None if res is None else res.cov["T_WB"])
             self.covariance_s += time.process_time() - t0
         return self._memo[2]
+
+    def _solve_lanes(self) -> Marginals | None:
+        """The window lanes at the graph's current point (None, and no lanes to carry, where singular)."""
+        try:
+            self._lanes_result = self.lanes.solve(self.team.graph)
+        except (np.linalg.LinAlgError, RuntimeError):
+            self._lanes_result = self.lanes.steps = None
+        return self._lanes_result
 
     def enter(self, k: int) -> None:
         """Step ``k`` enters: with a window of ``W`` steps, step ``k - W`` leaves first."""
@@ -136,7 +157,9 @@ class Recorder:
         W = self.config.window
         if W is not None and k >= W:
             self._record(k - W, self.lagged, self.lagged_cov, {"lagged"})
-            self.team.marginalise_step(k - W)
+            if self.lanes is not None:
+                self._method_covariance(k - W)   # this point's lanes, whatever the outputs
+            self.team.marginalise_step(k - W, None if self.lanes is None else self.lanes.steps)
         self.team.add_step(k)
 
     def done(self, k: int, iterations: int) -> None:
@@ -165,6 +188,8 @@ class Recorder:
         """The outputs so far: the steps still in the window at their current values, the smoothed
         trajectory back-substituted (steps not added yet are NaN)."""
         team = self.team
+        if self.lanes is not None and team.steps_added:
+            self._method_covariance(team.oldest, window=True)   # the final point's lanes, for the estimate too
         lagged, lagged_cov = self.lagged.copy(), self.lagged_cov.copy()
         for k in range(team.oldest, team.steps_added):   # (the smoothed covariances start from these)
             self._record(k, lagged, lagged_cov, {"lagged", "smoothed"}, window=True)
@@ -176,10 +201,23 @@ class Recorder:
             if team.conditionals:   # (like the smoothed poses, not counted in covariance_s)
                 smoothed_cov[:, : team.steps_added] = team.smoothed_covariance(
                     self._separator_joint(), lagged_cov[:, team.oldest:team.steps_added])
+                if self.lanes is not None and self.lanes.steps is not None:
+                    lanes = self._smoothed_lane_covariance()
+                    has = np.isfinite(lanes).all(axis=(2, 3))
+                    smoothed_cov[:, : team.oldest][has] = lanes[has]
         return Run(filter=self.filter.copy(), lagged=lagged, smoothed=smoothed, filter_cov=self.filter_cov.copy(),
                    lagged_cov=lagged_cov, iterations=self.iterations.copy(), step_time_s=self.step_time_s.copy(),
                    rss_mib=self.rss_mib.copy(), wall_time_s=time.perf_counter() - self.start,
-                   covariance_s=self.covariance_s, smoothed_cov=smoothed_cov)
+                   covariance_s=self.covariance_s, smoothed_cov=smoothed_cov,
+                   marginals=None if self.lanes is None else self._lanes_result)
+
+    def _smoothed_lane_covariance(self) -> np.ndarray:
+        """The lanes' covariances ``(n, oldest, dof, dof)`` of the steps before the window, back-substituted
+        (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_lanes`) from the last solve's lanes (NaN where none)."""
+        steps = self.lanes.steps
+        last = np.concatenate([steps[name][idx] for name, idx in self.team.separator()], axis=1)
+        d = self.team.smoothed_lanes(last)
+        return d @ np.swapaxes(d, 2, 3) / d.shape[-1]
 
     def _separator_joint(self) -> np.ndarray:
         """Joint covariance ``(n, D_K, D_K)`` of the window's oldest pose and the static variables now:
