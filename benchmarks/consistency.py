@@ -10,6 +10,9 @@ centralised LM's exact marginals, with the paper's protocol, seed by seed (one J
     .venv/bin/python benchmarks/consistency.py --mrclam-table docs/results/consistency/mrclam6.json
     .venv/bin/python benchmarks/consistency.py --nodes --robots 16 --seeds 0-2 --out docs/results/consistency/nodes_n16.jsonl
     .venv/bin/python benchmarks/consistency.py --nodes-table docs/results/consistency/nodes_n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 0-9 --window 10 --methods pam,beliefs \
+        --out docs/results/consistency/window10_n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --window-table docs/results/consistency/window10_n16.jsonl
 
 ``--summary``: a later row of the same (N, seed) replaces an earlier one; seeds 0-99 and seeds from 100
 on (held out: never used while the methods were developed) are summarised apart.
@@ -29,6 +32,10 @@ Every ``--mrclam`` run also reports the odometry's actual per-step error against
 the model, no solver reads it): std and lag-1 correlation of (x, y, theta); ``--mrclam-odometry-sigma
 X,Y,DEG`` replaces the model's odometry sigmas (the paper's 0.05 m, 0.01 m, 5 deg per step) by these.
 
+``--window W``: per seed and method (``--methods``), one windowed solve (``SolverConfig(seed=s, window=W,
+covariance=method)``, joint marginalisation, the smoothed output kept) and each of its three outputs with
+the covariances the solve recorded for it: "pam" is the window lanes' (:class:`swarmcal.marginals.WindowLanes`).
+
 Per seed: ``swarmcal.team.solve(simulate(SimConfig(robots=N, steps=50, seed=s)), SolverConfig(seed=s,
 covariance="beliefs"))``, then every method on the same converged graph; ``--lm`` adds
 ``baselines.solve_with(ds, "lm", sigmas=True)`` (exact marginals of ``J^T J``; up to 8000 columns).
@@ -46,9 +53,10 @@ import time
 import numpy as np
 
 from swarmcal.consistency import QUANTITIES, evaluate_consistency, summarise
+from swarmcal.evaluation import evaluate
 from swarmcal.marginals import team_covariance
 from swarmcal.sim import SimConfig, simulate
-from swarmcal.team import SolverConfig, solve
+from swarmcal.team import OUTPUTS, SolverConfig, Team, run, solve
 
 
 def odometry_sigmas(text: str) -> list[float]:
@@ -99,6 +107,47 @@ def run_seed(robots: int, steps: int, seed: int, methods: list[str], lm: bool, k
         if keep is not None:
             keep["lm"] = stats
     return row
+
+
+def window_seed(robots: int, steps: int, seed: int, window: int, methods: list[str]) -> dict:
+    """One seed's row of ``--window`` (see the module docstring)."""
+    ds = simulate(SimConfig(robots=robots, steps=steps, seed=seed))
+    row = {"robots": robots, "steps": steps, "seed": seed, "window": window}
+    for method in methods:
+        cfg = SolverConfig(seed=seed, window=window, covariance=method)
+        team = Team(ds, cfg)
+        t0 = time.perf_counter()
+        res = run(team, ds.steps + 1, cfg)
+        row[method] = {"wall_s": time.perf_counter() - t0, "covariance_cpu_s": res.covariance_s}
+        for output in OUTPUTS:
+            est = team.estimate_of(res, output)
+            row[method][output] = {"consistency": summarise(evaluate_consistency(est, ds.groundtruth)),
+                                   "ate_m": evaluate(est, ds.groundtruth)["T_WB_ate_m"]}
+    return row
+
+
+def window_table(path: str) -> str:
+    """A markdown table of ``--window`` rows: per method and output, the mean (min-max over seeds) of each
+    quantity's mean z^2 and the ATE; then the seeds whose "pam" mean z^2 leaves :data:`TARGET`."""
+    rows = [json.loads(line) for line in open(path)]
+    methods = [m for m in ("pam", "local", "beliefs") if m in rows[0]]
+    out = [f"N = {rows[0]['robots']}, window {rows[0]['window']}, seeds {', '.join(str(r['seed']) for r in rows)}\n",
+           "| method | output | " + " | ".join(QUANTITIES) + " | ATE [m] | covariance CPU s per robot |",
+           "|---" * (len(QUANTITIES) + 4) + "|"]
+    for m in methods:
+        for o in OUTPUTS:
+            cells = []
+            for q in QUANTITIES:
+                v = np.array([r[m][o]["consistency"][q]["mean_z2"] for r in rows])
+                cells.append(f"{v.mean():.2f} ({v.min():.2f}-{v.max():.2f})")
+            ate = np.mean([r[m][o]["ate_m"] for r in rows])
+            cpu = np.mean([r[m]["covariance_cpu_s"] / r["robots"] for r in rows])
+            out.append(f"| {m} | {o} | " + " | ".join(cells) + f" | {ate:.4f} | {cpu:.3f} |")
+    outside = [f"seed {r['seed']} {o} {q} {r['pam'][o]['consistency'][q]['mean_z2']:.2f}"
+               for r in rows if "pam" in r for o in OUTPUTS for q in QUANTITIES
+               if not TARGET[0] <= r["pam"][o]["consistency"][q]["mean_z2"] <= TARGET[1]]
+    out.append(f"\npam outside [{TARGET[0]}, {TARGET[1]}]: {'; '.join(outside) or 'none'}")
+    return "\n".join(out)
 
 
 def planar_consistency(poses: np.ndarray, cov: np.ndarray, gt: np.ndarray) -> dict:
@@ -408,6 +457,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="--mrclam: the model's odometry sigmas per step (m, m, deg) instead of the paper's")
     p.add_argument("--nodes-table", metavar="JSONL", help="print the markdown table of --nodes rows")
     p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
+    p.add_argument("--window", type=int, default=None, metavar="W", help="windowed solves (see the docstring)")
+    p.add_argument("--window-table", metavar="JSONL", help="print the markdown table of --window rows")
     a = p.parse_args(argv)
     if a.variants:
         variants(a.robots, a.steps, a.seeds[0])
@@ -417,6 +468,19 @@ def main(argv: list[str] | None = None) -> None:
         for s in a.seeds:
             out.write(json.dumps(nodes(a.robots, a.steps, s)) + "\n")
             out.flush()
+        return
+    if a.window_table:
+        print(window_table(a.window_table))
+        return
+    if a.window is not None:
+        out = open(a.out, "a") if a.out else sys.stdout
+        for s in a.seeds:
+            row = window_seed(a.robots, a.steps, s, a.window, a.methods.split(","))
+            out.write(json.dumps(row) + "\n")
+            out.flush()
+            print(f"N={a.robots} W={a.window} seed={s}", {m: {o: round(row[m][o]["consistency"]["T_WB translation"]
+                                                                   ["mean_z2"], 2) for o in OUTPUTS}
+                                                          for m in a.methods.split(",")}, file=sys.stderr, flush=True)
         return
     if a.nodes_table:
         print(nodes_table(a.nodes_table))

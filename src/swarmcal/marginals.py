@@ -472,6 +472,31 @@ class WindowLanes:
     def normal(self, what: str, owners: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"{what}: unary priors have no window lanes (use joint marginalisation)")
 
+    def start(self, graph: FactorGraph, cols: "_Columns") -> np.ndarray:
+        """The CG's first guess ``(columns, K)``: the last solve's :attr:`steps` (:meth:`remap`-ped), zero
+        for variables added since."""
+        X0 = np.zeros((cols.total, self.samples))
+        for w, name in enumerate(cols.names):
+            old = (self.steps or {}).get(name)
+            if old is None:
+                continue
+            sel = np.flatnonzero(cols.which_of == w)
+            sel = sel[cols.var_of[sel] < len(old)]
+            X0[_diagonal_columns(cols.start[sel], graph.stores[name].dim)] = old[cols.var_of[sel]]
+        return X0
+
+    def remap(self, remaps: dict[str, np.ndarray]) -> None:
+        """Move :attr:`steps` to the indices after a marginalisation (``remaps``: per store, old -> new, -1)."""
+        if self.steps is None:
+            return
+        for name, remap in remaps.items():
+            old = self.steps.get(name)
+            if old is not None and len(remap) == len(old):
+                kept = remap >= 0
+                new = np.zeros((int(kept.sum()),) + old.shape[1:])
+                new[remap[kept]] = old[kept]
+                self.steps[name] = new
+
     def solve(self, graph: FactorGraph, stores: list[str] | None = None, iterations: int = 100,
               tol: float = 1e-4) -> Marginals:
         """The lanes' covariances of ``stores`` at the graph's current point (:func:`perturb_and_map`)
@@ -529,9 +554,9 @@ class PamOwner:
         """This owner's part ``(K,)`` of ``r^T z`` per lane."""
         return np.sum(self.r * self.z, axis=0)
 
-    def begin(self, rz: np.ndarray) -> None:
-        """The global ``r^T z (K,)`` of the start."""
-        self.rz, self.rz0 = rz, np.maximum(rz, 1e-300)
+    def begin(self, rz: np.ndarray, reference: np.ndarray | None = None) -> None:
+        """The global ``r^T z (K,)`` of the start; ``reference``: the one ``tol`` is relative to (default it)."""
+        self.rz, self.rz0 = rz, np.maximum(rz if reference is None else reference, 1e-300)
 
     def apply(self, boundary: np.ndarray) -> np.ndarray:
         """``H p`` on its rows from its ``p`` and the neighbours' ``boundary (m - n, K)``; its part ``(K,)`` of ``p^T H p``."""
@@ -559,14 +584,10 @@ class PamOwner:
         self.rz = rz
         return False
 
-    def finish(self, first: np.ndarray, dim: int, rao_blackwell: bool = True) -> np.ndarray:
+    def finish(self, first: np.ndarray, dim: int) -> np.ndarray:
         """Covariances ``(k, dim, dim)`` of its variables whose first own columns are ``first (k,)``:
         ``(H_oo^-1)_blocks + mean_k m_k m_k^T`` with ``m_k = d_o,k - H_oo^-1 g_o,k = E[d_o | the rest]``
-        (the law of total covariance: exact within the owner, sampled only for what the others add);
-        not ``rao_blackwell``: ``mean_k d_o,k d_o,k^T``, the lanes' plain spread."""
-        if not rao_blackwell:
-            d = self.x[_diagonal_columns(first, dim)]
-            return d @ np.swapaxes(d, 1, 2) / self.x.shape[1]
+        (the law of total covariance: exact within the owner, sampled only for what the others add)."""
         d = (self.x - self.z0)[_diagonal_columns(first, dim)]   # (k, dim, K)
         return d @ np.swapaxes(d, 1, 2) / self.x.shape[1] + _inverse_blocks(self.lu, _diagonal_columns(first, dim))
 
@@ -628,6 +649,9 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     else:
         raise ValueError(f"unknown draws {draws!r}; expected 'team' or 'owner'")
     H = _jittered(H).tocsr()
+    if lanes:   # from the last solve's lane steps, where its variables are still there
+        X0, G0 = draws.start(graph, cols), G
+        G = G - H @ X0
     keys = np.arange(len(cols.code))
     key_owner = np.empty(len(keys), dtype=np.int64)
     for w, name in enumerate(cols.names):
@@ -654,8 +678,11 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
         need.append(m[team[-1].foreign])
         seconds[k] += time.perf_counter() - t0
     rz = _total([timed(k, w.partial_rz) for k, w in enumerate(team)])
+    reference = None
+    if lanes:   # warm-started: converged to tol of the cold start's residual
+        reference = _total([np.sum(G0[i] * w.lu.solve(np.asfortranarray(G0[i])), axis=0) for w, i in zip(team, idx)])
     for w in team:
-        w.begin(rz)
+        w.begin(rz, reference)
     p = np.empty_like(G)
     done = 0
     for done in range(1, iterations + 1):
@@ -677,20 +704,20 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
         for k, (worker, i) in enumerate(zip(team, idx)):
             mine = np.flatnonzero(col_owner[first] == owners[k])
             if len(mine):
-                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim,
-                                                  not lanes)
+                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim)
         cov[name] = c
     steps = None
-    if lanes:
-        X = np.empty_like(G)
+    if lanes:   # the lanes' plain spread, and every variable's lane steps
+        X = X0.copy()
         for worker, i in zip(team, idx):
-            X[i] = worker.x
+            X[i] += worker.x
         steps = {}
         for w, name in enumerate(cols.names):
             st = graph.stores[name]
             sel = keys[cols.which_of == w]
             steps[name] = np.zeros((st.n, st.dim, G.shape[1]))
             steps[name][cols.var_of[sel]] = X[_diagonal_columns(cols.start[sel], st.dim)]
+        cov = {name: steps[name] @ np.swapaxes(steps[name], 1, 2) / G.shape[1] for name in names}
     wall = time.perf_counter() - start
     seconds += (wall - seconds.sum()) / len(owners)
     coo = H.tocoo()

@@ -301,6 +301,13 @@ class TeamGraph:
             J[:, D:, :D] = np.swapaxes(cross[:, :, D:], 1, 2)
         return out
 
+    @property
+    def carries_lanes(self) -> bool:
+        """Whether its window can carry Perturb-and-MAP's lanes (:class:`~swarmcal.marginals.WindowLanes`):
+        joint marginalisation and no landmarks (a leaving step's landmark factors fold their messages into
+        the landmarks' unary priors, which have no lanes)."""
+        return self.config.marginalisation == "joint" and self.lm.size == 0
+
     def smoothed_lanes(self, last: np.ndarray) -> np.ndarray:
         """Lane steps ``(n_local, K_before, dof, L)`` of the steps before the window, back-substituted
         newest first through the conditionals as :meth:`smoothed` does, ``d_k = offset_k + G d_K``, from

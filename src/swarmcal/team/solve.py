@@ -84,10 +84,11 @@ class Recorder:
     method's only for the window at the end, the lagged ones at each leaving step, the filter ones at
     each step's end). ``covariance_s``: CPU time spent on them.
 
-    "pam" in a window with joint marginalisation runs the window's lanes (:class:`~swarmcal.marginals.
-    WindowLanes`): solved at every step that leaves, whatever the outputs, and carried past the window
-    by its marginalisation, so that they stay the windowed estimator's own; the smoothed covariances
-    are then the lanes' back-substituted through the conditionals."""
+    "pam" in a window that carries lanes (:attr:`~swarmcal.team.graph.TeamGraph.carries_lanes`) runs the
+    window's lanes (:class:`~swarmcal.marginals.WindowLanes`): solved at every step that leaves, whatever
+    the outputs, and carried past the window by its marginalisation, so that they stay the windowed
+    estimator's own; the smoothed covariances are then the lanes' back-substituted through the
+    conditionals. Elsewhere (landmarks: MR.CLAM) "pam" is Perturb-and-MAP on the window's graph."""
 
     def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None,
                  outputs: tuple[Output, ...] | None = None) -> None:
@@ -100,7 +101,7 @@ class Recorder:
         self.covariance_s = 0.0
         self._memo: tuple = (None, set(), None)
         self.lanes = (WindowLanes(seed=config.seed) if self.method == "pam" and config.window is not None
-                      and config.marginalisation == "joint" else None)
+                      and team.carries_lanes else None)
         self._lanes_result: Marginals | None = None
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
         self.filter, self.lagged = np.full((n, steps) + shape, np.nan), np.full((n, steps) + shape, np.nan)
@@ -159,7 +160,9 @@ class Recorder:
             self._record(k - W, self.lagged, self.lagged_cov, {"lagged"})
             if self.lanes is not None:
                 self._method_covariance(k - W)   # this point's lanes, whatever the outputs
-            self.team.marginalise_step(k - W, None if self.lanes is None else self.lanes.steps)
+            remap = self.team.marginalise_step(k - W, None if self.lanes is None else self.lanes.steps)
+            if self.lanes is not None:
+                self.lanes.remap(remap)
         self.team.add_step(k)
 
     def done(self, k: int, iterations: int) -> None:
