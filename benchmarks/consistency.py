@@ -118,7 +118,8 @@ def window_seed(robots: int, steps: int, seed: int, window: int, methods: list[s
         team = Team(ds, cfg)
         t0 = time.perf_counter()
         res = run(team, ds.steps + 1, cfg)
-        row[method] = {"wall_s": time.perf_counter() - t0, "covariance_cpu_s": res.covariance_s}
+        row[method] = {"wall_s": time.perf_counter() - t0, "covariance_cpu_s": res.covariance_s,
+                       "covariance_bytes_per_robot": res.covariance_bytes}
         for output in OUTPUTS:
             est = team.estimate_of(res, output)
             row[method][output] = {"consistency": summarise(evaluate_consistency(est, ds.groundtruth)),
@@ -132,8 +133,8 @@ def window_table(path: str) -> str:
     rows = [json.loads(line) for line in open(path)]
     methods = [m for m in ("pam", "local", "beliefs") if m in rows[0]]
     out = [f"N = {rows[0]['robots']}, window {rows[0]['window']}, seeds {', '.join(str(r['seed']) for r in rows)}\n",
-           "| method | output | " + " | ".join(QUANTITIES) + " | ATE [m] | covariance CPU s per robot |",
-           "|---" * (len(QUANTITIES) + 4) + "|"]
+           "| method | output | " + " | ".join(QUANTITIES) + " | ATE [m] | covariance CPU s per robot | solve wall s "
+           "per robot | covariance MB sent per robot |", "|---" * (len(QUANTITIES) + 6) + "|"]
     for m in methods:
         for o in OUTPUTS:
             cells = []
@@ -142,7 +143,9 @@ def window_table(path: str) -> str:
                 cells.append(f"{v.mean():.2f} ({v.min():.2f}-{v.max():.2f})")
             ate = np.mean([r[m][o]["ate_m"] for r in rows])
             cpu = np.mean([r[m]["covariance_cpu_s"] / r["robots"] for r in rows])
-            out.append(f"| {m} | {o} | " + " | ".join(cells) + f" | {ate:.4f} | {cpu:.3f} |")
+            wall = np.mean([r[m]["wall_s"] / r["robots"] for r in rows])
+            mb = np.mean([r[m].get("covariance_bytes_per_robot", np.nan) / 1e6 for r in rows])
+            out.append(f"| {m} | {o} | " + " | ".join(cells) + f" | {ate:.4f} | {cpu:.3f} | {wall:.3f} | {mb:.1f} |")
     outside = [f"seed {r['seed']} {o} {q} {r['pam'][o]['consistency'][q]['mean_z2']:.2f}"
                for r in rows if "pam" in r for o in OUTPUTS for q in QUANTITIES
                if not TARGET[0] <= r["pam"][o]["consistency"][q]["mean_z2"] <= TARGET[1]]

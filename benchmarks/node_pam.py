@@ -9,8 +9,9 @@ iterations, the MB a robot sends by batch kind (mean over robots), its CPU s, th
 difference of every robot's covariances from the first encoding's, and the mean z^2 of the members'
 estimates (``T_WB`` translation / rotation, ``T_BS``, ``t_BM``). ``--absent ID`` leaves that robot out
 of the phases (gone for good: the members summarise it by its last messages); the same members' z^2
-with the whole team's phase and with ``local`` are then printed too. Last line: one JSON object with
-the figures.
+with the whole team's phase and with ``local`` are then printed too. ``--window W``: the nodes' sliding
+window (each node records its ``local`` covariances as steps leave; the phase gives the window's and the
+calibration's). Last line: one JSON object with the figures.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--robots", type=int, default=16)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--window", type=int, default=None, metavar="W", help="a sliding window of W steps")
     p.add_argument("--encodings", default="F8,F4", help="values encodings, comma-separated (F8, F4)")
     p.add_argument("--absent", action="append", default=[], metavar="ID", help="a robot gone for good (repeatable)")
     a = p.parse_args(argv)
@@ -58,11 +60,11 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(a.absent) - set(ds.robots))
     if unknown:
         p.error(f"--absent {', '.join(unknown)}: not robots of the dataset ({ds.robots[0]}..{ds.robots[-1]})")
-    team = InProcessTeam(ds, SolverConfig(seed=a.seed))
+    team = InProcessTeam(ds, SolverConfig(seed=a.seed, window=a.window))
     t0 = time.perf_counter()
     team.run()
     print(f"protocol: {time.perf_counter() - t0:.1f} s wall for {a.robots} robots")
-    out, first = {"robots": a.robots, "steps": a.steps, "seed": a.seed, "absent": a.absent}, None
+    out, first = {"robots": a.robots, "steps": a.steps, "seed": a.seed, "window": a.window, "absent": a.absent}, None
     if a.absent:
         team.forget_phases()
         out["local_z2"] = members_z2(team, a.absent)

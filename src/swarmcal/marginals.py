@@ -27,7 +27,11 @@ covariances") has the measurements.
 * ``"beliefs"``: the plain GBP beliefs (:meth:`swarmcal.gbp.VariableStore.covariance`).
 
 A windowed solve records the method's covariance of every step before it leaves the graph
-(:class:`swarmcal.team.solve.Recorder`); :func:`team_covariance` fills an estimate at the end.
+(:class:`swarmcal.team.solve.Recorder`); :func:`team_covariance` fills an estimate at the end. In a
+window "pam" is :class:`WindowLanes`: lanes that live as long as their factors and are carried past the
+window by its marginalisation, so that their spread is the windowed estimator's own error covariance
+(the window's marginal factors double count what the other robots' messages brought in; Perturb-and-MAP
+of the window's graph alone would take them at their word).
 """
 
 from __future__ import annotations

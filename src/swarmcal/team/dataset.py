@@ -147,5 +147,6 @@ def solve(dataset: Dataset, config: SolverConfig | None = None,
         "conditionals": len(team.conditionals),
     }
     estimate = team.estimate_of(result, config.output)
-    stats["covariance"] = team.covariance_cost
+    stats["covariance"] = team.covariance_cost | {"recorded_cpu_s": result.covariance_s,
+                                                  "recorded_bytes_per_robot": result.covariance_bytes}
     return SolveResult(estimate, stats)

@@ -39,7 +39,8 @@ class Run:
     with the covariances ``(n, K, dof, dof)`` (right tangent) of each (:class:`Recorder`: the
     configured method's or the beliefs; the smoothed ones carried back through the conditionals,
     :meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`, or the lanes' own, :class:`Recorder`); per step:
-    ``iterations``, ``step_time_s``, ``rss_mib``; ``covariance_s``: CPU time of the recorded covariances;
+    ``iterations``, ``step_time_s``, ``rss_mib``; ``covariance_s``: CPU time of the recorded covariances,
+    ``covariance_bytes``: what each robot sent for them (mean over robots, summed over the steps);
     ``marginals``: the window lanes' covariances at the end, for the final estimate (else None)."""
 
     filter: np.ndarray
@@ -52,6 +53,7 @@ class Run:
     rss_mib: np.ndarray
     wall_time_s: float
     covariance_s: float = 0.0
+    covariance_bytes: float = 0.0
     smoothed_cov: np.ndarray | None = None
     marginals: Marginals | None = None
 
@@ -82,7 +84,8 @@ class Recorder:
     :func:`~swarmcal.marginals.team_covariance`). ``outputs``: the outputs whose covariances are the
     method's (default all three); the others record the beliefs' (the smoothed covariances need the
     method's only for the window at the end, the lagged ones at each leaving step, the filter ones at
-    each step's end). ``covariance_s``: CPU time spent on them.
+    each step's end). ``covariance_s``: CPU time spent on them; ``covariance_bytes``: the bytes a robot
+    sent for them (mean over robots).
 
     "pam" in a window that carries lanes (:attr:`~swarmcal.team.graph.TeamGraph.carries_lanes`) runs the
     window's lanes (:class:`~swarmcal.marginals.WindowLanes`): solved at every step that leaves, whatever
@@ -98,7 +101,7 @@ class Recorder:
         self.outputs = frozenset(OUTPUTS if outputs is None else outputs)
         if not self.outputs <= set(OUTPUTS):
             raise ValueError(f"unknown outputs {sorted(self.outputs - set(OUTPUTS))}; expected {', '.join(OUTPUTS)}")
-        self.covariance_s = 0.0
+        self.covariance_s = self.covariance_bytes = 0.0
         self._memo: tuple = (None, set(), None)
         self.lanes = (WindowLanes(seed=config.seed) if self.method == "pam" and config.window is not None
                       and team.carries_lanes else None)
@@ -142,6 +145,8 @@ class Recorder:
                 res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
             self._memo = (key, steps, None if res is None else res.cov["T_WB"])
             self.covariance_s += time.process_time() - t0
+            if res is not None:
+                self.covariance_bytes += float(res.extra_bytes.mean())
         return self._memo[2]
 
     def _solve_lanes(self) -> Marginals | None:
@@ -211,7 +216,7 @@ class Recorder:
         return Run(filter=self.filter.copy(), lagged=lagged, smoothed=smoothed, filter_cov=self.filter_cov.copy(),
                    lagged_cov=lagged_cov, iterations=self.iterations.copy(), step_time_s=self.step_time_s.copy(),
                    rss_mib=self.rss_mib.copy(), wall_time_s=time.perf_counter() - self.start,
-                   covariance_s=self.covariance_s, smoothed_cov=smoothed_cov,
+                   covariance_s=self.covariance_s, covariance_bytes=self.covariance_bytes, smoothed_cov=smoothed_cov,
                    marginals=None if self.lanes is None else self._lanes_result)
 
     def _smoothed_lane_covariance(self) -> np.ndarray:
