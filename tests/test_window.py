@@ -138,3 +138,27 @@ def test_a_given_noise_model_is_used_as_given():
     with pytest.raises(ValueError, match="one per robot"):
         bad = PlanarConfig(noise="given", range_bearing_sigma=sigma[:2])
         noise_model(prepare(synthetic_log(duration=5.0), bad), bad)
+
+
+@pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")
+def test_a_landmark_window_carries_no_lanes_and_writes_pam_of_its_graph():
+    """MR.CLAM's window folds its landmark factors' messages into the landmarks' priors, which have no
+    lanes (:attr:`TeamGraph.carries_lanes`): ``pam`` there is Perturb-and-MAP of the window's graph, and
+    every recorded covariance is finite and positive definite; a 3D team's window carries them."""
+    from swarmcal.mrclam import PlanarConfig, read_mrclam, solve_mrclam
+
+    cfg = PlanarConfig(noise="paper", covariance="pam", window=5, iters_per_step=5, max_iters_per_step=5)
+    res = solve_mrclam(read_mrclam(DATASET6, allow_missing_robots=True), cfg, steps=12)
+    for name, cov in res.pose_covariance.items():
+        assert np.isfinite(cov).all() and (np.linalg.eigvalsh(cov) > 0).all(), name
+    assert Team(simulate(SimConfig(robots=2, steps=2, seed=0)), SolverConfig(window=5)).carries_lanes
+
+
+def test_a_windowed_solve_reports_what_its_lanes_cost(ds):
+    """The per-step lane solves' CPU time and bytes are in the solve's stats; without a window the
+    phase runs once, at the end, and nothing is recorded per step."""
+    windowed = solve(ds, SolverConfig(seed=1, window=5)).stats["covariance"]
+    assert windowed["lanes"] == "window" and windowed["recorded_cpu_s"] > 0
+    assert windowed["recorded_bytes_per_robot"] > windowed["extra_bytes_per_robot_mean"] > 0
+    whole = solve(ds, SolverConfig(seed=1)).stats["covariance"]
+    assert "lanes" not in whole and whole["recorded_cpu_s"] == 0 and whole["recorded_bytes_per_robot"] == 0

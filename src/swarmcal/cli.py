@@ -105,8 +105,9 @@ SOLVER_OPTIONS = {
         "threads of the compiled GBP iteration on graphs of 4,000+ factors (0: $SWARMCAL_THREADS, else one "
         "per core)"))),
     "--covariance": ("covariance", dict(choices=["pam", "local", "beliefs"], help=(
-        "the written marginal covariances: Perturb-and-MAP over the team (pam), each robot's exact local "
-        "marginals (local) or the GBP beliefs (beliefs); docs/results.md has their consistency"))),
+        "the written marginal covariances: Perturb-and-MAP over the team (pam; with a window its lanes are "
+        "carried past the window, solved at every step that leaves), each robot's exact local marginals "
+        "(local) or the GBP beliefs (beliefs); docs/results.md has their consistency"))),
     "--seed": ("seed", dict(type=int, help="random seed of the dropout and the communication failures")),
 }
 
