@@ -698,19 +698,7 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
         if converged[0]:
             break
     names = stores if stores is not None else cols.names
-    cov = {}
-    for name in names:
-        st = graph.stores[name]
-        w = cols.names.index(name)
-        sel = keys[cols.which_of == w]
-        c = np.zeros((st.n, st.dim, st.dim))
-        first = cols.start[sel]
-        for k, (worker, i) in enumerate(zip(team, idx)):
-            mine = np.flatnonzero(col_owner[first] == owners[k])
-            if len(mine):
-                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim)
-        cov[name] = c
-    steps = None
+    cov, steps = {}, None
     if lanes:   # the lanes' plain spread, and every variable's lane steps
         X = X0.copy()
         for worker, i in zip(team, idx):
@@ -722,6 +710,17 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
             steps[name] = np.zeros((st.n, st.dim, G.shape[1]))
             steps[name][cols.var_of[sel]] = X[_diagonal_columns(cols.start[sel], st.dim)]
         cov = {name: steps[name] @ np.swapaxes(steps[name], 1, 2) / G.shape[1] for name in names}
+    for name in [] if lanes else names:   # Rao-Blackwellised by owner
+        st = graph.stores[name]
+        w = cols.names.index(name)
+        sel = keys[cols.which_of == w]
+        c = np.zeros((st.n, st.dim, st.dim))
+        first = cols.start[sel]
+        for k, (worker, i) in enumerate(zip(team, idx)):
+            mine = np.flatnonzero(col_owner[first] == owners[k])
+            if len(mine):
+                c[cols.var_of[sel[mine]]] = timed(k, worker.finish, np.searchsorted(i, first[mine]), st.dim)
+        cov[name] = c
     wall = time.perf_counter() - start
     seconds += (wall - seconds.sum()) / len(owners)
     coo = H.tocoo()
