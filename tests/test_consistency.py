@@ -80,6 +80,18 @@ def test_windowed_team_covariances_are_the_estimators_own(output):
             assert c.mean_z2_bounds[0] <= c.mean_z2 <= c.mean_z2_bounds[1], (name, c.mean_z2)
 
 
+def test_a_limited_communication_range_keeps_the_covariances_honest():
+    """Robots 3 m apart or more exchange nothing (the last message that crossed stands): Perturb-and-MAP
+    takes the factors across links that are down as each side holds them, not as the union graph's, and
+    the local marginals stay positive definite. Measured on this 6-robot team: T_WB translation mean z^2
+    ``pam`` 1.46 (4.71 when it took every factor as the union graph's), ``local`` 1.32, the beliefs 3.65."""
+    ds = simulate(SimConfig(robots=6, steps=30, seed=7))
+    for method, most in (("pam", 2.0), ("local", 2.0)):
+        est = solve(ds, SolverConfig(seed=7, comm_range=3.0, covariance=method)).estimate
+        assert (np.linalg.eigvalsh(est.pose_cov) > 0).all(), method
+        assert evaluate_consistency(est, ds.groundtruth)["T_WB translation"].mean_z2 < most, method
+
+
 def test_covariance_csv_round_trip(team_run, tmp_path: Path):
     """covariance.csv holds the full blocks; sigma columns are their diagonals; reading gives them back
     to rounding."""

@@ -208,3 +208,39 @@ def test_recording_only_the_smoothed_outputs_covariances_leaves_them_unchanged()
     assert covariance_outputs(PlanarConfig(marginalisation="messages")) == ("smoothed", "lagged")
     assert covariance_outputs(PlanarConfig(output="filter")) == ("filter",)
     assert covariance_outputs(PlanarConfig(step_covariances="all")) == OUTPUTS
+
+
+RING = (np.repeat([0, 1, 2], 4), _cycle(0, 4) + _cycle(4, 4) + _cycle(8, 4) + [(1, 5), (6, 9), (10, 2), (3, 7)])
+
+
+def _down(batch, slot):
+    """Every inter-robot link is down."""
+    return np.zeros(batch.n, dtype=bool)
+
+
+def test_a_link_that_is_down_is_taken_as_each_side_holds_it():
+    """With every link between the owners down, each side keeps the factor as it last heard it: Perturb-and-MAP
+    then solves each owner's own system with the messages that crossed last, i.e. the local marginals
+    (here each other owner's variable meets one factor of an owner, so the local solve is that system
+    exactly: K = 4000, mean relative error of the variances below 3%); the local marginals themselves do
+    not change (1e-8)."""
+    g, _ = _loopy(np.random.default_rng(2), *RING)
+    local = local_marginals(g, ["x"]).cov["x"]
+    np.testing.assert_allclose(local_marginals(g, ["x"], links=_down).cov["x"], local, rtol=1e-8)
+    var = lambda c: np.diagonal(c, axis1=1, axis2=2)
+    down = perturb_and_map(g, samples=4000, tol=1e-8, stores=["x"], links=_down).cov["x"]
+    rel = np.abs(var(down) / var(local) - 1.0)
+    assert rel.mean() < 0.03 and rel.max() < 0.10, rel
+
+
+def test_a_message_that_never_arrived_adds_nothing():
+    """An inter-robot factor whose message never reached the other owner (zero) under a regulariser: the
+    local system takes nothing from it, not minus the regulariser, so every variance stays positive."""
+    g, _ = _loopy(np.random.default_rng(2), *RING)
+    pair = g.batches["pair"]
+    cross = np.flatnonzero(pair.edges[1].external[: pair.n])
+    pair.lam[cross] = 50.0
+    pair.edges[1].f2v_lam[cross] = 0.0
+    pair.edges[1].f2v_eta[cross] = 0.0
+    variances = np.diagonal(local_marginals(g, ["x"]).cov["x"], axis1=1, axis2=2)
+    assert np.isfinite(variances).all() and (variances > 0).all()

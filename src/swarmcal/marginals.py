@@ -39,7 +39,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -216,7 +216,7 @@ def _keys(graph: FactorGraph, merged: bool) -> list[tuple[np.ndarray, int, np.nd
 
 
 def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = None, merged: bool = False,
-                 messages: bool = True, jitter: bool = False
+                 messages: bool = True, jitter: bool = False, links: Links | None = None
                  ) -> tuple[_Columns, sp.csr_matrix | sp.csc_matrix, np.ndarray | None]:
     """The owners' local information matrices, stacked block-diagonally (see :func:`local_marginals`).
 
@@ -234,7 +234,11 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
     owner's draws its own, reproducible by that owner alone). ``messages=False``: no GBP message terms,
     only each owner's own factors and priors (on its own and the foreign columns they touch): the owners'
     shares, which sum to the union graph's information (what :class:`PamOwner` splits over the links).
-    ``jitter``: the matrix :func:`_jittered` makes of it instead (CSC).
+    ``jitter``: the matrix :func:`_jittered` makes of it instead (CSC). ``links``: which inter-robot edges
+    can carry messages now; a factor across a link that is down is taken as each side holds it
+    (:func:`_add_cut`: the last messages that crossed stand), not as one factor of the union graph, and
+    its owner's copy of the other robot's variable is not summarised through it (the variable's message
+    it holds is stale, so the cavity of the fresh ones would not be its belief less this factor).
     """
     cols = _Columns(graph, _keys(graph, merged))
     rng, K = noise if noise is not None else (None, 0)
@@ -261,13 +265,20 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             c = [cols.col(owner, names.index(e.store.name), e.var[:n]) for e in batch.edges]
             rows = np.concatenate([np.where(ca[:, None] >= 0, ca[:, None] + np.arange(o[a + 1] - o[a]), -1)
                                    for a, ca in enumerate(c)], axis=1)   # (n, D): each row's column
-            blocks.add_joint(rows, np.swapaxes(J, 1, 2) @ J)
+            cut = _cut(batch, links) if links is not None else None
+            live = slice(None) if cut is None else ~cut
+            blocks.add_joint(rows[live], (np.swapaxes(J, 1, 2) @ J)[live])
+            draws = None
             if G is not None:
                 draws = (rng.factor_lanes(batch) if isinstance(rng, WindowLanes) else
                          _normal(rng, f"factor/{batch.name}", batch.owner[:n], (J.shape[1], K)))
                 g = -np.swapaxes(J, 1, 2) @ draws
+                if cut is not None:
+                    g[cut] = 0.0
                 for a in range(len(batch.edges)):
                     _scatter(G, c[a], g[:, o[a]:o[a + 1]])
+            if cut is not None:
+                _add_cut(blocks, G, batch, np.flatnonzero(cut), J, rows, c, draws, rng, arrived=merged)
         if not messages:
             continue
         for slot, e in enumerate(batch.edges):
@@ -281,19 +292,89 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             into = np.flatnonzero(mine & (other | batch.remote))  # others' messages to mine
             if len(into):
                 lam = e.f2v_lam[into]
-                if not batch.remote:
-                    lam = lam - batch.lam[into, None, None] * np.eye(st.dim)
+                if not batch.remote:   # (a message that never arrived, zero, less lambda: nothing, not less)
+                    lam = _psd(lam - batch.lam[into, None, None] * np.eye(st.dim))
                 c = cols.col(vown[into], w, var[into])
                 blocks.add(c, c, lam)
             if batch.remote:
                 continue
             f, fv = _foreign(batch, slot, merged)   # my factors' messages to others' variables, taken back
+            if cut is not None:
+                fv, f = fv[~cut[f]], f[~cut[f]]
             if len(f):
                 c = cols.col(owner[f], w, fv)
                 blocks.add(c, c, -e.f2v_lam[f])
                 first = np.unique(c, return_index=True)[1]
                 blocks.add(c[first], c[first], e.v2f_lam[f[first]] + e.f2v_lam[f[first]])
     return cols, blocks.jittered() if jitter else blocks.matrix(), G
+
+
+Links = Callable[[FactorBatch, int], "np.ndarray | None"]
+"""``links(batch, slot) -> (n,) bool``: whether each factor's robots can exchange messages over the slot's
+edges now (``None``: all can); :meth:`swarmcal.team.comm.CommunicationModel.links`."""
+
+
+def _cut(batch: FactorBatch, links: Links) -> np.ndarray | None:
+    """Rows ``(n,) bool`` of ``batch``'s factors with an edge to another robot whose link is down (None if none)."""
+    n, cut = batch.n, np.zeros(batch.n, dtype=bool)
+    for slot, e in enumerate(batch.edges):
+        external = e.external[:n]
+        if external.any():
+            up = links(batch, slot)
+            if up is not None:
+                cut |= external & ~up
+    return cut if cut.any() else None
+
+
+def _psd(a: np.ndarray) -> np.ndarray:
+    """Symmetric ``a (k, d, d)`` with its negative eigenvalues set to zero."""
+    w, V = np.linalg.eigh(0.5 * (a + np.swapaxes(a, 1, 2)))
+    return (V * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(V, 1, 2)
+
+
+def _add_cut(blocks: _Blocks, G: np.ndarray | None, batch: FactorBatch, f: np.ndarray, J: np.ndarray,
+             rows: np.ndarray, c: list[np.ndarray], draws: np.ndarray | None, rng, arrived: bool = True) -> None:
+    """The factors ``f (k,)`` of ``batch`` whose link to another robot is down, as each side holds them (the
+    last message that crossed stands): on the owner's side the factor with the other robots' variables
+    summarised by the messages it last received from them (a Schur complement onto its own slots; ``J
+    (n, m, D)`` its whitened Jacobians, ``rows (n, D)`` and ``c`` its columns), and on the other side the
+    factor's last message that arrived there (a unary prior; ``arrived=False``: left to the caller, whose
+    other owners add the messages of others' factors anyway). With ``G``, the perturbations: the factor's
+    ``draws (n, m, K)`` through the same Schur complement, and a draw from each summarising message's and
+    each arrived message's information (neither has lanes of its own)."""
+    n, o, S = batch.n, batch.offsets, len(batch.edges)
+    external = np.array([e.external[:n][f] for e in batch.edges])   # (S, k)
+    codes = (1 << np.arange(S)) @ external
+    for code in np.unique(codes):
+        sel = f[codes == code]
+        outs = [a for a in range(S) if code >> a & 1]
+        ins = [a for a in range(S) if not code >> a & 1]
+        ci = np.concatenate([np.arange(o[a], o[a + 1]) for a in ins])
+        co = np.concatenate([np.arange(o[a], o[a + 1]) for a in outs])
+        Js = J[sel]
+        H = np.swapaxes(Js, 1, 2) @ Js
+        held = np.zeros((len(sel), len(co), len(co)))   # the messages the factor last received
+        at = 0
+        for a in outs:
+            d = o[a + 1] - o[a]
+            held[:, at:at + d, at:at + d] = _psd(batch.edges[a].v2f_lam[sel])
+            at += d
+        A = H[:, ci[:, None], co] @ np.linalg.pinv(H[:, co[:, None], co] + held, hermitian=True)
+        blocks.add_joint(rows[sel][:, ci], H[:, ci[:, None], ci] - A @ H[:, co[:, None], ci])
+        if G is not None:
+            g = -np.swapaxes(Js, 1, 2) @ draws[sel]
+            L = np.linalg.cholesky(held + 1e-12 * np.eye(len(co)))
+            u = L @ _normal(rng, f"held/{batch.name}", batch.owner[sel], (len(co), G.shape[1]))
+            gi = g[:, ci] - A @ (g[:, co] + u)
+            at = 0
+            for a in ins:
+                d = o[a + 1] - o[a]
+                _scatter(G, c[a][sel], gi[:, at:at + d])
+                at += d
+        for a in outs if arrived else []:   # the other side: what arrived there from the factor, less its regulariser
+            e = batch.edges[a]
+            arrived = _psd(e.f2v_lam[sel] - batch.lam[sel, None, None] * np.eye(e.store.dim))
+            _add_priors(blocks, G, c[a][sel], arrived, rng, f"arrived/{batch.name}", e.store.owner[e.var[sel]])
 
 
 def _add_priors(blocks: _Blocks, G: np.ndarray | None, c: np.ndarray, lam: np.ndarray, rng, what: str,
@@ -325,19 +406,20 @@ def _jittered(H: sp.csr_matrix) -> sp.csc_matrix:
 
 
 def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust: bool = True,
-                    merged: bool = False, rows: dict[str, np.ndarray] | None = None) -> Marginals:
+                    merged: bool = False, rows: dict[str, np.ndarray] | None = None,
+                    links: Links | None = None) -> Marginals:
     """Exact local marginals (see the module docstring) of the variables of ``stores`` (default: all),
     each owner solving its own system of :func:`local_system` (``merged``: the whole graph as one
     owner's, i.e. the exact marginals of the union graph at the current values, a reference).
     ``rows``: only these variables ``(k,)`` of the stores it names (the others' blocks stay zero;
-    the solves cost in proportion to the columns asked for).
+    the solves cost in proportion to the columns asked for). ``links``: :func:`local_system`'s.
 
     Returns covariances of the tangent steps at the current values: exact for a single owner's graph
     (linear-Gaussian factors); with several owners, the loops through other owners and the
     boundary messages (computed by loopy BP) are approximations.
     """
     start = time.perf_counter()
-    cols, H, _ = local_system(graph, robust, merged=merged, jitter=True)
+    cols, H, _ = local_system(graph, robust, merged=merged, jitter=True, links=links)
     names = stores if stores is not None else list(graph.stores)
     cov = {name: np.zeros((graph.stores[name].n, graph.stores[name].dim, graph.stores[name].dim)) for name in names}
     wanted = []   # per store: the keys whose covariance is asked for (owned by the key's owner) and their owners
@@ -367,13 +449,15 @@ def local_marginals(graph: FactorGraph, stores: list[str] | None = None, robust:
                      {"assembly_s": assembly})
 
 
-def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], robust: bool = True) -> np.ndarray:
+def local_joint(graph: FactorGraph, variables: list[tuple[str, np.ndarray]], robust: bool = True,
+                links: Links | None = None) -> np.ndarray:
     """Joint covariances ``(G, D, D)`` of groups of variables, each group one owner's, by the exact local
     solve of :func:`local_marginals`: ``variables`` per slot ``(store name, indices (G,))``, group ``g``
     the slots' ``g``-th variables (``D`` the sum of their dimensions, in slot order). What a windowed
     smoother needs of the window's oldest step and the static variables to carry the covariances back
-    through the conditionals (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`)."""
-    cols, H, _ = local_system(graph, robust, jitter=True)
+    through the conditionals (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_covariance`). ``links``:
+    :func:`local_system`'s."""
+    cols, H, _ = local_system(graph, robust, jitter=True, links=links)
     dims = [graph.stores[name].dim for name, _ in variables]
     G, D = len(variables[0][1]), int(sum(dims))
     out = np.zeros((G, D, D))
@@ -456,7 +540,8 @@ class WindowLanes:
     The plain sample covariance of the ``samples`` lanes (their right-hand sides are no draws from
     ``N(0, H)``, so the Rao-Blackwellisation of :func:`perturb_and_map` does not apply). ``steps``: the
     lane steps of every variable from the last :meth:`solve`, what the next marginalisation carries.
-    Unary store priors (folded messages: ``marginalisation="messages"``) have no lanes: refused."""
+    What has no lanes of its own (a unary store prior, the messages a link that is down left standing,
+    :func:`_add_cut`) is perturbed by fresh draws at each solve."""
 
     def __init__(self, samples: int = 32, seed: int = 0) -> None:
         self.samples = samples
@@ -474,7 +559,8 @@ class WindowLanes:
         return batch.lanes[:n]
 
     def normal(self, what: str, owners: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-        raise ValueError(f"{what}: unary priors have no window lanes (use joint marginalisation)")
+        """Fresh standard normal draws ``(len(owners), *shape)`` for what has no lanes."""
+        return self.rng.standard_normal((len(owners), *shape))
 
     def start(self, graph: FactorGraph, cols: "_Columns") -> np.ndarray:
         """The CG's first guess ``(columns, K)``: the last solve's :attr:`steps` (:meth:`remap`-ped), zero
@@ -502,10 +588,10 @@ class WindowLanes:
                 self.steps[name] = new
 
     def solve(self, graph: FactorGraph, stores: list[str] | None = None, iterations: int = 100,
-              tol: float = 1e-4) -> Marginals:
+              tol: float = 1e-4, links: Links | None = None) -> Marginals:
         """The lanes' covariances of ``stores`` at the graph's current point (:func:`perturb_and_map`)
         and their :attr:`steps`."""
-        res = perturb_and_map(graph, self.samples, iterations, tol, stores=stores, draws=self)
+        res = perturb_and_map(graph, self.samples, iterations, tol, stores=stores, draws=self, links=links)
         self.steps = res.steps
         return res
 
@@ -620,7 +706,7 @@ def _total(parts: list[np.ndarray]) -> np.ndarray:
 
 def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100, tol: float = 1e-4,
                     seed: int = 0, stores: list[str] | None = None, robust: bool = True,
-                    draws: Literal["team", "owner"] | WindowLanes = "team") -> Marginals:
+                    draws: Literal["team", "owner"] | WindowLanes = "team", links: Links | None = None) -> Marginals:
     """Perturb-and-MAP covariances (see the module docstring) of ``stores`` (default: all).
 
     ``samples`` perturbed problems linearised at the current values: each factor's whitened residual
@@ -638,16 +724,17 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
     g_o,k``, exact within the owner and sampled only for what the other owners add. ``draws``: "team",
     one generator over the whole graph; "owner", each owner's own (:class:`OwnerDraws`), what the robot
     nodes draw; a :class:`WindowLanes`, the factors' own lanes (plain sample covariances, and every
-    variable's lane steps in ``steps``). Returns per owner its share of the wall time (block work timed per owner, the rest
+    variable's lane steps in ``steps``). ``links``: the inter-robot links up now (:func:`local_system`; with
+    "team" and lanes; the robots' own phase runs over the links that are up). Returns per owner its share of the wall time (block work timed per owner, the rest
     divided evenly) and the bytes it sent (``extra_bytes``: boundary values at :data:`PAM_VALUE_BYTES` and
     sums at 8 bytes a number).
     """
     start = time.perf_counter()
     lanes = isinstance(draws, WindowLanes)
     if lanes:
-        cols, H, G = local_system(graph, robust, (draws, draws.samples), merged=True)
+        cols, H, G = local_system(graph, robust, (draws, draws.samples), merged=True, links=links)
     elif draws == "team":
-        cols, H, G = local_system(graph, robust, (np.random.default_rng(seed), samples), merged=True)
+        cols, H, G = local_system(graph, robust, (np.random.default_rng(seed), samples), merged=True, links=links)
     elif draws == "owner":
         cols, H, G = _owner_shares(graph, robust, seed, samples)
     else:
@@ -740,18 +827,19 @@ PAM_VALUE_BYTES = 4
 
 
 def method_marginals(graph: FactorGraph, method: CovarianceMethod, stores: list[str], seed: int = 0,
-                     rows: dict[str, np.ndarray] | None = None) -> tuple[Marginals | None, str | None]:
+                     rows: dict[str, np.ndarray] | None = None, links: Links | None = None
+                     ) -> tuple[Marginals | None, str | None]:
     """``(marginals, None)`` of ``stores`` by ``method`` ("local" or "pam"), ``(None, None)`` for
     "beliefs", ``(None, why)`` where the method's system is singular (a forged but well-formed state,
     say: the caller keeps the beliefs). ``rows``: the variables needed, per store (at least these
-    are computed; "local" computes only these)."""
+    are computed; "local" computes only these). ``links``: :func:`perturb_and_map`'s."""
     if method not in METHODS:
         raise ValueError(f"unknown covariance method {method!r}; expected 'pam', 'local' or 'beliefs'")
     if method == "beliefs":
         return None, None
     try:
-        return (local_marginals(graph, stores, rows=rows) if method == "local" else
-                perturb_and_map(graph, stores=stores, seed=seed)), None
+        return (local_marginals(graph, stores, rows=rows, links=links) if method == "local" else
+                perturb_and_map(graph, stores=stores, seed=seed, links=links)), None
     except (np.linalg.LinAlgError, RuntimeError) as exc:
         return None, f"{method} failed ({exc}); the beliefs' covariances are written"
 
@@ -775,8 +863,8 @@ def team_covariance(est, team, pose_cov: np.ndarray, method: CovarianceMethod = 
     pose_cov = np.array(pose_cov, dtype=float)
     calibrated = team.config.calibrate
     s = g.stores
-    res, fallback = (marginals, None) if marginals is not None else method_marginals(g, method, ["T_WB", "T_BS", "t_BM"],
-                                                                                     seed)
+    res, fallback = (marginals, None) if marginals is not None else method_marginals(
+        g, method, ["T_WB", "T_BS", "t_BM"], seed, links=team.comm.links)
     if res is None:
         bs, bm = (s["T_BS"].covariance()[team.bs[m]], s["t_BM"].covariance()[team.bm[m]])
         cost = {"method": "beliefs"} | ({"fallback": fallback} if fallback else {})

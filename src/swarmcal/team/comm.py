@@ -48,6 +48,15 @@ class CommunicationModel:
         self.delivered += int((ok & external).sum())
         return ok
 
+    def links(self, batch: FactorBatch, slot: int) -> np.ndarray | None:
+        """Whether each factor's robots can talk now over the edges of ``slot`` ``(n,)`` (lost messages aside:
+        a link that drops some still carries the rest); None where every link is up. Perturb-and-MAP takes a
+        factor across a link that is down as each side holds it (:func:`swarmcal.marginals.local_system`)."""
+        if self.positions is None or not np.isfinite(self.radius):
+            return None
+        n, e = batch.n, batch.edges[slot]
+        return self.in_range(batch.owner[:n], e.store.owner[e.var[:n]])
+
     def pairs_in_range(self) -> float:
         """Fraction of robot pairs within ``radius`` at the current positions."""
         if self.positions is None or not np.isfinite(self.radius):

@@ -142,7 +142,7 @@ class Recorder:
                 steps, res = set(range(team.oldest, team.steps_added)), self._solve_lanes()
             else:
                 rows = {"T_WB": team.wb[team.mine][:, sorted(steps)].ravel()}
-                res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows)
+                res, _ = method_marginals(team.graph, self.method, ["T_WB"], self.config.seed, rows, team.comm.links)
             self._memo = (key, steps, None if res is None else res.cov["T_WB"])
             self.covariance_s += time.process_time() - t0
             if res is not None:
@@ -152,7 +152,7 @@ class Recorder:
     def _solve_lanes(self) -> Marginals | None:
         """The window lanes at the graph's current point (None, and no lanes to carry, where singular)."""
         try:
-            self._lanes_result = self.lanes.solve(self.team.graph)
+            self._lanes_result = self.lanes.solve(self.team.graph, links=self.team.comm.links)
         except (np.linalg.LinAlgError, RuntimeError):
             self._lanes_result = self.lanes.steps = None
         return self._lanes_result
@@ -235,7 +235,7 @@ class Recorder:
         sep = team.separator()
         if self.method != "beliefs":
             try:
-                return local_joint(team.graph, sep)
+                return local_joint(team.graph, sep, links=team.comm.links)
             except (np.linalg.LinAlgError, RuntimeError, ValueError):
                 pass
         stores = team.graph.stores
