@@ -247,7 +247,7 @@ class TeamGraph:
             self.conditionals.append((k, c.x_removed[0], c.x_kept, c.gain[:, :D], c.offset[:, :D],
                                       c.covariance[:, :D, :D]))
             if c.offset_lanes is not None:
-                self.conditional_lanes[k] = c.offset_lanes[:, :D]
+                self.conditional_lanes[k] = c.offset_lanes[:, :D].copy()   # (not a view that keeps all of them)
         self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
         for i, name in enumerate(("T_WB", "T_WS", "t_WM")):
             table = self._tables[i]
