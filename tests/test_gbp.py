@@ -416,3 +416,17 @@ def test_window_lanes_are_the_windowed_estimators_response():
             assert largest > 0.1
             worst = max(np.abs(response[i] - lane[:, k]).max() for i, (_, lane) in base.items())
             assert worst <= tol * (largest if cross else 1.0), (groups, k, worst, largest)
+
+
+def test_a_variable_added_after_a_compaction_starts_without_belief_or_prior():
+    """Compaction leaves the old contents in the rows past the store's end; a variable added there starts
+    with no belief and no unary prior of its own, not the leftovers of the variable that was there."""
+    st = FactorGraph(GBPConfig()).add_store("x", Rn(2))
+    idx = st.add(np.zeros((3, 2)))
+    st.prior_lam[idx], st.prior_eta[idx] = 5.0 * np.eye(2), 1.0
+    st.belief_lam[idx], st.belief_eta[idx] = 7.0 * np.eye(2), 2.0
+    st.compact(np.array([True, False, False]))
+    new = st.add(np.ones((2, 2)))
+    for name in ("prior_lam", "prior_eta", "belief_lam", "belief_eta"):
+        assert not getattr(st, name)[new].any(), name
+    assert st.prior_lam[0].any()   # the kept one keeps its own

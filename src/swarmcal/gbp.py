@@ -279,6 +279,8 @@ class VariableStore(_Tracked):
                 setattr(self, name, _grow(getattr(self, name), capacity))
         idx = np.arange(self.n, self.n + k)
         self.values[idx] = values
+        for name in ("belief_eta", "belief_lam", "prior_eta", "prior_lam"):   # (a compaction leaves old rows)
+            getattr(self, name)[idx] = 0.0
         self.owner[idx] = owner
         self.fixed[idx] = fixed
         self.remote[idx] = remote
