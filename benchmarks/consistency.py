@@ -78,16 +78,18 @@ def seeds(text: str) -> list[int]:
     return out
 
 
-def run_seed(robots: int, steps: int, seed: int, methods: list[str], lm: bool, keep: dict | None = None) -> dict:
-    """One seed's row; ``keep`` (optional) receives each method's :class:`Consistency` statistics."""
+def run_seed(robots: int, steps: int, seed: int, methods: list[str], lm: bool, keep: dict | None = None,
+             comm_range: float = float("inf")) -> dict:
+    """One seed's row; ``keep`` (optional) receives each method's :class:`Consistency` statistics;
+    ``comm_range``: the robots' communication radius (m)."""
     ds = simulate(SimConfig(robots=robots, steps=steps, seed=seed))
     box = {}
-    res = solve(ds, SolverConfig(seed=seed, covariance="beliefs"),
+    res = solve(ds, SolverConfig(seed=seed, covariance="beliefs", comm_range=comm_range),
                 on_iteration=lambda team, k: box.setdefault("team", team))
     team = box["team"]
     m = team.mine
     beliefs = team.graph.stores["T_WB"].covariance()[team.wb[m, : steps + 1]]
-    row = {"robots": robots, "steps": steps, "seed": seed,
+    row = {"robots": robots, "steps": steps, "seed": seed, "comm_range": comm_range if np.isfinite(comm_range) else None,
            "protocol_s_per_robot": res.stats["wall_time_s"] / robots, "protocol_wall_s": res.stats["wall_time_s"]}
     for method in methods:
         est = copy.deepcopy(res.estimate)
@@ -461,6 +463,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--nodes-table", metavar="JSONL", help="print the markdown table of --nodes rows")
     p.add_argument("--mrclam-table", metavar="JSON", help="print the markdown table of a --mrclam run")
     p.add_argument("--window", type=int, default=None, metavar="W", help="windowed solves (see the docstring)")
+    p.add_argument("--comm-range", type=float, default=float("inf"), metavar="M",
+                   help="the robots' communication radius (default unlimited; per-seed rows only)")
     p.add_argument("--window-table", metavar="JSONL", help="print the markdown table of --window rows")
     a = p.parse_args(argv)
     if a.variants:
@@ -509,7 +513,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     out = open(a.out, "a") if a.out else sys.stdout
     for s in a.seeds:
-        row = run_seed(a.robots, a.steps, s, a.methods.split(","), a.lm)
+        row = run_seed(a.robots, a.steps, s, a.methods.split(","), a.lm, comm_range=a.comm_range)
         out.write(json.dumps(row) + "\n")
         out.flush()
         brief = {k: {q: round(v["mean_z2"], 2) for q, v in row[k]["consistency"].items()}
