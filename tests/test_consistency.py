@@ -84,7 +84,8 @@ def test_a_limited_communication_range_keeps_the_covariances_honest():
     """Robots 3 m apart or more exchange nothing (the last message that crossed stands): Perturb-and-MAP
     takes the factors across links that are down as each side holds them, not as the union graph's, and
     the local marginals stay positive definite. Measured on this 6-robot team: T_WB translation mean z^2
-    ``pam`` 1.46 (4.71 when it took every factor as the union graph's), ``local`` 1.32, the beliefs 3.65."""
+    ``pam`` 1.76 and ``local`` 1.76, the beliefs 2.61 (with the in-process links that still leaked the
+    other robot's value into a new factor: ``pam`` 4.71 when it took every factor as the union graph's)."""
     ds = simulate(SimConfig(robots=6, steps=30, seed=7))
     for method, most in (("pam", 2.0), ("local", 2.0)):
         est = solve(ds, SolverConfig(seed=7, comm_range=3.0, covariance=method)).estimate

@@ -162,3 +162,21 @@ def test_a_windowed_solve_reports_what_its_lanes_cost(ds):
     assert windowed["recorded_bytes_per_robot"] > windowed["extra_bytes_per_robot_mean"] > 0
     whole = solve(ds, SolverConfig(seed=1)).stats["covariance"]
     assert "lanes" not in whole and whole["recorded_cpu_s"] == 0 and whole["recorded_bytes_per_robot"] == 0
+
+
+@pytest.mark.parametrize("window", [None, 4])
+def test_with_no_links_no_robot_learns_from_another(ds, window):
+    """Robots that never talk (communication range 0): robot 0's estimate does not move when another
+    robot's odometry changes, with a window or without. A factor across a link that is down starts where its
+    measurement puts the target (as a robot node's mirror does), and the window's elimination takes it
+    as it last heard it (its received point and message), not the other robot's current belief."""
+    from dataclasses import replace
+
+    from swarmcal.lie import SE3
+
+    odometry = ds.odometry.copy()
+    odometry[1] = SE3.compose(odometry[1], SE3.exp(np.tile([0.05, -0.03, 0.02, 0.01, 0.0, -0.02], (ds.steps, 1))))
+    cfg = SolverConfig(seed=2, window=window, comm_range=0.0)
+    a, b = (solve(d, cfg).estimate for d in (ds, replace(ds, odometry=odometry)))
+    assert np.abs(a.poses[1] - b.poses[1]).max() > 1e-2   # robot 1 itself moved
+    np.testing.assert_allclose(a.poses[0], b.poses[0], atol=1e-9)

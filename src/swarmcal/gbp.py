@@ -540,6 +540,10 @@ class JointMarginal:
     owner: np.ndarray
     conditional: Conditional | None = None
     lanes: dict[str, np.ndarray] | None = None
+    #: which inter-robot edges can carry messages now (``links(batch, slot) -> (n,) bool | None``,
+    #: :meth:`swarmcal.team.comm.CommunicationModel.links`): across one that is down, a removed factor is
+    #: linearised at the point it last received and its variable summarised by the message it last received
+    links: Callable[[FactorBatch, int], "np.ndarray | None"] | None = None
 
 
 class _Elimination:
@@ -591,7 +595,12 @@ class _Elimination:
                       np.concatenate([eta, np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,))], axis=-1))
             return
         o = batch.offsets
-        r, J, _ = batch.linearise([e.store.values[e.var[rows]] for e in batch.edges], rows, self.graph.compiled)
+        stale = self._stale(batch, rows)
+        points = [e.store.values[e.var[rows]] for e in batch.edges]
+        for slot, down in stale.items():   # what the factor last received across a link that is down
+            points[slot] = np.where(down.reshape((-1,) + (1,) * (points[slot].ndim - 1)),
+                                    batch.edges[slot].v2f_x[rows], points[slot])
+        r, J, _ = batch.linearise(points, rows, self.graph.compiled)
         scale = np.sqrt(batch.weight[rows])[:, None]
         J, r = J * scale[..., None], r * scale
         Jt = np.swapaxes(J, 1, 2)
@@ -624,7 +633,7 @@ class _Elimination:
                     at = 0
                     for i in outs:
                         d = o[i + 1] - o[i]
-                        eta, lam = self._incoming(batch, i, rows, incoming)
+                        eta, lam = self._incoming(batch, i, rows, incoming, stale.get(i))
                         Hoo[:, at:at + d, at:at + d] += lam[sel]
                         ho[:, at:at + d, 0] -= eta[sel]
                         if self.lanes is not None:   # the message's mean moves with its variable's lane step
@@ -647,17 +656,32 @@ class _Elimination:
         inv = np.divide(1.0, w, out=np.zeros_like(w), where=large)
         return (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
 
+    def _stale(self, batch: FactorBatch, rows: np.ndarray) -> dict[int, np.ndarray]:
+        """Per slot, which of the factors ``rows`` reach another robot across a link that is down (``(k,)``
+        bool; slots without any left out)."""
+        out = {}
+        if self.joint.links is not None:
+            for slot, e in enumerate(batch.edges):
+                external = e.external[rows]
+                if external.any():
+                    up = self.joint.links(batch, slot)
+                    if up is not None and (external & ~up[rows]).any():
+                        out[slot] = external & ~up[rows]
+        return out
+
     @staticmethod
-    def _incoming(batch: FactorBatch, slot: int, rows: np.ndarray, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _incoming(batch: FactorBatch, slot: int, rows: np.ndarray, cache: dict, stale: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
         """The slot's variables' messages ``(eta (k, d), Lambda (k, d, d))`` to the factors ``rows``, at their
-        current values (a mirrored variable's: the one that arrived over the network), once per slot."""
+        current values (a mirrored variable's, or one across a link that is down, ``stale (k,)``: the one
+        that arrived last), once per slot."""
         if slot not in cache:
             e = batch.edges[slot]
             k, d = len(rows), e.store.dim
             eta, lam = np.empty((k, d)), np.empty((k, d, d))
             _outgoing(e.store, e.var[rows], e.f2v_eta[rows], e.f2v_lam[rows], eta, lam, np.ones(k, dtype=bool),
                       _Scratch())
-            mirrored = e.store.remote[e.var[rows]]
+            mirrored = e.store.remote[e.var[rows]] if stale is None else e.store.remote[e.var[rows]] | stale
             eta[mirrored], lam[mirrored] = e.v2f_eta[rows][mirrored], e.v2f_lam[rows][mirrored]
             cache[slot] = eta, lam
         return cache[slot]

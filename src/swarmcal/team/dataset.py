@@ -44,10 +44,10 @@ class Team(TeamGraph):
         else:
             self.add_poses(t, SE3.compose(self.T_WB(t - 1), ds.odometry[m, t - 1]))
             self.add_odometry(t, ds.odometry[m, t - 1], pose_sigma(SE3, ds.odometry_sigma[m, t - 1]))
+        self.comm.positions = self._positions(t)
         rows = slice(self._meas_bounds[t], self._meas_bounds[t + 1])
         obs, tgt = ds.meas_observer[rows], ds.meas_target[rows]
         self.add_range_bearing(t, obs, tgt, ds.meas_z[rows], ds.meas_sigma[rows], edge_id(t, obs, tgt))
-        self.comm.positions = self._positions(t)
 
     def _positions(self, t: int) -> np.ndarray:
         """Robot positions ``(N, 3)`` for the radio range: the truth where known, else the estimate."""

@@ -205,7 +205,13 @@ class TeamGraph:
             T_WS = s["T_WS"].values[self.ws[o[ghost], k]]
             self.wm[t[ghost], k] = s["t_WM"].add(self.group.act(T_WS, factors.range_bearing_point(z[ghost])),
                                                  owner=self.robot[t[ghost]], remote=True)
-        return g.add_factors("range_bearing", [self.ws[o, k], self.wm[t, k]], z, sigma, self.robot[o], tag)
+        rows = g.add_factors("range_bearing", [self.ws[o, k], self.wm[t, k]], z, sigma, self.robot[o], tag)
+        down = (self.robot[o] != self.robot[t]) & ~self.comm.in_range(o, t)
+        if down.any():   # nothing has crossed: the factor starts where its measurement puts the target, as a mirror
+            T_WS = s["T_WS"].values[self.ws[o[down], k]]
+            g.batches["range_bearing"].edges[1].v2f_x[rows[down]] = self.group.act(
+                T_WS, factors.range_bearing_point(z[down]))
+        return rows
 
     def add_landmarks(self, positions: np.ndarray, owner: np.ndarray, prior_sigma: np.ndarray | None) -> np.ndarray:
         """New landmark variables at ``positions (M, d)`` owned by robots ``owner (M,)``, with a prior
@@ -235,7 +241,8 @@ class TeamGraph:
         joint = None
         if self.config.marginalisation == "joint":
             kept = [self.wb[m, k + 1], self.bs[m], self.bm[m]] + ([self.oc[m]] if self.calibrated_odometry else [])
-            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot[m], lanes=lanes)
+            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot[m], lanes=lanes,
+                                  links=self.comm.links)
         elif lanes is not None:
             raise ValueError("lanes are carried by joint marginalisation only")
         mirrors = self.wm[~self.local, k]
