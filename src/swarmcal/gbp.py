@@ -500,6 +500,27 @@ def _silence(store: VariableStore, var: np.ndarray, eta: np.ndarray, lam: np.nda
         lam[fixed] = FIXED_INFORMATION * np.eye(store.dim)
 
 
+Links = Callable[[FactorBatch, int], "np.ndarray | None"]
+"""``links(batch, slot) -> (n,) bool``: whether each factor's robots can exchange messages over the slot's
+edges now (``None``: all can); :meth:`swarmcal.team.comm.CommunicationModel.links`."""
+
+
+def links_down(batch: FactorBatch, links: Links | None) -> dict[int, np.ndarray]:
+    """Per slot, which of ``batch``'s factors ``(n,) bool`` reach another robot across a link that is down
+    (slots without any left out)."""
+    out: dict[int, np.ndarray] = {}
+    if links is None:
+        return out
+    n = batch.n
+    for slot, e in enumerate(batch.edges):
+        external = e.external[:n]
+        if external.any():
+            up = links(batch, slot)
+            if up is not None and (external & ~up).any():
+                out[slot] = external & ~up
+    return out
+
+
 @dataclass
 class Conditional:
     """``d_R = offset + gain d_K``: the eliminated variables' steps ``d_R (G, D_R)`` from their values
@@ -543,7 +564,7 @@ class JointMarginal:
     #: which inter-robot edges can carry messages now (``links(batch, slot) -> (n,) bool | None``,
     #: :meth:`swarmcal.team.comm.CommunicationModel.links`): across one that is down, a removed factor is
     #: linearised at the point it last received and its variable summarised by the message it last received
-    links: Callable[[FactorBatch, int], "np.ndarray | None"] | None = None
+    links: Links | None = None
 
 
 class _Elimination:
@@ -595,7 +616,7 @@ class _Elimination:
                       np.concatenate([eta, np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,))], axis=-1))
             return
         o = batch.offsets
-        stale = self._stale(batch, rows)
+        stale = {slot: down[rows] for slot, down in links_down(batch, self.joint.links).items() if down[rows].any()}
         points = [e.store.values[e.var[rows]] for e in batch.edges]
         for slot, down in stale.items():   # what the factor last received across a link that is down
             points[slot] = np.where(down.reshape((-1,) + (1,) * (points[slot].ndim - 1)),
@@ -655,19 +676,6 @@ class _Elimination:
         large = np.abs(w) > 1e-15 * np.abs(w).max(axis=-1, keepdims=True)
         inv = np.divide(1.0, w, out=np.zeros_like(w), where=large)
         return (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
-
-    def _stale(self, batch: FactorBatch, rows: np.ndarray) -> dict[int, np.ndarray]:
-        """Per slot, which of the factors ``rows`` reach another robot across a link that is down (``(k,)``
-        bool; slots without any left out)."""
-        out = {}
-        if self.joint.links is not None:
-            for slot, e in enumerate(batch.edges):
-                external = e.external[rows]
-                if external.any():
-                    up = self.joint.links(batch, slot)
-                    if up is not None and (external & ~up[rows]).any():
-                        out[slot] = external & ~up[rows]
-        return out
 
     @staticmethod
     def _incoming(batch: FactorBatch, slot: int, rows: np.ndarray, cache: dict, stale: np.ndarray | None = None

@@ -39,13 +39,13 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from swarmcal.gbp import FactorBatch, FactorGraph, robust_weight
+from swarmcal.gbp import FactorBatch, FactorGraph, Links, links_down, robust_weight
 
 CovarianceMethod = Literal["local", "beliefs", "pam"]
 
@@ -265,7 +265,8 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
             c = [cols.col(owner, names.index(e.store.name), e.var[:n]) for e in batch.edges]
             rows = np.concatenate([np.where(ca[:, None] >= 0, ca[:, None] + np.arange(o[a + 1] - o[a]), -1)
                                    for a, ca in enumerate(c)], axis=1)   # (n, D): each row's column
-            cut = _cut(batch, links) if links is not None else None
+            down = list(links_down(batch, links).values())   # rows with a link to another robot down
+            cut = np.logical_or.reduce(down) if down else None
             live = slice(None) if cut is None else ~cut
             blocks.add_joint(rows[live], (np.swapaxes(J, 1, 2) @ J)[live])
             draws = None
@@ -307,23 +308,6 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
                 first = np.unique(c, return_index=True)[1]
                 blocks.add(c[first], c[first], e.v2f_lam[f[first]] + e.f2v_lam[f[first]])
     return cols, blocks.jittered() if jitter else blocks.matrix(), G
-
-
-Links = Callable[[FactorBatch, int], "np.ndarray | None"]
-"""``links(batch, slot) -> (n,) bool``: whether each factor's robots can exchange messages over the slot's
-edges now (``None``: all can); :meth:`swarmcal.team.comm.CommunicationModel.links`."""
-
-
-def _cut(batch: FactorBatch, links: Links) -> np.ndarray | None:
-    """Rows ``(n,) bool`` of ``batch``'s factors with an edge to another robot whose link is down (None if none)."""
-    n, cut = batch.n, np.zeros(batch.n, dtype=bool)
-    for slot, e in enumerate(batch.edges):
-        external = e.external[:n]
-        if external.any():
-            up = links(batch, slot)
-            if up is not None:
-                cut |= external & ~up
-    return cut if cut.any() else None
 
 
 def _psd(a: np.ndarray) -> np.ndarray:
@@ -373,8 +357,8 @@ def _add_cut(blocks: _Blocks, G: np.ndarray | None, batch: FactorBatch, f: np.nd
                 at += d
         for a in outs if arrived else []:   # the other side: what arrived there from the factor, less its regulariser
             e = batch.edges[a]
-            arrived = _psd(e.f2v_lam[sel] - batch.lam[sel, None, None] * np.eye(e.store.dim))
-            _add_priors(blocks, G, c[a][sel], arrived, rng, f"arrived/{batch.name}", e.store.owner[e.var[sel]])
+            message = _psd(e.f2v_lam[sel] - batch.lam[sel, None, None] * np.eye(e.store.dim))
+            _add_priors(blocks, G, c[a][sel], message, rng, f"arrived/{batch.name}", e.store.owner[e.var[sel]])
 
 
 def _add_priors(blocks: _Blocks, G: np.ndarray | None, c: np.ndarray, lam: np.ndarray, rng, what: str,
@@ -581,10 +565,10 @@ class WindowLanes:
             return
         for name, remap in remaps.items():
             old = self.steps.get(name)
-            if old is not None and len(remap) == len(old):
-                kept = remap >= 0
-                new = np.zeros((int(kept.sum()),) + old.shape[1:])
-                new[remap[kept]] = old[kept]
+            if old is not None:   # (rows past the solve's, added since, have no lanes yet)
+                to = remap[: len(old)]
+                new = np.zeros((int((remap >= 0).sum()),) + old.shape[1:])
+                new[to[to >= 0]] = old[to >= 0]
                 self.steps[name] = new
 
     def solve(self, graph: FactorGraph, stores: list[str] | None = None, iterations: int = 100,
