@@ -13,6 +13,8 @@ centralised LM's exact marginals, with the paper's protocol, seed by seed (one J
     .venv/bin/python benchmarks/consistency.py --robots 16 --seeds 0-9 --window 10 --methods pam,beliefs \
         --out docs/results/consistency/window10_n16.jsonl
     .venv/bin/python benchmarks/consistency.py --window-table docs/results/consistency/window10_n16.jsonl
+    .venv/bin/python benchmarks/consistency.py --nodes --window 10 --robots 16 --seeds 0-4 \
+        --out docs/results/consistency/nodes_window10_n16.jsonl   (then --window-table of it)
 
 ``--summary``: a later row of the same (N, seed) replaces an earlier one; seeds 0-99 and seeds from 100
 on (held out: never used while the methods were developed) are summarised apart.
@@ -35,6 +37,8 @@ X,Y,DEG`` replaces the model's odometry sigmas (the paper's 0.05 m, 0.01 m, 5 de
 ``--window W``: per seed and method (``--methods``), one windowed solve (``SolverConfig(seed=s, window=W,
 covariance=method)``, joint marginalisation, the smoothed output kept) and each of its three outputs with
 the covariances the solve recorded for it: "pam" is the window lanes' (:class:`swarmcal.marginals.WindowLanes`).
+With ``--nodes`` the same row ("pam") from the robot nodes over the in-process byte network, their lanes
+solved over the links (:func:`node_window_seed`).
 
 Per seed: ``swarmcal.team.solve(simulate(SimConfig(robots=N, steps=50, seed=s)), SolverConfig(seed=s,
 covariance="beliefs"))``, then every method on the same converged graph; ``--lm`` adds
@@ -311,6 +315,32 @@ def nodes(robots: int, steps: int, seed: int) -> dict:
     return row
 
 
+def node_window_seed(robots: int, steps: int, seed: int, window: int) -> dict:
+    """``--nodes --window W``: one seed's row of ``--window`` (method "pam") from the robot nodes over the
+    in-process byte network (lock-step): the window lanes solved by the team's phase at every step
+    (:meth:`swarmcal.deploy.node.RobotNode.lane_phase`) and by the covariance phase at the end; the cost
+    is every phase's CPU time and bytes, per robot."""
+    from swarmcal.deploy.node import InProcessTeam, gather
+
+    ds = simulate(SimConfig(robots=robots, steps=steps, seed=seed))
+    team = InProcessTeam(ds, SolverConfig(seed=seed, window=window))
+    t0 = time.perf_counter()
+    team.run()
+    team.covariance_phase()
+    wall = time.perf_counter() - t0
+    reports = [p.report() for step in team.lane_phases for p in step] + [n.pam.report() for n in team.nodes]
+    row = {"robots": robots, "steps": steps, "seed": seed, "window": window, "nodes": True,
+           "pam": {"wall_s": wall, "covariance_cpu_s": sum(r["cpu_s"] for r in reports),
+                   "covariance_bytes_per_robot": sum(r["bytes_sent"] for r in reports) / robots,
+                   "phases_given_up": sum(r["fallback"] is not None for r in reports),
+                   "cg_iterations": [min(r["iterations"] for r in reports), max(r["iterations"] for r in reports)]}}
+    for output in OUTPUTS:
+        est = gather([n.estimate(output) for n in team.nodes], ds)
+        row["pam"][output] = {"consistency": summarise(evaluate_consistency(est, ds.groundtruth)),
+                              "ate_m": evaluate(est, ds.groundtruth)["T_WB_ate_m"]}
+    return row
+
+
 VARIANTS = {
     "default": {},
     "calibration held fixed (no loops through T_BS, t_BM)": {"calibrate": False},
@@ -473,7 +503,8 @@ def main(argv: list[str] | None = None) -> None:
     if a.nodes:
         out = open(a.out, "a") if a.out else sys.stdout
         for s in a.seeds:
-            out.write(json.dumps(nodes(a.robots, a.steps, s)) + "\n")
+            out.write(json.dumps(nodes(a.robots, a.steps, s) if a.window is None
+                                 else node_window_seed(a.robots, a.steps, s, a.window)) + "\n")
             out.flush()
         return
     if a.window_table:

@@ -10,8 +10,8 @@ difference of every robot's covariances from the first encoding's, and the mean 
 estimates (``T_WB`` translation / rotation, ``T_BS``, ``t_BM``). ``--absent ID`` leaves that robot out
 of the phases (gone for good: the members summarise it by its last messages); the same members' z^2
 with the whole team's phase and with ``local`` are then printed too. ``--window W``: the nodes' sliding
-window (each node records its ``local`` covariances as steps leave; the phase gives the window's and the
-calibration's). Last line: one JSON object with the figures.
+window, with its lanes (every step ends with their phase, :meth:`~swarmcal.deploy.node.RobotNode.lane_phase`;
+their cost is printed; the covariance phase at the end gives the window's and the calibration's). Last line: one JSON object with the figures.
 """
 
 from __future__ import annotations
@@ -65,6 +65,16 @@ def main(argv: list[str] | None = None) -> None:
     team.run()
     print(f"protocol: {time.perf_counter() - t0:.1f} s wall for {a.robots} robots")
     out, first = {"robots": a.robots, "steps": a.steps, "seed": a.seed, "window": a.window, "absent": a.absent}, None
+    if team.lane_phases:   # the window lanes' phase of every step
+        reports = [[ph.report() for ph in step] for step in team.lane_phases]
+        flat = [r for step in reports for r in step]
+        out["lane_phases"] = {
+            "steps": len(reports), "given_up": sum(r["fallback"] is not None for r in flat),
+            "iterations": [min(r["iterations"] for r in flat), max(r["iterations"] for r in flat)],
+            "cpu_s_per_robot": sum(r["cpu_s"] for r in flat) / a.robots,
+            "mb_per_robot": sum(r["bytes_sent"] for r in flat) / a.robots / 1e6,
+            "wall_s_per_step": float(np.mean([max(r["wall_s"] for r in step) for step in reports]))}
+        print(f"window lanes: {out['lane_phases']}")
     if a.absent:
         team.forget_phases()
         out["local_z2"] = members_z2(team, a.absent)

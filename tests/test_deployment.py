@@ -178,3 +178,18 @@ def test_robot_processes_write_perturb_and_map_covariances(tmp_path):
         assert c["method"] == "pam" and c["phase"]["fallback"] is None, c
         assert c["phase"]["iterations"] > 0 and c["phase"]["bytes_sent"] > 0 and c["phase"]["members"] == 3
     assert np.all(np.linalg.eigvalsh(est.bm_cov) > 0) and np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
+
+
+def test_robot_processes_with_a_window_carry_its_lanes(tmp_path):
+    """Over Zenoh with a sliding window, every step of every robot process ends with the window lanes'
+    phase (the robots wait for each other there, and only there), and the covariance phase at the end
+    is the lanes' too: stats.json counts one lane phase per step, none given up."""
+    ds3 = simulate(SimConfig(robots=3, steps=5, seed=2))
+    write_dataset(ds3, tmp_path / "ds")
+    est, stats = launch_swarm(tmp_path / "ds", tmp_path / "out", timeout=180,
+                              extra=["--final-iters", "0", "--settle", "3", "--iters-per-step", "5", "--window", "2"])
+    for s in stats:
+        c = s["covariance"]
+        assert c["method"] == "pam" and c["lanes"] == "window" and c["phase"]["fallback"] is None, c
+        assert s["reasons"].get("lane phase") == ds3.steps + 1 and "lane phase given up" not in s["reasons"], s["reasons"]
+    assert np.all(np.linalg.eigvalsh(est.bm_cov) > 0) and np.all(np.linalg.eigvalsh(est.pose_cov) > 0)

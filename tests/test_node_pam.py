@@ -7,7 +7,8 @@ import pytest
 
 from swarmcal.deploy.messages import (Encoding, InvalidMessage, MessageKind, PamSum, decode_batch, encode_pam,
                                       pam_dtype)
-from swarmcal.deploy.node import InProcessTeam, WireConfig
+from swarmcal.consistency import evaluate_consistency
+from swarmcal.deploy.node import InProcessTeam, WireConfig, gather
 from swarmcal.deploy.pam import PamPhase
 from swarmcal.marginals import local_marginals, perturb_and_map
 from swarmcal.sim import SimConfig, simulate
@@ -291,7 +292,7 @@ def setup_records(k=2, lanes=4, diag=None):
     (lambda: pam_batch(MessageKind.PAM_VALUES, which=PamSum.PHP, records=np.zeros(0, pam_dtype(
         MessageKind.PAM_VALUES, (6, 3), 4))), "unknown sum"),
     (lambda: pam_batch(dims=(6, 2)), "dimensions"),
-    (lambda: pam_batch(MessageKind.PAM_VALUES, side=2, records=np.zeros(0, pam_dtype(
+    (lambda: pam_batch(MessageKind.PAM_VALUES, side=3, records=np.zeros(0, pam_dtype(
         MessageKind.PAM_VALUES, (6, 3), 4, 1))), "side"),
 ], ids=["nan", "truncated", "trailing", "non-psd", "duplicate", "no-lanes", "which", "dims", "side"])
 def test_bad_covariance_phase_batches_are_refused(payload, reason):
@@ -393,3 +394,57 @@ def test_sums_that_overflow_end_the_phase_not_the_estimate(team):
                 link.send(receiver, payload)
     assert "not finite" in phases[1].fallback and phases[1].marginals is None
     assert all(p.finished and p.marginals is None for p in phases)
+
+
+@pytest.fixture(scope="module")
+def window_team():
+    """6 robots, 24 steps, a window of 6: every step ends with the window lanes' phase over the bytes."""
+    ds = simulate(SimConfig(robots=6, steps=24, seed=3))
+    t = InProcessTeam(ds, SolverConfig(seed=3, window=6))
+    t.run()
+    return t
+
+
+def test_the_nodes_window_lanes_solve_the_teams_window_system_every_step(window_team):
+    """Every step's lane phase finishes with every robot (none gives up, none refuses a batch); each robot's
+    lanes solve its rows of the team's window system to the CG tolerance (measured relative residual at
+    most 4.7e-6 over every step's phase, asserted below 1e-3 at the last) with its neighbours' values of the boundary, which are the neighbours' own to the bit; and
+    each step that leaves carries the lanes of the observers' messages to its markers."""
+    team = window_team
+    assert len(team.lane_phases) == team.ds.steps + 1
+    for step in team.lane_phases:
+        assert all(p.fallback is None and p.report()["lanes"] == "window" and p.refused == 0 for p in step)
+    last = {p.node.i: p for p in team.lane_phases[-1]}
+    worst = 0.0
+    for i, p in last.items():
+        o = p.owner
+        v = np.concatenate([o.x, o.xb])
+        res = o.rows @ v - o.g
+        worst = max(worst, float(np.linalg.norm(res) / np.linalg.norm(o.g)))
+        dt = p.dims[1]
+        for k, (edge, tgt) in enumerate(zip(p.obs_ids, p.obs_target)):   # the mirrors are the targets' own
+            q = last[int(tgt)]
+            j = int(np.flatnonzero(q.tgt_ids == edge)[0])
+            np.testing.assert_array_equal(o.xb[k * dt:(k + 1) * dt], q.owner.x[q.tgt_first[j] + np.arange(dt)])
+    assert worst < 1e-3, worst
+    marks = [len(p.tgt_leaving) for step in team.lane_phases for p in step]
+    assert sum(marks) > 0 and all("observed_by" in p.steps for step in team.lane_phases for p in step)
+
+
+def test_the_nodes_windowed_covariances_are_the_estimators_own(window_team):
+    """With the window lanes the nodes' covariances are the windowed estimator's own, as in-process
+    (``test_windowed_team_covariances_are_the_estimators_own``, the same team): ``T_WB``'s mean z^2 within
+    [0.7, 1.5] in every output, the calibration's within their 95% chi-square bounds (measured: translation
+    1.01 / 1.05 / 1.15 smoothed / lagged / filter, rotation 1.21-1.23, ``T_BS`` 0.61, ``t_BM`` 1.11; with the
+    local covariances the nodes recorded before, translation 3.21 at N=16, ``docs/results.md``)."""
+    team = window_team
+    team.forget_phases()
+    team.covariance_phase()
+    for output in ("smoothed", "lagged", "filter"):
+        est = gather([n.estimate(output) for n in team.nodes], team.ds)
+        assert team.nodes[0].covariance_cost["lanes"] == "window"
+        for name, c in evaluate_consistency(est, team.ds.groundtruth).items():
+            if name.startswith("T_WB"):
+                assert 0.7 <= c.mean_z2 <= 1.5, (output, name, c.mean_z2)
+            else:
+                assert c.mean_z2_bounds[0] <= c.mean_z2 <= c.mean_z2_bounds[1], (output, name, c.mean_z2)

@@ -550,8 +550,9 @@ class JointMarginal:
     ``lanes``: the Perturb-and-MAP lanes' steps ``(n, d, K)`` per store at the current values (every
     variable's: :class:`swarmcal.marginals.WindowLanes`). With them the elimination carries ``K``
     more right-hand sides: the removed factors' lane perturbations (``batch.lanes``), and for each
-    summarising message its mean moved by the lane's step of its variable. The new factors' lanes and
-    the conditional's ``offset_lanes`` are their Schur complements: the windowed estimator's own
+    summarising message its mean moved by the lane's step of its variable; a remote factor's message
+    has the lanes ``lanes[batch name] (n, d, K)`` where given (its owner's :func:`message_lanes`), else
+    none. The new factors' lanes and the conditional's ``offset_lanes`` are their Schur complements: the windowed estimator's own
     linear response to its measurements' noise, carried past the window.
     """
 
@@ -611,9 +612,11 @@ class _Elimination:
         if batch.remote:   # another robot's factor: what it said is its message to our variable
             e, g = batch.edges[0], groups[0]
             mine = np.flatnonzero(g >= 0)
-            eta = -e.f2v_eta[rows[mine]][..., None]   # (a remote factor's message has no lanes)
+            eta = -e.f2v_eta[rows[mine]][..., None]
+            given = None if self.lanes is None else self.lanes.get(batch.name)   # its message's lanes, if sent
+            lanes = (np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,)) if given is None else given[rows[mine]])
             self._add(g[mine], first_pos[0][mine, None] + np.arange(e.store.dim), e.f2v_lam[rows[mine]],
-                      np.concatenate([eta, np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,))], axis=-1))
+                      np.concatenate([eta, lanes], axis=-1))
             return
         o = batch.offsets
         stale = {slot: down[rows] for slot, down in links_down(batch, self.joint.links).items() if down[rows].any()}
@@ -771,6 +774,27 @@ EdgeMask = Callable[[FactorBatch, int, str], "np.ndarray | None"]
 """``mask(batch, slot, direction) -> (n,) bool`` of edges whose message is delivered this
 iteration (``direction`` is ``"f2v"`` or ``"v2f"``); ``None`` delivers all. Only edges between
 robots (``external``) obey it, and it is called only for slots that have some."""
+
+
+def message_lanes(graph: "FactorGraph", batch_name: str, rows: np.ndarray, lanes: dict[str, np.ndarray]) -> np.ndarray:
+    """The Perturb-and-MAP lanes ``(k, d_1, K)`` of the messages of the two-slot factors ``rows`` of
+    ``batch_name`` to their slot-1 variables, as :class:`JointMarginal` carries them (right-hand sides
+    ``b``): the factors' own lanes (``batch.lanes``), slot 0 summarised by its variable's message to
+    them, moved by that variable's lane step (``lanes[store] (n, d_0, K)``). What the owner of an
+    inter-robot factor sends the robot whose variable it observes, so that this robot's elimination of
+    that variable carries the factor's lanes as the team's does (a robot node's window lanes)."""
+    batch = graph.batches[batch_name]
+    e0 = batch.edges[0]
+    if not len(rows):
+        return np.zeros((0, batch.edges[1].store.dim, next(iter(lanes.values())).shape[-1]))
+    r, J, _ = batch.linearise([e.store.values[e.var[rows]] for e in batch.edges], rows, graph.compiled)
+    J = J * np.sqrt(batch.weight[rows])[:, None, None]
+    Jt = np.swapaxes(J, 1, 2)
+    H, h = Jt @ J, Jt @ batch.lanes[rows]
+    a, b = slice(batch.offsets[0], batch.offsets[1]), slice(batch.offsets[1], batch.offsets[2])
+    _, lam = _Elimination._incoming(batch, 0, rows, {})
+    ho = h[:, a] - lam @ lanes[e0.store.name][e0.var[rows]]
+    return h[:, b] - H[:, b, a] @ (_Elimination._pinv(H[:, a, a] + lam) @ ho)
 
 
 def _run_serial(calls: list[Callable[[], int | None]]) -> int:

@@ -560,11 +560,13 @@ class WindowLanes:
         return X0
 
     def remap(self, remaps: dict[str, np.ndarray]) -> None:
-        """Move :attr:`steps` to the indices after a marginalisation (``remaps``: per store, old -> new, -1)."""
+        """Move :attr:`steps` to the indices after a marginalisation (``remaps``: per store, old -> new, -1;
+        what is not a store's, a remote factor's message lanes, was for this marginalisation only)."""
         if self.steps is None:
             return
+        steps, self.steps = self.steps, {}
         for name, remap in remaps.items():
-            old = self.steps.get(name)
+            old = steps.get(name)
             if old is not None:   # (rows past the solve's, added since, have no lanes yet)
                 to = remap[: len(old)]
                 new = np.zeros((int((remap >= 0).sum()),) + old.shape[1:])
@@ -609,11 +611,15 @@ class PamOwner:
         self.shared, self.shared_dtype = shared, np.dtype(shared_dtype)
         self.foreign = np.setdiff1d(np.arange(rows.shape[1]), self.own)
         self.lu = _factorise(self.rows[:, self.own].tocsc())
-        self.x = np.zeros_like(g)
+        self.g, self.x = g, np.zeros_like(g)
         self.r = g.copy()
         self.z = self.z0 = self.precondition(self.r)
         self.p = self.z.copy()
         self.Hp = np.zeros_like(g)
+        #: the neighbours' part of the solution ``(m - n, K)``: the boundary values of ``p`` summed with this
+        #: owner's own step lengths (the same bits as their own ``x`` there)
+        self.xb = np.zeros((rows.shape[1] - len(self.own), g.shape[1]))
+        self._pb = self.xb
         self.rz = self.rz0 = self.beta = np.ones(g.shape[1])
         self.residual = 1.0
 
@@ -636,6 +642,7 @@ class PamOwner:
         """``H p`` on its rows from its ``p`` and the neighbours' ``boundary (m - n, K)``; its part ``(K,)`` of ``p^T H p``."""
         v = np.empty((self.rows.shape[1], self.p.shape[1]))
         v[self.own], v[self.foreign] = self.p, boundary
+        self._pb = boundary
         self.Hp = self.rows @ v
         return np.sum(self.p * self.Hp, axis=0)
 
@@ -643,6 +650,7 @@ class PamOwner:
         """The CG step with the global ``p^T H p (K,)``; its part ``(K,)`` of the new ``r^T z``."""
         a = self.rz / np.maximum(pHp, 1e-300)
         self.x += a * self.p
+        self.xb = self.xb + a * self._pb
         self.r -= a * self.Hp
         self.z = self.precondition(self.r)
         return self.partial_rz()

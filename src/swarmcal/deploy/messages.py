@@ -41,7 +41,8 @@ Layout, little-endian, no padding::
            indices (bit i % 8 of byte i // 8)
       setup:  u4 count, records: u8 edge id, f8 x dt(dt+1)/2 the target's diagonal block (upper triangle),
               f8 x dt*ds its coupling to the observer's pose, f8 x dt*K the right-hand sides (row-major)
-      values: u1 side (0: the observer's pose values, ds x K; 1: the target's point values, dt x K),
+      values: u1 side (0: the observer's pose values, ds x K; 1: the target's point values, dt x K;
+              2: with window lanes, the lanes of the observer factor's message to the point, dt x K),
               u4 count, records: u8 edge id, d*K floats (f8 in F8, f4 in F4)
       sums:   f8 x K (nothing for an abort)
 
@@ -580,7 +581,8 @@ class PamBatch:
     ``session``: the phase's id (seed and settings); ``lanes``: K; ``round``: the CG iteration (0: the
     setup and the first sum); ``which``: a :class:`PamSum` (sums; 0 otherwise); ``dims``: (pose, point)
     tangent dimensions; ``members``: the roster indices in the phase, sorted; ``side``: for values, 0
-    the observer's pose values, 1 the target's point values; ``records``: the structured records of
+    the observer's pose values, 1 the target's point values, 2 the lanes of the observer's factor's
+    message to the target's point (a phase with window lanes); ``records``: the structured records of
     :func:`pam_dtype` (setup, values) or the sums ``(K,)`` (empty for an abort)."""
 
     kind: MessageKind
@@ -604,7 +606,7 @@ def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 
     """The record of a setup batch (edge id; the observer factor's contributions to the target's rows:
     the diagonal block's upper triangle ``(dt, dt)``, the coupling ``(dt, ds)`` to the observer's pose,
     row-major, and the right-hand sides ``(dt, K)``), float64, or of a values batch (edge id; ``(d, K)``
-    values of the observer's pose, ``side`` 0, or of the target's point, 1), in ``encoding``'s floats."""
+    values of the observer's pose, ``side`` 0, or of the target's point, 1 and 2), in ``encoding``'s floats."""
     ds, dt = dims
     if kind == MessageKind.PAM_SETUP:
         return np.dtype([("edge", "<u8"), ("diag", "<f8", (dt * (dt + 1) // 2,)), ("coupling", "<f8", (dt * ds,)),
@@ -675,8 +677,9 @@ def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, po
         floats = records
     else:
         if kind == MessageKind.PAM_VALUES:
-            if at >= len(buf) or buf[at] not in (0, 1):
-                raise InvalidMessage("covariance phase: values side must be 0 (pose) or 1 (point)")
+            if at >= len(buf) or buf[at] not in (0, 1, 2):
+                raise InvalidMessage("covariance phase: values side must be 0 (pose), 1 (point) or 2 (a message's "
+                                     "lanes to a point)")
             side, at = buf[at], at + 1
         dt_ = pam_dtype(kind, (ds, dt), lanes, side, Encoding(encoding))
         if len(buf) < at + _COUNT.size:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from swarmcal.deploy import state as state_file
+from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase, PhaseLanes
 from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, PamBatch, RawBatch, VarKind,
                                       batch_body,
                                       cholesky, cholesky_solve, encode_batch, header_prefix, header_rest, pack_records,
@@ -219,10 +220,16 @@ class RobotNode:
         #: which inter-robot messages arrive (as in-process: each record is lost with
         #: ``comm_failure``; none from a sender further than ``comm_range`` by the positions)
         self.comm = CommunicationModel(config.comm_failure, config.comm_range, np.random.default_rng(seed + 11))
-        #: the covariances it records per step: "local" for "pam" (Perturb-and-MAP needs the team's CG
-        #: rounds over the links: the covariance phase after the final one, :attr:`pam`, gives the estimate's)
+        #: the covariances it records per step without lanes, and where a phase gave up: "local" for "pam"
+        #: (Perturb-and-MAP needs the team's CG rounds over the links: the covariance phase after the final
+        #: one, :attr:`pam`, gives the estimate's)
         self.covariance = "local" if config.covariance == "pam" else config.covariance
-        self.recorder = Recorder(self.team, self.steps, config, self.covariance)
+        #: "pam" in a window that carries lanes: the window lanes, solved with the team by a phase at every
+        #: step (:meth:`lane_phase`) and by the covariance phase at the end
+        self.lanes = (PhaseLanes(seed=seed) if config.covariance == "pam" and config.window is not None
+                      and self.team.carries_lanes else None)
+        self.recorder = Recorder(self.team, self.steps, config, "pam" if self.lanes else self.covariance,
+                                 lanes=self.lanes)
         self.last_stamp: dict[tuple[str, int], int] = {}
         self.blocked: set[str] = set()
         self.last_move = float("inf")
@@ -234,6 +241,8 @@ class RobotNode:
         self._fingerprint: str | None = None
         self._prefix: dict[tuple, bytes] = {}   # the header's first bytes per (kind, receiver)
         self._pam_early: list[PamBatch] = []    # covariance-phase batches not taken yet
+        self._pam_later: list[PamBatch] = []    # those a phase took that are another phase's
+        self.lane_fallbacks: list[dict] = []    # the lane phases given up: step and reason
         #: the covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`) once it has begun; its covariances,
         #: if it finished, are the estimate's
         self.pam = None
@@ -407,6 +416,25 @@ class RobotNode:
         out, self._pam_early = self._pam_early, []
         return out
 
+    def defer_pam(self, batches: list[PamBatch]) -> None:
+        """Batches a phase took that are of another (a member's next step's phase that began first): the
+        next phase takes them (:meth:`take_deferred`); the newest :data:`MAX_PAM_WAITING` are kept."""
+        self._pam_later = (self._pam_later + batches)[-MAX_PAM_WAITING:]
+
+    def take_deferred(self) -> list[PamBatch]:
+        out, self._pam_later = self._pam_later, []
+        return out
+
+    def lane_phase(self, members: Collection[str], timeout: float | None = None) -> PamPhase:
+        """The window lanes' phase of this step (:class:`~swarmcal.deploy.pam.PamPhase` with :attr:`lanes`),
+        its members this robot and ``members``: run it (poll it with the node's batches) before the step is
+        done (:meth:`step_done`), which records its covariances and whose next marginalisation carries its
+        lanes."""
+        if self.lanes is None:
+            raise ValueError("no window lanes: they run with covariance 'pam' in a window that carries them")
+        return PamPhase(self, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout, lanes=self.lanes,
+                        label="step")
+
     def receive_many(self, batches: list[tuple[str, bytes]]) -> None:
         """:meth:`receive` each ``(sender, payload)``, in order, and apply them."""
         for sender, payload in batches:
@@ -576,7 +604,8 @@ class RobotNode:
         plan += self.recorder.load_state({k[9:]: v for k, v in arrays.items() if k.startswith("recorder/")}, bad)
         for i, sent in enumerate(self.sent):
             plan += sent.load_state(arrays, f"send/{i}", bad)
-        plan += [(self, "_out", None), (self, "_pending", []), (self, "_pam_early", []), (self, "pam", None)]
+        plan += [(self, "_out", None), (self, "_pending", []), (self, "_pam_early", []), (self, "_pam_later", []),
+                 (self, "pam", None)]
         try:
             stats = NodeStats(**meta["stats"])
             if not all(type(v) is int for k, v in stats.__dict__.items() if k != "reasons") or \
@@ -702,10 +731,15 @@ class InProcessTeam:
         (all iterate until the last is done: :attr:`finals`), then ``settle`` more iterations; the
         team's estimate."""
         k = self.nodes[0].config.iters_per_step
+        self.lane_phases: list[list[PamPhase]] = []   # per step, with window lanes
         for t in range(self.ds.steps + 1):
             for node in self.nodes:
                 node.add_step(t)
             self.iterate(k)
+            if self.nodes[0].lanes is not None:
+                ids = [n.id for n in self.nodes]
+                self.lane_phases.append(self._drive([(n.lane_phase(ids), n, link)
+                                                     for n, link in zip(self.nodes, self.links)]))
             for node in self.nodes:
                 node.step_done(t, k)
         self.finals = [FinalPhase(node) for node in self.nodes] if final else []
@@ -719,6 +753,7 @@ class InProcessTeam:
         for node, link in zip(self.nodes, self.links):
             link.receive()
             node.take_pam()
+            node.take_deferred()
             node.pam = None
 
     def covariance_phase(self, timeout: float | None = None, silent: Collection[str] = (),
@@ -728,8 +763,6 @@ class InProcessTeam:
         ``silent`` never take part (crashed peers: the others give up after ``timeout`` s), those ``absent``
         neither (gone for good: the members summarise them by their last messages); ``encoding``: of the
         values (default each node's wire encoding). Their estimates then carry them."""
-        from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase
-
         unknown = sorted(set(absent) - {n.id for n in self.nodes})
         if unknown:
             raise ValueError(f"absent robots {', '.join(unknown)} are not on the team")
@@ -737,14 +770,19 @@ class InProcessTeam:
         active = [(n, link) for n, link in zip(self.nodes, self.links) if n.id not in silent and n.id not in absent]
         for node, _ in active:
             node.pam = PamPhase(node, members, timeout=DEFAULT_TIMEOUT_S if timeout is None else timeout,
-                                encoding=encoding)
+                                encoding=encoding, lanes=node.lanes)
+        return self._drive([(node.pam, node, link) for node, link in active])
+
+    @staticmethod
+    def _drive(phases: list[tuple[PamPhase, RobotNode, Transport]]) -> list[PamPhase]:
+        """Poll the phases ``(phase, its node, its link)`` over the network until each has finished."""
         while True:
-            for node, link in active:
+            for phase, node, link in phases:
                 node.receive_many(link.receive())
-                for receiver, payload in node.pam.poll():
+                for receiver, payload in phase.poll():
                     link.send(receiver, payload)
-            if all(node.pam.finished for node, _ in active):
-                return [node.pam for node, _ in active]
+            if all(phase.finished for phase, _, _ in phases):
+                return [phase for phase, _, _ in phases]
 
 
 def gather(parts: list[Estimate], dataset: Dataset) -> Estimate:

@@ -40,17 +40,46 @@ import numpy as np
 import scipy.sparse as sp
 
 from swarmcal.deploy.messages import Encoding, MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
-from swarmcal.marginals import Marginals, OwnerDraws, PamOwner, _add_priors, _Blocks, _jittered, _total, local_system
+from swarmcal.gbp import message_lanes
+from swarmcal.marginals import (Marginals, OwnerDraws, PamOwner, WindowLanes, _add_priors, _Blocks, _diagonal_columns,
+                                _jittered, _total, local_marginals, local_system)
 from swarmcal.team import split_edge_id
 
 _KIND_NAME = {MessageKind.PAM_SETUP: "setup", MessageKind.PAM_VALUES: "values", MessageKind.PAM_SUMS: "sums"}
 
 #: Seconds a robot waits for a member's batch before it gives the phase up.
 DEFAULT_TIMEOUT_S = 30.0
+#: Steps either side of its own in which a step's lane phase recognises a member's phase (:meth:`PamPhase._out_of_step`).
+STEP_SEARCH = 64
 
 
 class PamAborted(Exception):
     """The phase cannot go on; ``str()`` says why."""
+
+
+class PhaseLanes(WindowLanes):
+    """A robot node's window lanes (:class:`~swarmcal.marginals.WindowLanes`, its own factors' lanes drawn
+    from its own stream), solved with the team by a :class:`PamPhase` with lanes, not in-process: the
+    node's :class:`~swarmcal.team.solve.Recorder` takes the last phase's :attr:`result` (its covariances
+    and lane steps, with the lanes of the messages its observers' factors send its markers). Where the
+    phase gave up, or a marginalisation has moved the variables since, it records the ``local``
+    covariances and carries no lanes (the next phase draws fresh ones for what has none)."""
+
+    def __init__(self, samples: int = 32, seed: int = 0) -> None:
+        super().__init__(samples, seed)
+        self.result: Marginals | None = None
+
+    def solve(self, graph, stores: list[str] | None = None, iterations: int = 100, tol: float = 1e-4,
+              links=None) -> Marginals:
+        if self.result is None:
+            self.steps = None
+            return local_marginals(graph, stores, links=links)
+        self.steps = self.result.steps
+        return self.result
+
+    def remap(self, remaps: dict[str, np.ndarray]) -> None:
+        super().remap(remaps)
+        self.result = None   # its covariances are of the variables before the marginalisation
 
 
 class PamPhase:
@@ -66,7 +95,10 @@ class PamPhase:
     (:attr:`fallback`, the reason)."""
 
     def __init__(self, node, members: Collection[str], samples: int = 32, iterations: int = 100, tol: float = 1e-4,
-                 timeout: float = DEFAULT_TIMEOUT_S, encoding: Encoding | None = None, attempt: int = 0) -> None:
+                 timeout: float = DEFAULT_TIMEOUT_S, encoding: Encoding | None = None, attempt: int = 0,
+                 lanes: PhaseLanes | None = None, label: str = "final") -> None:
+        self.lanes, self.label = lanes, label
+        samples = samples if lanes is None else lanes.samples
         self.node, self.K, self.iterations, self.tol, self.timeout = node, samples, iterations, tol, timeout
         self.attempt = attempt
         self.encoding = Encoding(node.wire.encoding if encoding is None else encoding)
@@ -76,8 +108,19 @@ class PamPhase:
                              f"team (unknown: {unknown})")
         self.members = tuple(sorted(node.robots.index(r) for r in set(members)))
         self.others = [m for m in self.members if m != node.i]
-        self.session, self._next_session = (zlib.crc32(f"pam:{node.config.seed}:{samples}:{iterations}:{tol!r}:{a}".encode())
-                                            for a in (attempt, attempt + 1))
+        def session(a: int, step: int = node.steps_added) -> int:
+            kind = "" if lanes is None else f":lanes:{label}:{step}"
+            return zlib.crc32(f"pam:{node.config.seed}:{samples}:{iterations}:{tol!r}:{a}{kind}".encode())
+
+        self.session, self._next_session = session(attempt), session(attempt + 1)
+        #: a step's lane phase: the sessions of the other steps' phases near it (their step), to tell a member
+        #: that is in another step's phase (one restarted from an older state, say) from a late one
+        self._step_of = {} if lanes is None or label != "step" else {
+            session(a, t): t for t in range(max(0, node.steps_added - STEP_SEARCH), node.steps_added + STEP_SEARCH)
+            for a in range(attempt + 4) if t != node.steps_added}
+        #: members in a later step's phase, from whom nothing of this one came (their step)
+        self.out_of_step: dict[str, int] = {}
+        self._heard: set[int] = set()
         self.early: list[PamBatch] = []   # batches of the next attempt (members that regrouped first)
         self.dims = (node.team.group.tangent_dim, node.team.d)
         self.marginals: Marginals | None = None
@@ -99,6 +142,16 @@ class PamPhase:
         c0 = time.process_time()
         try:
             self._build()
+            deferred = node.take_deferred() if self.lanes is not None else []   # a member's batches of this
+            # phase that came during its last
+            for batch in deferred:
+                if batch.session == self.session:
+                    self.take(batch)
+                elif self._step_of.get(batch.session, -1) > node.steps_added:
+                    node.defer_pam([batch])   # (of a later step's phase: kept for it)
+                else:
+                    self.refused += 1
+            self._out_of_step([b for b in deferred if b.session != self.session])
         except PamAborted as exc:
             self._give_up(str(exc))
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
@@ -111,7 +164,8 @@ class PamPhase:
         the robots outside the phase said last, as priors (:meth:`_summaries`)."""
         node, K = self.node, self.K
         g = node.graph
-        cols, M, G = local_system(g, True, (OwnerDraws(node.config.seed), K), messages=False)
+        self.draws = OwnerDraws(node.config.seed) if self.lanes is None else self.lanes
+        cols, M, G = local_system(g, True, (self.draws, K), messages=False)
         rb = g.batches["range_bearing"]
         n = rb.n
         ids = rb.tag[:n].astype(np.uint64)
@@ -133,6 +187,7 @@ class PamPhase:
         shared = np.flatnonzero(~np.isin(target, absent))
         order = shared[np.argsort(ids[shared])]
         self.obs_ids, self.obs_target, self.c0, self.c1 = ids[order], target[order], c0[order], c1[order]
+        self.obs_rows = order
         if (self.c0 < 0).any() or (self.c1 < 0).any() or (self.local[self.c0] < 0).any():
             raise ValueError("an observed edge's pose or marker has no column")
         if len(np.unique(self.c1)) != len(order) or (self.local[self.c1] >= 0).any():
@@ -161,7 +216,7 @@ class PamPhase:
         c, lam = c[keep], lam[keep]
         if len(c):
             priors = _Blocks(self.cols.total)
-            _add_priors(priors, self.G, c, lam, OwnerDraws(node.config.seed), "summary", np.full(len(c), node.i))
+            _add_priors(priors, self.G, c, lam, self.draws, "summary", np.full(len(c), node.i))
             self.M = self.M + priors.matrix()
         mirrors = c1[gone]
         return mirrors[mirrors >= 0], len(c)
@@ -285,6 +340,22 @@ class PamPhase:
             self.refused += 1
             return
         self.inbox[key] = batch
+        self._heard.add(sender)
+
+    def _out_of_step(self, batches: list[PamBatch]) -> None:
+        """A step's lane phase: a member that begins a later step's phase (its setup) and has sent nothing of
+        this one ran this step without this robot (it had not seen it yet, say): give the phase up, naming it
+        in :attr:`out_of_step`, so that the robots regroup without it at once rather than wait it out (it
+        waits for this robot at its step). A member behind is waited for: it will come to this step."""
+        robots, mine = self.node.robots, self.node.steps_added
+        for b in batches:
+            step = self._step_of.get(b.session, -1)
+            m = robots.index(b.sender)
+            if step > mine and b.kind == MessageKind.PAM_SETUP and m in self.others and m not in self._heard:
+                self.out_of_step[b.sender] = step
+        if self.out_of_step and not self.finished:
+            raise PamAborted(", ".join(f"{r} is in the lane phase of step {t - 1}" for r, t in sorted(self.out_of_step.items()))
+                             + f", not {mine - 1}")
 
     def _have(self, kind: MessageKind, *wants: tuple[int, list[int]]) -> list[dict[int, PamBatch]] | None:
         """For each ``(which, senders)`` of ``wants`` (``which``: sum * 2 + side) the batches of this round
@@ -336,8 +407,12 @@ class PamPhase:
                 o.begin(rz)
                 self._p = z                      # the first direction is z
             elif o.next(rz) or self.round >= self.iterations:
-                self._finish()
-                return False
+                if self.lanes is None:
+                    self._finish()
+                    return False
+                self._send_lanes()
+                self.state = "lanes"
+                return True
             else:
                 self._p = z + o.beta * self._p   # the neighbours' p, formed as they form it (the same bits)
             self.round += 1
@@ -350,12 +425,25 @@ class PamPhase:
             self._publish(PamSum.RZ, o.step(pHp))
             self._values()
             self.state = "rz"
+        elif self.state == "lanes":   # the lanes of the observers' messages to my markers of the oldest step
+            got = self._have(MessageKind.PAM_VALUES, (2, self.lane_observers))
+            if got is None:
+                return False
+            ids = self.tgt_ids[self.tgt_leaving]
+            into = self._boundary(got[0], 2, ids, self.tgt_obs[self.tgt_leaving]).reshape(len(ids), self.dims[1], self.K)
+            ob = self.node.graph.batches["observed_by"]
+            rows = self.node._rows("observed_by", ids)   # (-1: its first message has not come yet, so the
+            has = rows >= 0                               # marginalisation takes nothing of that factor)
+            self.steps["observed_by"] = np.zeros((ob.n,) + into.shape[1:])
+            self.steps["observed_by"][rows[has]] = into[has]
+            self._finish()
+            return False
         self._since = None
         return True
 
     def _boundary(self, got: dict[int, PamBatch], side: int, ids: np.ndarray, peer: np.ndarray) -> np.ndarray:
         """The neighbours' values ``(k * d, K)`` for edges ``ids (k,)`` (sorted), each from the robot ``peer``."""
-        d = self.dims[0] if side == 0 else self.dims[1]
+        d = self.dims[0] if side == 0 else self.dims[1]   # (side 2: a message's lanes to a point)
         out = np.empty((len(ids), d, self.K))
         for m, b in got.items():
             sel = np.flatnonzero(peer == m)
@@ -365,15 +453,46 @@ class PamPhase:
             out[sel] = rec["values"][np.argsort(rec["edge"])].reshape(len(sel), d, self.K)
         return out.reshape(-1, self.K)
 
+    def _send_lanes(self) -> None:
+        """With lanes, once the CG has converged: every variable's lane steps (:attr:`steps`: its own, and the
+        targets' markers it mirrors from the boundary), and to each target the lanes of its factors'
+        messages to the target's markers of the oldest step (the next to leave the window)."""
+        g, cols, node, K = self.node.graph, self.cols, self.node, self.K
+        x, xb = self.owner.x, self.owner.xb
+        self.steps = {}
+        for w, name in enumerate(cols.names):
+            st = g.stores[name]
+            keys = np.flatnonzero((cols.which_of == w) & (self.local[cols.start[:-1]] >= 0))
+            self.steps[name] = np.zeros((st.n, st.dim, K))
+            self.steps[name][cols.var_of[keys]] = x[_diagonal_columns(self.local[cols.start[keys]], st.dim)]
+        dt = self.dims[1]
+        mirrors = cols.var_of[np.searchsorted(cols.start[:-1], self.c1)]
+        self.steps[self.wm_name][mirrors] = xb[: dt * len(self.c1)].reshape(len(self.c1), dt, K)
+        t, _, _ = split_edge_id(self.obs_ids)
+        leaving = np.flatnonzero(t == node.team.oldest)
+        msg = message_lanes(g, "range_bearing", self.obs_rows[leaving], self.steps)
+        for m in sorted(set(self.obs_target[leaving].tolist())):
+            sel = np.flatnonzero(self.obs_target[leaving] == m)
+            rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_VALUES, self.dims, K, 2, self.encoding))
+            rec["edge"], rec["values"] = self.obs_ids[leaving[sel]], msg[sel].reshape(len(sel), -1)
+            self._send(MessageKind.PAM_VALUES, m, side=2, records=rec)
+        t, _, _ = split_edge_id(self.tgt_ids)
+        self.tgt_leaving = np.flatnonzero(t == node.team.oldest)
+        self.lane_observers = sorted(set(self.tgt_obs[self.tgt_leaving].tolist()))
+
     def _finish(self) -> None:
-        """Its own variables' covariances from the solved lanes (Rao-Blackwellised, :meth:`PamOwner.finish`)."""
+        """Its own variables' covariances from the solved lanes: Rao-Blackwellised (:meth:`PamOwner.finish`),
+        or with lanes their plain sample covariances (:class:`~swarmcal.marginals.WindowLanes`)."""
         g, cols, node = self.node.graph, self.cols, self.node
         cov = {}
         for w, name in enumerate(cols.names):
             st = g.stores[name]
             keys = np.flatnonzero((cols.which_of == w) & (self.local[cols.start[:-1]] >= 0))
             c = np.zeros((st.n, st.dim, st.dim))
-            if len(keys):
+            if len(keys) and self.lanes is not None:
+                d = self.steps[name][cols.var_of[keys]]
+                c[cols.var_of[keys]] = d @ np.swapaxes(d, 1, 2) / self.K
+            elif len(keys):
                 c[cols.var_of[keys]] = self.owner.finish(self.local[cols.start[keys]], st.dim)
             if not np.isfinite(c).all() or (np.diagonal(c[cols.var_of[keys]], axis1=1, axis2=2) <= 0).any():
                 raise PamAborted(f"its {name} covariances are not finite and positive")
@@ -381,7 +500,10 @@ class PamPhase:
         self.finished = True
         self.wall_s = time.perf_counter() - self._t0
         self.marginals = Marginals(cov, np.array([node.i]), np.array([self.cpu_s]), np.array([len(self.own_cols)]),
-                                   np.array([self.bytes_sent], dtype=np.int64), self.report())
+                                   np.array([self.bytes_sent], dtype=np.int64), self.report(),
+                                   None if self.lanes is None else self.steps)
+        if self.lanes is not None:
+            self.lanes.result = self.marginals
 
     def _give_up(self, why: str, tell: bool = True) -> None:
         if tell:
@@ -389,6 +511,8 @@ class PamPhase:
                 self._send(MessageKind.PAM_SUMS, m, PamSum.ABORT)
         self.fallback, self.finished = why, True
         self.wall_s = time.perf_counter() - self._t0
+        if self.lanes is not None:
+            self.lanes.result = None
 
     def abort(self, why: str) -> None:
         """Give the phase up now (the robot is told to stop, say), telling the members."""
@@ -400,7 +524,7 @@ class PamPhase:
         alive now; the departed ones are summarised by their last messages, :meth:`_summaries`), with the
         batches of it that came early, from members that regrouped first."""
         nxt = PamPhase(self.node, members, self.K, self.iterations, self.tol, self.timeout, self.encoding,
-                       self.attempt + 1)
+                       self.attempt + 1, self.lanes, self.label)
         try:
             for batch in self.early:
                 nxt.take(batch)
@@ -423,10 +547,15 @@ class PamPhase:
             try:
                 batches = self.node.take_pam()   # those of the next attempt first: an abort ends this one
                 self.early += [b for b in batches if b.session == self._next_session]
+                other = [b for b in batches if b.session not in (self.session, self._next_session)]
+                if self.lanes is not None:   # (a step's lane phase may begin while a member ends its last)
+                    self.node.defer_pam(other)
+                self.refused += len(other) if self.lanes is None else 0
                 for batch in batches:
-                    if batch.session != self._next_session:
+                    if batch.session == self.session:
                         self.take(batch)
                     self._news = True
+                self._out_of_step(other)
                 with np.errstate(over="ignore", invalid="ignore"):   # a sum or a covariance that is not
                     while self._news and not self.finished and self._advance():   # finite ends the phase
                         pass
@@ -450,7 +579,7 @@ class PamPhase:
         setup was there: the members start the phase as they finish), what it sent."""
         o = getattr(self, "owner", None)
         return {"method": "pam" if self.fallback is None and self.finished else "local",
-                "fallback": self.fallback, "members": len(self.members), "attempt": self.attempt,
+                "lanes": None if self.lanes is None else "window", "fallback": self.fallback, "members": len(self.members), "attempt": self.attempt,
                 "summarised": self.summarised, "samples": self.K,
                 "iterations": self.round, "residual": None if o is None else o.residual,
                 "cpu_s": round(self.cpu_s, 4), "wall_s": round(self.wall_s, 3),

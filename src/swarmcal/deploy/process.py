@@ -18,7 +18,10 @@ while a peer that is alive is not done, and for ``settle_seconds`` after the las
 only on news), so the team settles together; it gives up on a peer not done after
 ``linger_seconds`` without a batch from one. Then, with ``SolverConfig.covariance == "pam"`` (the
 default), the robots alive run the covariance phase together (:func:`covariance_phase`: Perturb-and-MAP
-over the links); a robot whose phase gives up writes the "local" covariances and says why.
+over the links); a robot whose phase gives up writes the "local" covariances and says why. With
+a sliding window those are the window lanes' (:class:`~swarmcal.deploy.pam.PhaseLanes`), and every
+step ends with their phase (:func:`lane_phase`): there, and only there, a robot waits for its peers
+to end the same step.
 
 With ``state_dir`` the robot writes its whole state (:mod:`swarmcal.deploy.state`)
 every ``state_every`` steps and at exit, and resumes from it on start: the replay
@@ -35,6 +38,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +54,8 @@ SAMPLE_PERIOD_S = 1.0
 #: a robot keeps at most this many samples (RSS, queue, step) and round times: a long run's
 #: samples are thinned to every other one (and the period doubled), the round times are the last ones
 MAX_SAMPLES = 4096
+#: Seconds a robot whose lane phase was given up listens to the links before it runs it again.
+REGROUP_SETTLE_S = 0.2
 #: pause of a settled robot, every peer done, waiting for late news (it iterates only on news)
 LINGER_PERIOD_S = 0.02
 
@@ -303,7 +309,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     link.watch("alive")
     link.watch("done")
     link.announce("alive")
-    replay = Replay(node, cfg.steps_per_second, start)
+    replay = Replay(node, cfg.steps_per_second, start,
+                    None if node.lanes is None else lambda: lane_phase(node, link, members, cfg, stop))
     saver = StateSaver(node, cfg.state_dir, cfg.state_every)
     partitioned = set(cfg.partition)
     control = Control(cfg.control)
@@ -395,6 +402,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "done_s": None if done_at is None else round(done_at - start, 3),
             "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
             "covariance": getattr(node, "covariance_cost", None),
+            "lane_phases_given_up": node.lane_fallbacks[-MAX_SAMPLES:],
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
             "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples.rows,
                         "period_s": samples.period},
@@ -405,13 +413,43 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
 
 
 def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict) -> None:
-    """The team's Perturb-and-MAP over the links (:class:`~swarmcal.deploy.pam.PamPhase`), its members this
-    robot and the peers alive on the roster; ``node.pam`` holds it (its covariances, or why it gave up
-    and the estimate keeps "local"). Polls the link until the phase ends; a stop request gives it up.
-    A phase given up while a member left is run again without it (:meth:`PamPhase.regroup`), up to
-    ``cfg.pam_attempts`` phases: the robot waits up to ``cfg.pam_regroup_seconds`` to see the member go."""
+    """The team's Perturb-and-MAP over the links (:class:`~swarmcal.deploy.pam.PamPhase`, with the node's
+    window lanes if it has them), its members this robot and the peers alive on the roster; ``node.pam``
+    holds it (its covariances, or why it gave up and the estimate keeps "local"). See :func:`run_phase`."""
     from swarmcal.deploy.pam import PamPhase
 
+    def begin(alive: list[str]) -> PamPhase:
+        node.pam = PamPhase(node, alive, timeout=cfg.pam_timeout, lanes=node.lanes)
+        return node.pam
+
+    node.pam = run_phase(node, link, members, cfg, stop, begin, "covariance phase")
+    if node.pam.fallback is not None:
+        print(f"swarmcal robot {node.id}: covariance phase given up ({node.pam.fallback}); writing the local "
+              "covariances", file=sys.stderr)
+
+
+def lane_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict) -> None:
+    """The window lanes' phase of the step that ends now (:meth:`RobotNode.lane_phase`), with the peers
+    alive (:func:`run_phase`): it waits for them to end the same step. Given up, the step records the
+    ``local`` covariances and its marginalisation carries no lanes (``stats.json`` counts it)."""
+    phase = run_phase(node, link, members, cfg, stop, lambda alive: node.lane_phase(alive, cfg.pam_timeout),
+                      "lane phase")
+    node.stats.count("lane phase given up" if phase.fallback else "lane phase")
+    if phase.fallback:
+        node.lane_fallbacks.append({"step": node.steps_added - 1, "reason": phase.fallback})
+        print(f"swarmcal robot {node.id}: lane phase of step {node.steps_added - 1} given up ({phase.fallback}); "
+              "it records the local covariances", file=sys.stderr)
+
+
+def run_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict, begin,
+              what: str):
+    """Run the phase ``begin(members alive)`` gives, the members this robot and the peers alive on the
+    roster, polling the link until it ends; a stop request gives it up. A phase given up while a member
+    left is run again without it (:meth:`PamPhase.regroup`), up to ``cfg.pam_attempts`` phases: the robot
+    waits up to ``cfg.pam_regroup_seconds`` to see the member go. A lane phase given up is run again
+    with the robots alive a moment later (:data:`REGROUP_SETTLE_S`: members that began at different
+    times may not have seen each other), at once and without them where members ran its step without
+    this robot (:attr:`PamPhase.out_of_step`). Returns the last phase."""
     def alive() -> set[str]:
         return ((members.alive - members.left) & node.roster) | {node.id}
 
@@ -430,7 +468,7 @@ def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProce
                 link.send(receiver, payload)
         return bool(batches or out)
 
-    node.pam = phase = PamPhase(node, sorted(alive()), timeout=cfg.pam_timeout)
+    phase = begin(sorted(alive()))
     while True:
         while not phase.finished:
             if stop["now"]:
@@ -440,25 +478,33 @@ def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProce
                 time.sleep(cfg.iteration_period)
         if phase.fallback is None or stop["now"] or phase.attempt + 1 >= cfg.pam_attempts:
             break
+        if phase.out_of_step or what == "lane phase":   # (robots that began it before they saw each other
+            settle = time.monotonic() + REGROUP_SETTLE_S   # disagree on its members: all regroup, a moment later)
+            while not phase.out_of_step and time.monotonic() < settle:
+                if not exchange(None):
+                    time.sleep(cfg.iteration_period)
+            print(f"swarmcal robot {node.id}: {what} given up ({phase.fallback}); again", file=sys.stderr)
+            phase = phase.regroup(sorted(alive() - set(phase.out_of_step)))
+            continue
         deadline = time.monotonic() + cfg.pam_regroup_seconds
         while not departed(phase) and time.monotonic() < deadline:
             if not exchange(None):
                 time.sleep(cfg.iteration_period)
         if not departed(phase):
             break   # no member left: it gave up for another reason
-        print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); again without "
+        print(f"swarmcal robot {node.id}: {what} given up ({phase.fallback}); again without "
               f"{', '.join(sorted(departed(phase)))}", file=sys.stderr)
-        node.pam = phase = phase.regroup(sorted(alive()))
-    if phase.fallback is not None:
-        print(f"swarmcal robot {node.id}: covariance phase given up ({phase.fallback}); writing the local "
-              "covariances", file=sys.stderr)
+        phase = phase.regroup(sorted(alive()))
+    return phase
 
 
 class Replay:
-    """When the node takes its next step: after its iterations (progress-driven) or on the wall clock."""
+    """When the node takes its next step: after its iterations (progress-driven) or on the wall clock;
+    ``before_done``: run as each step ends, before the node records it (the window lanes' phase)."""
 
-    def __init__(self, node: RobotNode, steps_per_second: float | None, start: float) -> None:
-        self.node, self.rate, self.start = node, steps_per_second, start
+    def __init__(self, node: RobotNode, steps_per_second: float | None, start: float,
+                 before_done: Callable[[], None] | None = None) -> None:
+        self.node, self.rate, self.start, self.before_done = node, steps_per_second, start, before_done
         self.first = node.steps_added                  # a resumed robot goes on from here
         self.open: int | None = None                   # the step taking its iterations now
         self.iterations_at_step = node.stats.iterations
@@ -501,6 +547,8 @@ class Replay:
                 print(f"swarmcal robot {self.node.id}: falling behind the wall-clock replay: step {self.open} "
                       f"had {done} of its {k} iterations when the next one was due", file=sys.stderr)
             self.behind_steps += 1
+        if self.before_done is not None:   # the window lanes' phase of the step
+            self.before_done()
         self.node.step_done(self.open, done)
         self.open = None
         saver.step_done()

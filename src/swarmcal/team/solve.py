@@ -91,10 +91,12 @@ class Recorder:
     window's lanes (:class:`~swarmcal.marginals.WindowLanes`): solved at every step that leaves, whatever
     the outputs, and carried past the window by its marginalisation, so that they stay the windowed
     estimator's own; the smoothed covariances are then the lanes' back-substituted through the
-    conditionals. Elsewhere (landmarks: MR.CLAM) "pam" is Perturb-and-MAP on the window's graph."""
+    conditionals. Elsewhere (landmarks: MR.CLAM) "pam" is Perturb-and-MAP on the window's graph.
+    ``lanes``: the window lanes to run (default in-process ones; a robot node's are solved by the team
+    over its links, :class:`~swarmcal.deploy.pam.PhaseLanes`)."""
 
     def __init__(self, team: TeamGraph, steps: int, config: SolverConfig, covariance: str | None = None,
-                 outputs: tuple[Output, ...] | None = None) -> None:
+                 outputs: tuple[Output, ...] | None = None, lanes: WindowLanes | None = None) -> None:
         self.team, self.config, self.steps = team, config, steps
         method = config.covariance if covariance is None else covariance
         self.method = method if config.window is not None or config.output == "filter" else "beliefs"
@@ -103,7 +105,7 @@ class Recorder:
             raise ValueError(f"unknown outputs {sorted(self.outputs - set(OUTPUTS))}; expected {', '.join(OUTPUTS)}")
         self.covariance_s = self.covariance_bytes = 0.0
         self._memo: tuple = (None, set(), None)
-        self.lanes = (WindowLanes(seed=config.seed) if self.method == "pam" and config.window is not None
+        self.lanes = (lanes or WindowLanes(seed=config.seed) if self.method == "pam" and config.window is not None
                       and team.carries_lanes else None)
         self._lanes_result: Marginals | None = None
         n, shape, D = len(team.mine), tuple(team.group.param_shape), team.group.tangent_dim
