@@ -292,7 +292,7 @@ def setup_records(k=2, lanes=4, diag=None):
     (lambda: pam_batch(MessageKind.PAM_VALUES, which=PamSum.PHP, records=np.zeros(0, pam_dtype(
         MessageKind.PAM_VALUES, (6, 3), 4))), "unknown sum"),
     (lambda: pam_batch(dims=(6, 2)), "dimensions"),
-    (lambda: pam_batch(MessageKind.PAM_VALUES, side=3, records=np.zeros(0, pam_dtype(
+    (lambda: pam_batch(MessageKind.PAM_VALUES, side=5, records=np.zeros(0, pam_dtype(
         MessageKind.PAM_VALUES, (6, 3), 4, 1))), "side"),
 ], ids=["nan", "truncated", "trailing", "non-psd", "duplicate", "no-lanes", "which", "dims", "side"])
 def test_bad_covariance_phase_batches_are_refused(payload, reason):
@@ -418,14 +418,14 @@ def test_the_nodes_window_lanes_solve_the_teams_window_system_every_step(window_
     worst = 0.0
     for i, p in last.items():
         o = p.owner
-        v = np.concatenate([o.x, o.xb])
-        res = o.rows @ v - o.g
+        x, xb = p._x0 + o.x, p._xb0 + o.xb   # (warm-started from the last step's lanes)
+        res = o.rows @ np.concatenate([x, xb]) - o.g
         worst = max(worst, float(np.linalg.norm(res) / np.linalg.norm(o.g)))
         dt = p.dims[1]
         for k, (edge, tgt) in enumerate(zip(p.obs_ids, p.obs_target)):   # the mirrors are the targets' own
             q = last[int(tgt)]
             j = int(np.flatnonzero(q.tgt_ids == edge)[0])
-            np.testing.assert_array_equal(o.xb[k * dt:(k + 1) * dt], q.owner.x[q.tgt_first[j] + np.arange(dt)])
+            np.testing.assert_array_equal(xb[k * dt:(k + 1) * dt], (q._x0 + q.owner.x)[q.tgt_first[j] + np.arange(dt)])
     assert worst < 1e-3, worst
     marks = [len(p.tgt_leaving) for step in team.lane_phases for p in step]
     assert sum(marks) > 0 and all("observed_by" in p.steps for step in team.lane_phases for p in step)

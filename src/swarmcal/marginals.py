@@ -623,6 +623,13 @@ class PamOwner:
         self.rz = self.rz0 = self.beta = np.ones(g.shape[1])
         self.residual = 1.0
 
+    def warm(self, start: np.ndarray) -> None:
+        """Start from ``start (m, K)`` (its own columns, then the neighbours' boundary, as :meth:`apply`):
+        the residual ``g - H start`` on its rows; :attr:`x` and :attr:`xb` are the steps from there."""
+        self.r = self.g - self.rows @ start
+        self.z = self.z0 = self.precondition(self.r)
+        self.p = self.z.copy()
+
     def precondition(self, r: np.ndarray) -> np.ndarray:
         """``H_oo^-1 r`` for ``r (n, K)``, its ``shared`` rows at ``shared_dtype``."""
         z = self.lu.solve(np.asfortranarray(r))

@@ -36,13 +36,14 @@ Layout, little-endian, no padding::
 
     covariance-phase bodies (kinds 16 setup, 17 values, 18 sums; encoding F8, values F8 or F4; zlib allowed)
       u4   session (the phase's seed and settings), u2 K lanes (1..1024), u4 round (CG iteration),
-      u1   which sum (kind 18: 0 = r^T z, 1 = p^T H p, 2 = abort; else 0), u1 pose dim ds, u1 point dim dt
+      u1   which sum (kind 18: 0 = r^T z, 1 = p^T H p, 2 = abort, 3 = the cold start's r^T z; else 0), u1 pose dim ds, u1 point dim dt
            ((6, 3) in 3D, (3, 2) in 2D), u2 B, then B bytes: the phase's members, a bitmask of roster
            indices (bit i % 8 of byte i // 8)
       setup:  u4 count, records: u8 edge id, f8 x dt(dt+1)/2 the target's diagonal block (upper triangle),
               f8 x dt*ds its coupling to the observer's pose, f8 x dt*K the right-hand sides (row-major)
       values: u1 side (0: the observer's pose values, ds x K; 1: the target's point values, dt x K;
-              2: with window lanes, the lanes of the observer factor's message to the point, dt x K),
+              2: with window lanes, the lanes of the observer factor's message to the point, dt x K;
+              3, 4: with window lanes, the CG's start on the pose, ds x K, and on the point, dt x K),
               u4 count, records: u8 edge id, d*K floats (f8 in F8, f4 in F4)
       sums:   f8 x K (nothing for an abort)
 
@@ -119,6 +120,7 @@ class PamSum(IntEnum):
     RZ = 0
     PHP = 1
     ABORT = 2
+    REF = 3   # a warm-started phase's cold-start r^T z, what its tolerance is relative to
 
 
 class VarKind(IntEnum):
@@ -611,7 +613,7 @@ def pam_dtype(kind: MessageKind, dims: tuple[int, int], lanes: int, side: int = 
     if kind == MessageKind.PAM_SETUP:
         return np.dtype([("edge", "<u8"), ("diag", "<f8", (dt * (dt + 1) // 2,)), ("coupling", "<f8", (dt * ds,)),
                          ("g", "<f8", (dt * lanes,))])
-    return np.dtype([("edge", "<u8"), ("values", _FLOAT[encoding], ((ds if side == 0 else dt) * lanes,))])
+    return np.dtype([("edge", "<u8"), ("values", _FLOAT[encoding], ((ds if side in (0, 3) else dt) * lanes,))])
 
 
 def encode_pam(kind: MessageKind, sender: str, receiver: str, stamp: int, position: np.ndarray, session: int,
@@ -677,9 +679,9 @@ def _parse_pam(kind: MessageKind, sender: str, receiver: str, iteration: int, po
         floats = records
     else:
         if kind == MessageKind.PAM_VALUES:
-            if at >= len(buf) or buf[at] not in (0, 1, 2):
-                raise InvalidMessage("covariance phase: values side must be 0 (pose), 1 (point) or 2 (a message's "
-                                     "lanes to a point)")
+            if at >= len(buf) or buf[at] not in (0, 1, 2, 3, 4):
+                raise InvalidMessage("covariance phase: values side must be 0 (pose), 1 (point), 2 (a message's "
+                                     "lanes to a point), 3 or 4 (the start's pose, point)")
             side, at = buf[at], at + 1
         dt_ = pam_dtype(kind, (ds, dt), lanes, side, Encoding(encoding))
         if len(buf) < at + _COUNT.size:

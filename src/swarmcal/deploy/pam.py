@@ -285,6 +285,10 @@ class PamPhase:
                                  (self.tgt_first[:, None] + np.arange(dt)).ravel()])
         self.owner = PamOwner(H, np.arange(n_own), g, self.tol, shared,
                               np.float32 if self.encoding == Encoding.F4 else np.float64)
+        self._x0 = np.zeros_like(g)   # with lanes: the last phase's lane steps, the CG's start
+        if self.lanes is not None:
+            self._x0 = self.lanes.start(self.node.graph, self.cols)[self.own_cols]
+            self._x0[shared] = self._x0[shared].astype(self.owner.shared_dtype)   # (its neighbours' bits)
         self.targets, self.observers = sorted(set(self.obs_target.tolist())), sorted(set(self.tgt_obs.tolist()))
         self.neighbours = sorted(set(self.targets) | set(self.observers))
         self.sum_order = list(self.members)
@@ -307,15 +311,17 @@ class PamPhase:
         for m in self.others:
             self._send(MessageKind.PAM_SUMS, m, which, sums=part)
 
-    def _values(self) -> None:
+    def _values(self, p: np.ndarray | None = None, sides: tuple[int, int] = (0, 1)) -> None:
         """This round's preconditioned residual ``z`` on the shared edges, to each neighbour (with the round's
-        ``r^T z`` it makes the next search direction ``p = z + beta p`` there, without a round of its own)."""
+        ``r^T z`` it makes the next search direction ``p = z + beta p`` there, without a round of its own);
+        or ``p`` with ``sides`` (3, 4): the CG's start."""
         ds, dt = self.dims
-        p = self.owner.z
+        p = self.owner.z if p is None else p
         pose = p[self.local[self.c0][:, None] + np.arange(ds)]        # (k, ds, K) my T_WS(t) per observed edge
         point = p[self.tgt_first[:, None] + np.arange(dt)]           # (k, dt, K) my t_WM(t) per edge observing me
         for m in self.neighbours:
-            for side, ids, peer, vals in ((0, self.obs_ids, self.obs_target, pose), (1, self.tgt_ids, self.tgt_obs, point)):
+            for side, ids, peer, vals in ((sides[0], self.obs_ids, self.obs_target, pose),
+                                          (sides[1], self.tgt_ids, self.tgt_obs, point)):
                 sel = np.flatnonzero(peer == m)
                 if len(sel):
                     rec = np.empty(len(sel), pam_dtype(MessageKind.PAM_VALUES, self.dims, self.K, side, self.encoding))
@@ -389,7 +395,26 @@ class PamPhase:
                 return False
             self._own_rows(got[0])
             self._joined = time.perf_counter()
-            self._publish(PamSum.RZ, self.owner.partial_rz())
+            if self.lanes is None:
+                self._publish(PamSum.RZ, self.owner.partial_rz())
+                self._values()
+                self.state = "rz"
+            else:   # warm-started: the start's boundary values, and the cold start's r^T z (the tolerance's)
+                self._publish(PamSum.REF, self.owner.partial_rz())
+                self._values(self._x0, (3, 4))
+                self.state = "start"
+        elif self.state == "start":   # the neighbours' start values (sides 4 and 3, as 1 and 0), the reference
+            got = self._have(MessageKind.PAM_VALUES, (4, self.targets), (3, self.observers))
+            ref = None if got is None else self._sum(PamSum.REF)
+            if ref is None:
+                if got is not None:
+                    for side, batches in zip((4, 3), got):
+                        self.inbox.update({(int(MessageKind.PAM_VALUES), self.round, side, m): b for m, b in batches.items()})
+                return False
+            self._reference, self._xb0 = ref, np.concatenate([self._boundary(got[0], 4, self.obs_ids, self.obs_target),
+                                                              self._boundary(got[1], 3, self.tgt_ids, self.tgt_obs)])
+            o.warm(np.concatenate([self._x0, self._xb0]))
+            self._publish(PamSum.RZ, o.partial_rz())
             self._values()
             self.state = "rz"
         elif self.state == "rz":   # r^T z of this round from all, z's boundary values from the neighbours
@@ -404,7 +429,7 @@ class PamPhase:
             z = np.concatenate([self._boundary(got[0], 1, self.obs_ids, self.obs_target),
                                 self._boundary(got[1], 0, self.tgt_ids, self.tgt_obs)])
             if self.round == 0:
-                o.begin(rz)
+                o.begin(rz, getattr(self, "_reference", None))
                 self._p = z                      # the first direction is z
             elif o.next(rz) or self.round >= self.iterations:
                 if self.lanes is None:
@@ -443,7 +468,7 @@ class PamPhase:
 
     def _boundary(self, got: dict[int, PamBatch], side: int, ids: np.ndarray, peer: np.ndarray) -> np.ndarray:
         """The neighbours' values ``(k * d, K)`` for edges ``ids (k,)`` (sorted), each from the robot ``peer``."""
-        d = self.dims[0] if side == 0 else self.dims[1]   # (side 2: a message's lanes to a point)
+        d = self.dims[0] if side in (0, 3) else self.dims[1]   # (3, 4: the start's; 2: a message's lanes to a point)
         out = np.empty((len(ids), d, self.K))
         for m, b in got.items():
             sel = np.flatnonzero(peer == m)
@@ -458,7 +483,7 @@ class PamPhase:
         targets' markers it mirrors from the boundary), and to each target the lanes of its factors'
         messages to the target's markers of the oldest step (the next to leave the window)."""
         g, cols, node, K = self.node.graph, self.cols, self.node, self.K
-        x, xb = self.owner.x, self.owner.xb
+        x, xb = self._x0 + self.owner.x, self._xb0 + self.owner.xb
         self.steps = {}
         for w, name in enumerate(cols.names):
             st = g.stores[name]
