@@ -162,3 +162,38 @@ def test_a_save_copies_nothing_of_the_state(tmp_path):
     for name, a in arrays.items():
         np.testing.assert_array_equal(back[name], a)
     assert (tmp_path / S.STATE_FILE).read_bytes() == S.encode_state(arrays, meta)
+
+
+def test_resume_with_window_lanes_continues_bit_for_bit(ds, tmp_path):
+    """With a window and its lanes (every step's lane phase over the links), a robot restored into a fresh
+    node carries on as if never interrupted: its lanes' draws, the last phase's lane steps and its
+    conditionals' lanes are in the state, so the team's covariances, smoothed ones included, are those of
+    a team never interrupted, bit for bit."""
+    cfg = SolverConfig(iters_per_step=4, window=2)
+
+    def steps(team: InProcessTeam, ts: range) -> None:
+        for t in ts:
+            for node in team.nodes:
+                node.add_step(t)
+            team.iterate(cfg.iters_per_step)
+            team._drive([(n.lane_phase([m.id for m in team.nodes]), n, link) for n, link in zip(team.nodes, team.links)])
+            for node in team.nodes:
+                node.step_done(t, cfg.iters_per_step)
+
+    team, reference = InProcessTeam(ds, cfg), InProcessTeam(ds, cfg)
+    steps(team, range(4))
+    steps(reference, range(4))
+    S.write_state(tmp_path, *team.nodes[1].state())
+    fresh = RobotNode(ds, team.nodes[1].id, cfg)
+    assert _resume(fresh, tmp_path, fresh.id) == {"resumed_from_step": 4}
+    assert fresh.team.conditional_lanes.keys() == team.nodes[1].team.conditional_lanes.keys() != set()
+    team.nodes[1] = fresh
+    for t in (team, reference):
+        steps(t, range(4, ds.steps + 1))
+        t.covariance_phase()
+    for a, b in zip(team.nodes, reference.nodes):
+        ea, eb = a.estimate(), b.estimate()
+        np.testing.assert_array_equal(ea.poses, eb.poses)
+        np.testing.assert_array_equal(ea.pose_cov, eb.pose_cov)
+        np.testing.assert_array_equal(ea.bm_cov, eb.bm_cov)
+    assert a.covariance_cost["lanes"] == "window"

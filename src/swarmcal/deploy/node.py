@@ -578,6 +578,9 @@ class RobotNode:
         meta = {"robot": self.id, "source": self.fingerprint(), "graph": graph_meta, "team": team_meta,
                 "stats": self.stats.__dict__, "last_stamp": [[s, k, v] for (s, k), v in self.last_stamp.items()],
                 "rng": self.rng.bit_generator.state, "comm_rng": self.comm.rng.bit_generator.state}
+        if self.lanes is not None:   # the window lanes: their draws' stream, the last phase's lane steps
+            meta["lanes"] = {"rng": self.lanes.rng.bit_generator.state, "steps": sorted(self.lanes.steps or {})}
+            arrays |= {f"lanes/{name}": a for name, a in (self.lanes.steps or {}).items()}
         return arrays, meta
 
     def fingerprint(self) -> str:
@@ -619,7 +622,31 @@ class RobotNode:
             raise bad(f"counters, stamps or random state unreadable ({exc.__class__.__name__})") from None
         plan += [(self, "stats", stats), (self, "last_stamp", stamps), (self, "rng", rngs[0]),
                  (self.comm, "rng", rngs[1])]
+        if self.lanes is not None:
+            plan += self._load_lanes(arrays, meta.get("lanes"), sizes, bad)
         state_file.apply(plan)
+
+    def _load_lanes(self, arrays: dict[str, np.ndarray], meta, sizes: dict[str, int], bad) -> list:
+        """The window lanes' part of :meth:`restore` (a state without it: fresh lanes, none carried)."""
+        lanes = self.lanes
+        if meta is None:
+            return [(lanes, "steps", None), (lanes, "result", None)]
+        try:
+            rng = np.random.Generator(type(lanes.rng.bit_generator)())
+            rng.bit_generator.state = meta["rng"]
+            names = [str(n) for n in meta["steps"]]
+        except (KeyError, TypeError, ValueError, OverflowError, AttributeError):
+            raise bad("the window lanes' random state is unreadable") from None
+        steps = {}
+        for name in names:   # (a store's variables, or a remote batch's messages: observed_by)
+            a, g = arrays.get(f"lanes/{name}"), self.graph
+            dim = g.stores[name].dim if name in g.stores else (
+                g.batches[name].edges[0].store.dim if name in g.batches and g.batches[name].remote else None)
+            if dim is None or a is None or a.ndim != 3 or not a.shape[0] <= sizes[name] \
+                    or a.shape[1:] != (dim, lanes.samples) or not np.isfinite(a).all():
+                raise bad(f"the window lanes' steps of {name[:40]!r} are missing, misshapen or not finite")
+            steps[name] = a.copy()
+        return [(lanes, "rng", rng), (lanes, "steps", steps if names else None), (lanes, "result", None)]
 
 
 class FinalPhase:

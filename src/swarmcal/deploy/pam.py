@@ -61,9 +61,11 @@ class PhaseLanes(WindowLanes):
     """A robot node's window lanes (:class:`~swarmcal.marginals.WindowLanes`, its own factors' lanes drawn
     from its own stream), solved with the team by a :class:`PamPhase` with lanes, not in-process: the
     node's :class:`~swarmcal.team.solve.Recorder` takes the last phase's :attr:`result` (its covariances
-    and lane steps, with the lanes of the messages its observers' factors send its markers). Where the
-    phase gave up, or a marginalisation has moved the variables since, it records the ``local``
-    covariances and carries no lanes (the next phase draws fresh ones for what has none)."""
+    and lane steps, with the lanes of the messages its observers' factors send its markers). Without a
+    result (the phase gave up, a marginalisation has moved the variables since, or the robot was just
+    restored) it records the ``local`` covariances; the lane steps stay as they are: none after a phase
+    that gave up (that marginalisation carries no lanes, and the next phase draws fresh ones for what has
+    none), a restored robot's from its state."""
 
     def __init__(self, samples: int = 32, seed: int = 0) -> None:
         super().__init__(samples, seed)
@@ -71,8 +73,7 @@ class PhaseLanes(WindowLanes):
 
     def solve(self, graph, stores: list[str] | None = None, iterations: int = 100, tol: float = 1e-4,
               links=None) -> Marginals:
-        if self.result is None:
-            self.steps = None
+        if self.result is None:   # (the lane steps stay: a restored robot's, or none after a phase gave up)
             return local_marginals(graph, stores, links=links)
         self.steps = self.result.steps
         return self.result
@@ -537,7 +538,7 @@ class PamPhase:
         self.fallback, self.finished = why, True
         self.wall_s = time.perf_counter() - self._t0
         if self.lanes is not None:
-            self.lanes.result = None
+            self.lanes.result = self.lanes.steps = None
 
     def abort(self, why: str) -> None:
         """Give the phase up now (the robot is told to stop, say), telling the members."""

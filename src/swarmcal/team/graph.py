@@ -140,7 +140,7 @@ class TeamGraph:
         #: :meth:`smoothed_covariance`
         self.conditionals: list[tuple] = []
         #: per eliminated step with lanes (:class:`~swarmcal.marginals.WindowLanes`): its conditional's
-        #: offset lanes ``(n, dof, K)``, for :meth:`smoothed_lanes` (in-process; not in the robot's state)
+        #: offset lanes ``(n, dof, K)``, for :meth:`smoothed_lanes`
         self.conditional_lanes: dict[int, np.ndarray] = {}
 
     # -- building -------------------------------------------------------------------------
@@ -422,7 +422,12 @@ class TeamGraph:
             arrays |= {"cond_k": np.array(k, dtype=np.int64), "cond_x": np.stack(x), "cond_gain": np.stack(gain),
                        "cond_offset": np.stack(offset), "cond_cov": np.stack(cov)}
             arrays |= {f"cond_kept{j}": np.stack([c[j] for c in kept]) for j in range(len(kept[0]))}
-        return arrays, {"steps_added": self.steps_added, "oldest": self.oldest, "conditionals": len(self.conditionals)}
+        if self.conditional_lanes:
+            ks = sorted(self.conditional_lanes)
+            arrays |= {"cond_lanes_k": np.array(ks, dtype=np.int64),
+                       "cond_lanes": np.stack([self.conditional_lanes[k] for k in ks])}
+        return arrays, {"steps_added": self.steps_added, "oldest": self.oldest, "conditionals": len(self.conditionals),
+                        "conditional_lanes": len(self.conditional_lanes)}
 
     def load_state(self, arrays: dict[str, np.ndarray], meta: dict | None, sizes: dict[str, int], steps: int,
                    bad) -> list:
@@ -472,4 +477,15 @@ class TeamGraph:
                 raise bad("the conditionals are not finite or not the steps before the window")
             conditionals = [(int(k[c]), x[c], [a[c] for a in kept], gain[c], offset[c], cov[c]) for c in range(count)]
         plan.append((self, "conditionals", conditionals))
+        lanes = {}
+        n_lanes = meta.get("conditional_lanes", 0)
+        if n_lanes:
+            ks, L = arrays.get("cond_lanes_k"), arrays.get("cond_lanes")
+            known = {c[0] for c in conditionals}
+            if type(n_lanes) is not int or ks is None or L is None or ks.shape != (n_lanes,) or L.ndim != 4 \
+                    or L.shape[:3] != (n_lanes, len(self.mine), self.group.tangent_dim) or not np.isfinite(L).all() \
+                    or not set(ks.tolist()) <= known:
+                raise bad("the conditionals' lanes are missing, misshapen or not of its conditionals")
+            lanes = {int(k): L[c].copy() for c, k in enumerate(ks)}
+        plan.append((self, "conditional_lanes", lanes))
         return plan
