@@ -106,8 +106,9 @@ SOLVER_OPTIONS = {
         "per core)"))),
     "--covariance": ("covariance", dict(choices=["pam", "local", "beliefs"], help=(
         "the written marginal covariances: Perturb-and-MAP over the team (pam; with a window its lanes are "
-        "carried past the window, solved at every step that leaves), each robot's exact local marginals "
-        "(local) or the GBP beliefs (beliefs); docs/results.md has their consistency"))),
+        "carried past the window, solved at every step that leaves: robot processes then end every step "
+        "together), each robot's exact local marginals (local) or the GBP beliefs (beliefs); "
+        "docs/results.md has their consistency"))),
     "--seed": ("seed", dict(type=int, help="random seed of the dropout and the communication failures")),
 }
 
