@@ -160,3 +160,25 @@ def test_bad_fault_and_solver_config_exit_2(tiny, tmp_path, capsys):
     assert "s.json" in capsys.readouterr().err
     assert main(["robot", str(path), "--id", "r000", "--out", str(tmp_path / "r"), "--final-threshold", "-1"]) == 2
     assert "--final-threshold must be >= 0" in capsys.readouterr().err
+
+
+def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
+    """With a window its lanes (every step ends with the team's lane phase): a robot killed and resumed
+    from an older state is behind its peers; it runs the steps it replays without them (they are past
+    them, as their messages show) and the others are not held up. Every robot writes the window lanes'
+    covariances, and the run ends (measured by hand on 4 x 30 with ``swarmcal swarm ... --window 5 --fault
+    kill:r001@4+2``: 25 s, none of the others' lane phases given up; before the robots told a peer past
+    their step from one in it, the others waited 30 s a step for it and the run did not end in 10 min)."""
+    pytest.importorskip("zenoh")
+    ds, path = team4
+    r1 = ds.robots[1]
+    cfg = SolverConfig(iters_per_step=5, window=3, final_iters=0)
+    run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "3", "--state-every", "1"],
+                    [parse_fault(f"kill:{r1}@1.5+1")], timeout=150)
+    stats = {s["robot"]: s for s in run.robots}
+    assert stats[r1]["state"]["resumed_from_step"] >= 1 and stats[r1]["steps_added"] == ds.steps + 1
+    for s in stats.values():
+        c = s["covariance"]
+        assert c["method"] == "pam" and c["lanes"] == "window", (s["robot"], c)
+        assert s["reasons"].get("lane phase", 0) >= ds.steps - 2, (s["robot"], s["reasons"])
+    assert np.all(np.linalg.eigvalsh(run.estimate.pose_cov) > 0)

@@ -243,6 +243,9 @@ class RobotNode:
         self._pam_early: list[PamBatch] = []    # covariance-phase batches not taken yet
         self._pam_later: list[PamBatch] = []    # those a phase took that are another phase's
         self.lane_fallbacks: list[dict] = []    # the lane phases given up: step and reason
+        #: per roster robot, the newest step of an edge in the messages it sent (-1: none yet): it has reached
+        #: that step at least (a robot sends messages of an edge once it has the step)
+        self.peer_step = np.full(len(self.robots), -1, dtype=np.int64)
         #: the covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`) once it has begun; its covariances,
         #: if it finished, are the estimate's
         self.pam = None
@@ -425,6 +428,12 @@ class RobotNode:
         out, self._pam_later = self._pam_later, []
         return out
 
+    def ahead(self) -> set[str]:
+        """The peers whose messages show a step after the one this robot ends now: they are past its lane
+        phase (it ran without this robot, or they are done), so they are not waited for there. (That a peer
+        is behind its messages cannot show: a robot that sees no other sends none.)"""
+        return {self.robots[m] for m in np.flatnonzero(self.peer_step >= self.steps_added)}
+
     def lane_phase(self, members: Collection[str], timeout: float | None = None) -> PamPhase:
         """The window lanes' phase of this step (:class:`~swarmcal.deploy.pam.PamPhase` with :attr:`lanes`),
         its members this robot and ``members``: run it (poll it with the node's batches) before the step is
@@ -482,6 +491,7 @@ class RobotNode:
         sender = np.array([self.robots.index(b.sender) for b in accepted])[of]
         kind = np.array([int(b.kind) for b in accepted])[of]
         t, obs, tgt = split_edge_id(edge)
+        np.maximum.at(self.peer_step, sender, t.astype(np.int64))
         pairs = {(b.sender, b.kind) for b in accepted}
         for k, apply, mine, theirs in ((MessageKind.F2V, self._apply_f2v, tgt, obs),
                                        (MessageKind.V2F, self._apply_v2f, obs, tgt)):

@@ -51,6 +51,8 @@ _KIND_NAME = {MessageKind.PAM_SETUP: "setup", MessageKind.PAM_VALUES: "values", 
 DEFAULT_TIMEOUT_S = 30.0
 #: Steps either side of its own in which a step's lane phase recognises a member's phase (:meth:`PamPhase._out_of_step`).
 STEP_SEARCH = 64
+#: Seconds a step's lane phase waits for a member to begin it before it runs again without that member.
+LANE_JOIN_S = 5.0
 
 
 class PamAborted(Exception):
@@ -119,7 +121,8 @@ class PamPhase:
         self._step_of = {} if lanes is None or label != "step" else {
             session(a, t): t for t in range(max(0, node.steps_added - STEP_SEARCH), node.steps_added + STEP_SEARCH)
             for a in range(attempt + 4) if t != node.steps_added}
-        #: members in a later step's phase, from whom nothing of this one came (their step)
+        #: members in another step's phase (a later one, or two or more back), from whom nothing of this one
+        #: came (their step)
         self.out_of_step: dict[str, int] = {}
         self._heard: set[int] = set()
         self.early: list[PamBatch] = []   # batches of the next attempt (members that regrouped first)
@@ -138,6 +141,7 @@ class PamPhase:
         self._position = node.position()
         self._news = True   # something came (or the phase began) since it last could not advance
         self._since: float | None = None
+        self._begun: float | None = None   # when it was first polled
         self._joined: float | None = None   # when every member's setup was there
         self._missing: tuple[MessageKind, list[int]] = (MessageKind.PAM_SETUP, list(self.others))
         c0 = time.process_time()
@@ -350,15 +354,17 @@ class PamPhase:
         self._heard.add(sender)
 
     def _out_of_step(self, batches: list[PamBatch]) -> None:
-        """A step's lane phase: a member that begins a later step's phase (its setup) and has sent nothing of
-        this one ran this step without this robot (it had not seen it yet, say): give the phase up, naming it
-        in :attr:`out_of_step`, so that the robots regroup without it at once rather than wait it out (it
-        waits for this robot at its step). A member behind is waited for: it will come to this step."""
+        """A step's lane phase: a member that begins another step's phase (its setup) and has sent nothing of
+        this one is out of step: a later step's ran this step without this robot (it had not seen it yet,
+        say), and one two or more steps back (restarted from an older state) would hold the team up. Give
+        the phase up, naming them in :attr:`out_of_step`, so that the robots regroup without them at once.
+        A member one step behind is waited for: it is ending that step and comes to this one next."""
         robots, mine = self.node.robots, self.node.steps_added
         for b in batches:
-            step = self._step_of.get(b.session, -1)
+            step = self._step_of.get(b.session)
             m = robots.index(b.sender)
-            if step > mine and b.kind == MessageKind.PAM_SETUP and m in self.others and m not in self._heard:
+            if step is not None and (step > mine or step < mine - 1) and b.kind == MessageKind.PAM_SETUP \
+                    and m in self.others and m not in self._heard:
                 self.out_of_step[b.sender] = step
         if self.out_of_step and not self.finished:
             raise PamAborted(", ".join(f"{r} is in the lane phase of step {t - 1}" for r, t in sorted(self.out_of_step.items()))
@@ -588,6 +594,12 @@ class PamPhase:
                 self._news = False
                 if not self.finished:
                     self._since = now if self._since is None else self._since
+                    self._begun = now if self._begun is None else self._begun
+                    if self._step_of and self.state == "setups" and now - self._begun > LANE_JOIN_S:
+                        missing = [self.node.robots[m] for m in self._missing[1]]   # not in this step: they
+                        self.out_of_step.update(dict.fromkeys(missing, -1))          # may be far behind
+                        raise PamAborted(f"{', '.join(missing)} did not begin this step's lane phase within "
+                                         f"{LANE_JOIN_S:g} s")
                     if now - self._since > self.timeout:
                         kind, missing = self._missing
                         raise PamAborted(f"no {kind.name} batch of round {self.round} from "

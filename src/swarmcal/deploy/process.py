@@ -433,7 +433,7 @@ def lane_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConf
     alive (:func:`run_phase`): it waits for them to end the same step. Given up, the step records the
     ``local`` covariances and its marginalisation carries no lanes (``stats.json`` counts it)."""
     phase = run_phase(node, link, members, cfg, stop, lambda alive: node.lane_phase(alive, cfg.pam_timeout),
-                      "lane phase")
+                      "lane phase", node.ahead)
     node.stats.count("lane phase given up" if phase.fallback else "lane phase")
     if phase.fallback:
         node.lane_fallbacks.append({"step": node.steps_added - 1, "reason": phase.fallback})
@@ -442,16 +442,17 @@ def lane_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConf
 
 
 def run_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict, begin,
-              what: str):
+              what: str, excluded: Callable[[], set[str]] = set):
     """Run the phase ``begin(members alive)`` gives, the members this robot and the peers alive on the
-    roster, polling the link until it ends; a stop request gives it up. A phase given up while a member
+    roster (less ``excluded()``: for a lane phase the peers past its step, :meth:`RobotNode.ahead`),
+    polling the link until it ends; a stop request gives it up. A phase given up while a member
     left is run again without it (:meth:`PamPhase.regroup`), up to ``cfg.pam_attempts`` phases: the robot
     waits up to ``cfg.pam_regroup_seconds`` to see the member go. A lane phase given up is run again
     with the robots alive a moment later (:data:`REGROUP_SETTLE_S`: members that began at different
     times may not have seen each other), at once and without them where members ran its step without
     this robot (:attr:`PamPhase.out_of_step`). Returns the last phase."""
     def alive() -> set[str]:
-        return ((members.alive - members.left) & node.roster) | {node.id}
+        return ((members.alive - members.left) & (node.roster - excluded())) | {node.id}
 
     def departed(phase: PamPhase) -> set[str]:
         return {node.robots[m] for m in phase.members} - alive()
