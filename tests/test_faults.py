@@ -167,8 +167,9 @@ def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
     from an older state is behind its peers; it runs the steps it replays without them (they are past
     them, as their messages show) and the others are not held up. Every robot writes the window lanes'
     covariances, and the run ends (measured by hand on 4 x 30 with ``swarmcal swarm ... --window 5 --fault
-    kill:r001@4+2``: 25 s, none of the others' lane phases given up; before the robots told a peer past
-    their step from one in it, the others waited 30 s a step for it and the run did not end in 10 min)."""
+    kill:r001@4+2``: 25 s, none of the others' lane phases given up; with ``--rate 2 --fault kill:r001@5+3``,
+    before the robots told a peer past their step from one in it, the restarted robot waited 30 s a step
+    for peers past its steps and the run did not end in 10 min)."""
     pytest.importorskip("zenoh")
     ds, path = team4
     r1 = ds.robots[1]
