@@ -448,3 +448,24 @@ def test_the_nodes_windowed_covariances_are_the_estimators_own(window_team):
                 assert 0.7 <= c.mean_z2 <= 1.5, (output, name, c.mean_z2)
             else:
                 assert c.mean_z2_bounds[0] <= c.mean_z2 <= c.mean_z2_bounds[1], (output, name, c.mean_z2)
+
+
+def test_factors_and_variables_added_after_a_lane_phase_carry_no_lanes_and_break_nothing():
+    """Over real links messages keep arriving between a step's lane phase and its marginalisation: a remote
+    factor created then has no lanes. The marginalisation takes none for it, and the robot
+    goes on (a robot process crashed on this, an index past the lanes' end, in a fresh-clone CI run)."""
+    ds = simulate(SimConfig(robots=3, steps=6, seed=2))
+    cfg = SolverConfig(iters_per_step=4, window=2)
+    team = InProcessTeam(ds, cfg)
+    for t in range(ds.steps + 1):
+        for node in team.nodes:
+            node.add_step(t)
+        team.iterate(cfg.iters_per_step)
+        team._drive([(n.lane_phase([m.id for m in team.nodes]), n, link) for n, link in zip(team.nodes, team.links)])
+        for node in team.nodes:   # as if its last remote factors had come after the phase
+            steps = node.lanes.result.steps
+            steps["observed_by"] = steps["observed_by"][: max(len(steps["observed_by"]) - 2, 0)]
+            node.step_done(t, cfg.iters_per_step)
+    team.covariance_phase()
+    est = gather([n.estimate() for n in team.nodes], ds)
+    assert np.isfinite(est.pose_cov).all() and (np.linalg.eigvalsh(est.pose_cov) > 0).all()

@@ -614,7 +614,8 @@ class _Elimination:
             mine = np.flatnonzero(g >= 0)
             eta = -e.f2v_eta[rows[mine]][..., None]
             given = None if self.lanes is None else self.lanes.get(batch.name)   # its message's lanes, if sent
-            lanes = (np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,)) if given is None else given[rows[mine]])
+            lanes = (np.zeros(eta.shape[:2] + (self.b.shape[2] - 1,)) if given is None
+                     else _lane_rows(given, rows[mine]))
             self._add(g[mine], first_pos[0][mine, None] + np.arange(e.store.dim), e.f2v_lam[rows[mine]],
                       np.concatenate([eta, lanes], axis=-1))
             return
@@ -662,7 +663,7 @@ class _Elimination:
                         ho[:, at:at + d, 0] -= eta[sel]
                         if self.lanes is not None:   # the message's mean moves with its variable's lane step
                             e = batch.edges[i]
-                            ho[:, at:at + d, 1:] -= lam[sel] @ self.lanes[e.store.name][e.var[rows[sel]]]
+                            ho[:, at:at + d, 1:] -= lam[sel] @ _lane_rows(self.lanes[e.store.name], e.var[rows[sel]])
                         at += d
                     Hio = Hs[:, ci[:, None], co]
                     X = self._pinv(Hoo) @ np.concatenate([np.swapaxes(Hio, 1, 2), ho], axis=-1)
@@ -774,6 +775,15 @@ EdgeMask = Callable[[FactorBatch, int, str], "np.ndarray | None"]
 """``mask(batch, slot, direction) -> (n,) bool`` of edges whose message is delivered this
 iteration (``direction`` is ``"f2v"`` or ``"v2f"``); ``None`` delivers all. Only edges between
 robots (``external``) obey it, and it is called only for slots that have some."""
+
+
+def _lane_rows(lanes: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``lanes[idx]``, zero where ``idx`` is past its end: a variable or remote factor added after the lanes
+    were solved (a robot node's message that arrived since its lane phase) has none."""
+    out = np.zeros((len(idx),) + lanes.shape[1:])
+    ok = idx < len(lanes)
+    out[ok] = lanes[idx[ok]]
+    return out
 
 
 def message_lanes(graph: "FactorGraph", batch_name: str, rows: np.ndarray, lanes: dict[str, np.ndarray]) -> np.ndarray:
