@@ -175,7 +175,7 @@ def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
     r1 = ds.robots[1]
     cfg = SolverConfig(iters_per_step=5, window=3, final_iters=0)
     run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "3", "--state-every", "1"],
-                    [parse_fault(f"kill:{r1}@1.5+1")], timeout=150)
+                    [parse_fault(f"kill:{r1}@4+1")], timeout=150)   # (once it has saved a step, even a slow start)
     stats = {s["robot"]: s for s in run.robots}
     assert stats[r1]["state"]["resumed_from_step"] >= 1 and stats[r1]["steps_added"] == ds.steps + 1
     for s in stats.values():
