@@ -582,6 +582,11 @@ class WindowLanes:
         return res
 
 
+def lane_covariance(lanes: np.ndarray) -> np.ndarray:
+    """The plain sample covariance ``(..., d, d)`` of lane steps ``(..., d, K)`` (zero-mean lanes)."""
+    return lanes @ np.swapaxes(lanes, -1, -2) / lanes.shape[-1]
+
+
 def _normal(rng: np.random.Generator | OwnerDraws | WindowLanes, what: str, owners: np.ndarray,
             shape: tuple[int, ...]) -> np.ndarray:
     """Standard normal draws ``(len(owners), *shape)``: from one generator in the graph's order, or per owner."""
@@ -795,7 +800,7 @@ def perturb_and_map(graph: FactorGraph, samples: int = 32, iterations: int = 100
             sel = keys[cols.which_of == w]
             steps[name] = np.zeros((st.n, st.dim, G.shape[1]))
             steps[name][cols.var_of[sel]] = X[_diagonal_columns(cols.start[sel], st.dim)]
-        cov = {name: steps[name] @ np.swapaxes(steps[name], 1, 2) / G.shape[1] for name in names}
+        cov = {name: lane_covariance(steps[name]) for name in names}
     for name in [] if lanes else names:   # Rao-Blackwellised by owner
         st = graph.stores[name]
         w = cols.names.index(name)

@@ -42,7 +42,7 @@ import scipy.sparse as sp
 from swarmcal.deploy.messages import Encoding, MessageKind, PamBatch, PamSum, encode_pam, pam_dtype
 from swarmcal.gbp import message_lanes
 from swarmcal.marginals import (Marginals, OwnerDraws, PamOwner, WindowLanes, _add_priors, _Blocks, _diagonal_columns,
-                                _jittered, _total, local_marginals, local_system)
+                                _jittered, _total, lane_covariance, local_marginals, local_system)
 from swarmcal.team import split_edge_id
 
 _KIND_NAME = {MessageKind.PAM_SETUP: "setup", MessageKind.PAM_VALUES: "values", MessageKind.PAM_SUMS: "sums"}
@@ -522,8 +522,7 @@ class PamPhase:
             keys = np.flatnonzero((cols.which_of == w) & (self.local[cols.start[:-1]] >= 0))
             c = np.zeros((st.n, st.dim, st.dim))
             if len(keys) and self.lanes is not None:
-                d = self.steps[name][cols.var_of[keys]]
-                c[cols.var_of[keys]] = d @ np.swapaxes(d, 1, 2) / self.K
+                c[cols.var_of[keys]] = lane_covariance(self.steps[name][cols.var_of[keys]])
             elif len(keys):
                 c[cols.var_of[keys]] = self.owner.finish(self.local[cols.start[keys]], st.dim)
             if not np.isfinite(c).all() or (np.diagonal(c[cols.var_of[keys]], axis1=1, axis2=2) <= 0).any():
@@ -582,7 +581,8 @@ class PamPhase:
                 other = [b for b in batches if b.session not in (self.session, self._next_session)]
                 if self.lanes is not None:   # (a step's lane phase may begin while a member ends its last)
                     self.node.defer_pam(other)
-                self.refused += len(other) if self.lanes is None else 0
+                else:
+                    self.refused += len(other)
                 for batch in batches:
                     if batch.session == self.session:
                         self.take(batch)

@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from swarmcal.gbp import spd_inverse
-from swarmcal.marginals import Marginals, WindowLanes, local_joint, method_marginals
+from swarmcal.marginals import Marginals, WindowLanes, lane_covariance, local_joint, method_marginals
 from swarmcal.team.config import OUTPUTS, Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
 
@@ -226,8 +226,7 @@ class Recorder:
         (:meth:`~swarmcal.team.graph.TeamGraph.smoothed_lanes`) from the last solve's lanes (NaN where none)."""
         steps = self.lanes.steps
         last = np.concatenate([steps[name][idx] for name, idx in self.team.separator()], axis=1)
-        d = self.team.smoothed_lanes(last)
-        return d @ np.swapaxes(d, 2, 3) / d.shape[-1]
+        return lane_covariance(self.team.smoothed_lanes(last))
 
     def _separator_joint(self) -> np.ndarray:
         """Joint covariance ``(n, D_K, D_K)`` of the window's oldest pose and the static variables now:
