@@ -17,9 +17,9 @@ import pytest
 
 from swarmcal.lie import SE2, SE3, wrap_angle
 from swarmcal.mrclam.reader import GroundTruth, Landmarks, Measurements, MrclamLog, Odometry, RobotLog, read_mrclam
-from swarmcal.mrclam.config import CALIBRATION_NOISE, FITTED_SIGMA_CEILING, PlanarConfig
+from swarmcal.mrclam.config import CALIBRATION_NOISE, FITTED_SIGMA_CEILING, PAPER_RANGE_BEARING_SIGMA, PlanarConfig
 from swarmcal.mrclam.problem import Detections, PlanarProblem, calibration_guess, fit_pose_2d, landmark_start, motion_between, odometry_at, prepare, shift_to_step
-from swarmcal.mrclam.noise import NoiseModel, correlation_time, fit_noise
+from swarmcal.mrclam.noise import NoiseModel, correlation_time, fit_noise, odometry_heading_sigma
 from swarmcal.mrclam.team import PlanarTeam
 from swarmcal.mrclam.solve import batch_reference, solve_mrclam
 from swarmcal.mrclam.table2 import table2_summary
@@ -152,41 +152,86 @@ def test_prepared_detections_are_at_the_step_time():
 
 # ----------------------------------------------------------------------------- fitted noise
 def _residual_problem(errors: np.ndarray) -> tuple[PlanarProblem, object]:
-    """One static robot at the origin seeing a landmark at (3, 0) once per step, with
-    (range, bearing) errors ``errors (K, 2)``; and a result-like object at the truth."""
+    """One static robot at the origin seeing ``L`` landmarks 3 m away once per step, with
+    (range, bearing) errors ``errors (K, L, 2)``; and a result-like object at the truth."""
     from types import SimpleNamespace
 
-    K = len(errors)
-    z = np.column_stack([3.0 - errors[:, 0], -errors[:, 1]])      # residual = h - z = errors
-    det = Detections(step=np.arange(K), time=np.arange(K, dtype=float), observer=np.zeros(K, dtype=np.int64),
-                     is_robot=np.zeros(K, dtype=bool), target=np.zeros(K, dtype=np.int64), z=z, z_raw=z,
-                     delta_target=np.zeros((K, 3)))
+    K, L = errors.shape[:2]
+    angle = np.arange(L) * 2.0 * math.pi / L
+    z = np.stack([3.0 - errors[..., 0], angle - errors[..., 1]], axis=-1).reshape(K * L, 2)  # residual = errors
+    det = Detections(step=np.repeat(np.arange(K), L), time=np.repeat(np.arange(K, dtype=float), L),
+                     observer=np.zeros(K * L, dtype=np.int64), is_robot=np.zeros(K * L, dtype=bool),
+                     target=np.tile(np.arange(L), K), z=z, z_raw=z, delta_target=np.zeros((K * L, 3)))
     problem = PlanarProblem(name="r", robots=[1], times=np.arange(K, dtype=float), odometry=np.zeros((1, K - 1, 3)),
-                            commands=[], groundtruth=np.zeros((1, K, 3)), landmark_subjects=np.array([6]),
-                            landmark_positions=np.array([[3.0, 0.0]]), landmark_std=np.full((1, 2), 1e-4),
+                            commands=[], groundtruth=np.zeros((1, K, 3)), landmark_subjects=np.arange(6, 6 + L),
+                            landmark_positions=3.0 * np.column_stack([np.cos(angle), np.sin(angle)]),
+                            landmark_std=np.full((L, 2), 1e-4),
                             T_BS0=np.zeros((1, 3)), t_BM0=np.zeros((1, 2)), start=np.zeros((1, 3)),
                             start_sigma=np.ones((1, 2)), start_source=["groundtruth"], detections=det, skipped={})
     return problem, SimpleNamespace(poses_lagged=np.zeros((1, K, 3)), T_BS=np.zeros((1, 3)))
 
 
+def _ar1(white: np.ndarray, rho: float) -> np.ndarray:
+    """AR(1) series along axis 0 with ``white``'s innovations and stationary variance."""
+    out = np.zeros_like(white)
+    for k in range(1, len(white)):
+        out[k] = rho * out[k - 1] + white[k] * math.sqrt(1 - rho * rho)
+    return out
+
+
 def test_correlation_time_and_fitted_sigma():
     rng = np.random.default_rng(0)
-    K = 20000
-    white = rng.normal(size=(K, 2)) * [0.1, 0.01]
+    K = 10000
+    white = rng.normal(size=(K, 2, 2)) * [0.1, 0.01]
     p, res = _residual_problem(white)
     tau = correlation_time(p, res)
     assert np.all(np.abs(tau - 1.0) < 0.1)
     noise = fit_noise(p, res)
     np.testing.assert_allclose(noise.range_bearing[0], [0.1, 0.01], rtol=0.05)
-    rho = 0.8                                    # AR(1): tau = (1 + rho) / (1 - rho) = 9
-    ar = np.zeros((K, 2))
-    for k in range(1, K):
-        ar[k] = rho * ar[k - 1] + white[k] * math.sqrt(1 - rho * rho)
-    p, res = _residual_problem(ar)
+    p, res = _residual_problem(_ar1(white, 0.8))     # AR(1): tau = (1 + rho) / (1 - rho) = 9
     tau = correlation_time(p, res)
     np.testing.assert_allclose(tau, 9.0, rtol=0.15)
     noise = fit_noise(p, res, tau=tau)
     np.testing.assert_allclose(noise.range_bearing[0], np.minimum([0.3, 0.03], FITTED_SIGMA_CEILING), rtol=0.1)
+
+
+def test_the_fit_leaves_out_the_bearing_error_a_heading_error_explains():
+    """A slowly varying heading error of the poses the residuals are taken at (an AR(1) of 3 deg,
+    the same for every landmark of a step) is the estimate's, not the sensor's: the fitted bearing
+    sigma and correlation time are the white sensor error's; the range is unaffected."""
+    rng = np.random.default_rng(1)
+    K = 10000
+    white = rng.normal(size=(K, 3, 2)) * [0.1, 0.01]
+    heading = _ar1(rng.normal(size=K) * math.radians(3.0), 0.9)
+    p, res = _residual_problem(white + np.stack([np.zeros((K, 3)), np.repeat(heading[:, None], 3, 1)], axis=-1))
+    tau = correlation_time(p, res)
+    assert np.all(np.abs(tau - 1.0) < 0.1)
+    np.testing.assert_allclose(fit_noise(p, res, tau=tau).range_bearing[0], [0.1, 0.01], rtol=0.05)
+    one, res1 = _residual_problem(white[:, :1])      # one landmark a step: no bearing to fit, the paper's
+    assert fit_noise(one, res1).range_bearing[0, 1] == PAPER_RANGE_BEARING_SIGMA[1]
+
+
+def test_the_odometry_heading_sigma_is_measured_against_the_bearings():
+    """Odometry heading errors of 2 deg a step, three landmarks a step with 0.5 deg bearing noise,
+    taken at poses whose heading errs slowly by 3 deg: the odometry's sigma comes out within 5%;
+    with bearings too poor to tell (10 deg) it is not measured."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(2)
+    K = 6000
+    odometry_error = rng.normal(size=K - 1) * math.radians(2.0)
+    for bearing_deg, expected in ((0.5, 2.0), (10.0, None)):
+        white = rng.normal(size=(K, 3, 2)) * [0.05, math.radians(bearing_deg)]
+        p, res = _residual_problem(white)
+        odometry = np.zeros((1, K - 1, 3))
+        odometry[0, :, 2] = odometry_error             # the robot stands still: the odometry's increment is its error
+        p = replace(p, odometry=odometry)
+        res.poses_lagged[0, :, 2] = _ar1(rng.normal(size=K) * math.radians(3.0), 0.9)
+        sigma = odometry_heading_sigma(p, res)
+        if expected is None:
+            assert math.isnan(sigma)
+        else:
+            np.testing.assert_allclose(math.degrees(sigma), expected, rtol=0.05)
 
 
 # ----------------------------------------------------------------------------- calibration guess

@@ -126,7 +126,7 @@ def test_swarm_on_a_mrclam_folder_writes_what_mrclam_writes(tmp_path, capsys):
 
 
 def test_a_given_noise_model_is_used_as_given():
-    from swarmcal.mrclam import PlanarConfig, noise_model, prepare
+    from swarmcal.mrclam import NoiseModel, PlanarConfig, noise_model, prepare
     from test_planar import synthetic_log
 
     with pytest.raises(ValueError, match="range_bearing_sigma"):
@@ -135,9 +135,31 @@ def test_a_given_noise_model_is_used_as_given():
     cfg = PlanarConfig(noise="given", range_bearing_sigma=sigma)
     model = noise_model(prepare(synthetic_log(duration=5.0), cfg), cfg)
     np.testing.assert_array_equal(model.range_bearing, sigma)
+    np.testing.assert_array_equal(model.odometry, NoiseModel.paper(3).odometry)
+    odometry = [0.04, 0.02, 0.03]
+    given = PlanarConfig(noise="given", range_bearing_sigma=sigma, odometry_sigma=odometry)
+    np.testing.assert_array_equal(noise_model(prepare(synthetic_log(duration=5.0), given), given).odometry, odometry)
+    with pytest.raises(ValueError, match="odometry_sigma"):
+        bad = PlanarConfig(noise="given", range_bearing_sigma=sigma, odometry_sigma=[0.04, 0.0, 0.03])
+        noise_model(prepare(synthetic_log(duration=5.0), bad), bad)
     with pytest.raises(ValueError, match="one per robot"):
         bad = PlanarConfig(noise="given", range_bearing_sigma=sigma[:2])
         noise_model(prepare(synthetic_log(duration=5.0), bad), bad)
+
+
+@pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")
+def test_the_launcher_gives_every_robot_the_fitted_model_odometry_included():
+    """``swarmcal swarm``'s noise model for the robots is the in-process fit, its measured odometry
+    heading sigma with it, and the gatherer reports the same."""
+    from swarmcal.deploy.source import problem_odometry_sigma, team_noise_model
+    from swarmcal.mrclam import NoiseModel, PlanarConfig, noise_model, prepare, read_mrclam
+
+    cfg = PlanarConfig()
+    given = team_noise_model(DATASET6, cfg, duration=90.0)
+    model = noise_model(prepare(read_mrclam(DATASET6, allow_missing_robots=True), cfg), cfg, steps=91)
+    assert given.noise == "given" and given.range_bearing_sigma == model.range_bearing.tolist()
+    assert given.odometry_sigma == model.odometry.tolist() and model.odometry[2] < NoiseModel.paper(1).odometry[2]
+    np.testing.assert_array_equal(problem_odometry_sigma(given), model.odometry)
 
 
 @pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")

@@ -137,9 +137,11 @@ def gather_mrclam(directory: Path, config, out: Path, robot_dirs: dict[str, Path
 
 
 def problem_odometry_sigma(config) -> np.ndarray:
-    """The odometry sigmas of a MR.CLAM run (the paper's, scaled to the step period)."""
+    """The odometry sigmas of a MR.CLAM run: the given ones, else the paper's scaled to the step period."""
     from swarmcal.mrclam.noise import NoiseModel
 
+    if config.noise == "given" and config.odometry_sigma is not None:
+        return np.asarray(config.odometry_sigma, dtype=float)
     return NoiseModel.paper(1, config.subsample).odometry
 
 
@@ -147,7 +149,8 @@ def team_noise_model(directory: str | Path, config, duration: float | None = Non
     """``config`` with the team's fitted noise model given (``noise="given"``): the pilot solve of
     ``swarmcal mrclam`` on the whole team's first ``fit_seconds``, run once by the launcher, so
     that every robot weighs its detections as the in-process team does (a robot alone can fit
-    its sigmas only to its own landmark detections, which on dataset 6 gave 2-4x smaller ones)."""
+    its sigmas only to its own landmark detections, which on dataset 6 gave 2-4x smaller ones); the
+    odometry's sigmas are given with them (the fit measures the heading's)."""
     from swarmcal.mrclam.problem import prepare
     from swarmcal.mrclam.reader import read_mrclam
     from swarmcal.mrclam.solve import noise_model
@@ -155,4 +158,5 @@ def team_noise_model(directory: str | Path, config, duration: float | None = Non
     problem = prepare(read_mrclam(directory, allow_missing_robots=True), config)
     steps = None if duration is None else int(duration / config.subsample + 1e-9) + 1
     model = noise_model(problem, config, steps)
-    return dataclasses.replace(config, noise="given", range_bearing_sigma=model.range_bearing.tolist())
+    return dataclasses.replace(config, noise="given", range_bearing_sigma=model.range_bearing.tolist(),
+                               odometry_sigma=model.odometry.tolist())

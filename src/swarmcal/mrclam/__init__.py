@@ -57,13 +57,18 @@ Noise (``noise``)
 ``fit_seconds`` (240 s) with the paper's values, with a random ``fit_holdout`` (25%) of the
 landmark detections left out; each robot's range and bearing sigmas are the robust scales
 (1.4826 MAD) of the held-out detections' residuals at the pilot's fixed-lag estimates and
-calibration (held out, so the fit cannot absorb them), times ``sqrt(tau)``, ``tau`` the
+calibration (held out, so the fit cannot absorb them), the bearings less each (robot, step)'s
+mean over its landmarks, which is the pilot's own heading error and not the camera's
+(:func:`sensor_residuals`; a step with one landmark gives no bearing), times ``sqrt(tau)``, ``tau`` the
 integrated autocorrelation time of the residual series of each (robot, landmark) pair over
 the steps (:func:`correlation_time`, ``fit_correlation``): MR.CLAM's range-bearing errors are
 far from white (lag-1 correlation ~0.95 in range, ~0.5 in bearing; the range error depends on
 the bearing, +0.25 m at the image edges), so a factor per step carries ~1/tau of the
-information a white-noise sigma claims. Odometry keeps the paper's sigmas (which are 2-5x the
-odometry's actual error on dataset 6: they absorb its correlated errors the same way).
+information a white-noise sigma claims. Odometry keeps the paper's x and y sigmas (3-5x the
+odometry's actual error on dataset 6: they absorb its errors' correlation in time, lag-1 ~0.5, the
+same way); its heading sigma, whose errors are not so correlated, is measured on the pilot against
+the bearings (:func:`odometry_heading_sigma`, ``fit_odometry_heading``): at most the paper's 5 deg,
+and the paper's where the bearings are too poor to tell.
 Repeated detections of one subject within a step (the camera's ~4 frames a second) are merged
 into their median first (``merge_detections``, :func:`merge_detections`).
 

@@ -46,6 +46,8 @@ ODOMETRY_RECENTRE_SOLVES = 2
 #: On dataset 6 the ATE is flat in the bearing sigma from 1 to 5 deg.
 FITTED_SIGMA_FLOOR = np.array([0.02, 0.25 * DEG])
 FITTED_SIGMA_CEILING = np.array([0.5, 5.0 * DEG])
+#: Floor of the fitted odometry heading sigma per step (rad); its ceiling is the paper's.
+FITTED_ODOMETRY_HEADING_FLOOR = 0.25 * DEG
 
 
 @dataclass
@@ -58,6 +60,7 @@ class PlanarConfig(SolverConfig):
     * ``noise`` "fitted" | "paper" (package docstring), ``range_sigma`` / ``bearing_sigma_deg``
       overriding the paper's range-bearing sigmas, ``fit_seconds`` / ``fit_holdout`` /
       ``fit_correlation`` the fit's pilot length, held-out fraction and correlation inflation;
+      ``fit_odometry_heading``: the fit measures the odometry's heading sigma too;
     * ``calib_noise`` (a perturbed calibration guess); ``odometry_calibration``: estimate each
       robot's command delay and turn-rate scale too (package docstring, "Odometry calibration");
     * ``landmarks`` "anchors" | "unknown"; ``start`` "auto" | "groundtruth" | "landmarks";
@@ -92,8 +95,11 @@ class PlanarConfig(SolverConfig):
     fit_seconds: float = 240.0
     fit_holdout: float = 0.25
     fit_correlation: bool = True
+    fit_odometry_heading: bool = True
     #: with ``noise="given"``: each robot's (range m, bearing rad) sigmas, e.g. a fitted model
     range_bearing_sigma: list | None = None
+    #: with ``noise="given"``: the odometry's (x m, y m, theta rad) sigmas per step (None: the paper's)
+    odometry_sigma: list | None = None
     #: "written": the method's covariances for ``output`` only, the beliefs' for the others, whose local
     #: solve at every step took 6 of 28 s CPU on dataset 6 (docs/performance.md); "all": for every output
     step_covariances: StepCovariances = "written"

@@ -54,9 +54,35 @@ def landmark_residuals(problem: PlanarProblem, poses: np.ndarray, T_BS: np.ndarr
     return r, obs
 
 
+def sensor_residuals(problem: PlanarProblem, poses: np.ndarray, T_BS: np.ndarray,
+                     steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`landmark_residuals` less what an error of the pose's heading explains, with the
+    observers and the steps ``(M,)`` of the rows.
+
+    A heading error of the pose at which the residuals are taken turns every bearing its observer
+    takes at that step by the same angle; that part is the estimate's error, not the sensor's, and
+    its correlation in time is the estimate's smoothness. So each (observer, step)'s mean bearing
+    residual is removed, and the ``m >= 2`` that remain are scaled by ``sqrt(m / (m - 1))`` to keep
+    a white error's scale (NaN where ``m = 1``). The ranges are kept: a heading error leaves them.
+    """
+    r, obs = landmark_residuals(problem, poses, T_BS, steps)
+    d = problem.detections
+    sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
+    step = d.step[sel]
+    ok = np.isfinite(r[:, 1])
+    _, group, m = np.unique(np.where(ok, obs * (int(step.max(initial=0)) + 1) + step, -1),
+                            return_inverse=True, return_counts=True)
+    mean = np.bincount(group, np.where(ok, r[:, 1], 0.0)) / m
+    m = m[group]
+    r = r.copy()
+    r[:, 1] = np.where(ok & (m >= 2), (r[:, 1] - mean[group]) * np.sqrt(m / np.maximum(m - 1, 1)), np.nan)
+    return r, obs, step
+
+
 def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,
                      max_lag: int = 30, min_pairs: int = 50) -> np.ndarray:
-    """Integrated autocorrelation times ``(2,)`` (range, bearing), in steps, of the landmark residuals.
+    """Integrated autocorrelation times ``(2,)`` (range, bearing), in steps, of the landmark residuals
+    (:func:`sensor_residuals`).
 
     The residuals of one (observer, landmark) pair over the steps form a series; the lag-``l``
     correlation ``rho_l`` is the robust one of all pairs ``l`` steps apart (from the MAD scales
@@ -65,9 +91,9 @@ def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.n
     pairs), at most ``max_lag``. ``tau = 1`` for white residuals.
     """
     d = problem.detections
-    r, obs = landmark_residuals(problem, result.poses_lagged, result.T_BS, steps)
+    r, obs, step = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
     sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
-    step, key = d.step[sel], obs * 1000 + d.target[sel]
+    key = obs * 1000 + d.target[sel]
     keys, row = np.unique(key, return_inverse=True)
     table = np.full((len(keys), int(step.max()) + 1 + max_lag, 2), np.nan) if len(step) else np.zeros((0, 1, 2))
     table[row, step] = r
@@ -86,27 +112,61 @@ def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.n
     return tau
 
 
+def odometry_heading_sigma(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,
+                           min_pairs: int = 30, max_measured: float = 0.25) -> float:
+    """The odometry's heading sigma per step (rad), measured against the landmarks' bearings.
+
+    At a step where an observer sees ``m`` landmarks, its heading at ``result``'s fixed-lag pose
+    plus its mean bearing residual there is a heading measured by the bearings alone (to first
+    order it does not depend on the pose's heading). Its change over two consecutive such steps,
+    less the odometry's heading increment, is the odometry's error plus the two measured headings'
+    own, of variance ``s^2 (1/m_k + 1/m_k+1)`` (``s``: the observer's robust bearing scale of
+    :func:`sensor_residuals`). The odometry's variance is the mean square of those differences less
+    the mean of these. NaN (not measured) with fewer than ``min_pairs`` pairs, or where the measured
+    headings' part is over ``max_measured`` of the mean square (bearings too poor to tell, e.g. a
+    pilot whose calibration has not converged).
+    """
+    r, obs = landmark_residuals(problem, result.poses_lagged, result.T_BS, steps)
+    spec, _, step = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
+    N, K = result.poses_lagged.shape[:2]
+    ok = np.isfinite(r[:, 1])
+    count, total = np.zeros((N, K)), np.zeros((N, K))
+    np.add.at(count, (obs[ok], step[ok]), 1.0)
+    np.add.at(total, (obs[ok], step[ok]), r[ok, 1])
+    seen = count > 0
+    heading = np.where(seen, result.poses_lagged[..., 2] + total / np.maximum(count, 1.0), np.nan)
+    error = wrap_angle(heading[:, 1:] - heading[:, :-1] - problem.odometry[:, :K - 1, 2])
+    scale = np.array([_robust_scale(spec[obs == i, 1]) for i in range(N)])
+    scale = np.where(np.isfinite(scale), scale, _robust_scale(spec[:, 1]))
+    measured = scale[:, None] ** 2 * (1.0 / np.maximum(count[:, 1:], 1.0) + 1.0 / np.maximum(count[:, :-1], 1.0))
+    pair = seen[:, 1:] & seen[:, :-1] & np.isfinite(error) & np.isfinite(measured)
+    if pair.sum() < min_pairs:
+        return float("nan")
+    square, part = float(np.mean(error[pair] ** 2)), float(np.mean(measured[pair]))
+    return math.sqrt(square - part) if part <= max_measured * square else float("nan")
+
+
 def fit_noise(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,
               min_samples: int = 30, tau: np.ndarray | None = None) -> NoiseModel:
     """Per-robot range-bearing sigmas from the landmark detections of ``problem`` (the held-out
-    ones, see :func:`noise_model`): the robust scales (1.4826 MAD) of their residuals at
-    ``result``'s fixed-lag poses and final ``T_BS``, times ``sqrt(tau)`` (``tau (2,)``: the
-    residuals' correlation times, :func:`correlation_time`; 1 when not given), clipped to
+    ones, see :func:`noise_model`): the robust scales (1.4826 MAD) of their residuals
+    (:func:`sensor_residuals`) at ``result``'s fixed-lag poses and final ``T_BS``, times
+    ``sqrt(tau)`` (``tau (2,)``: the residuals' correlation times, :func:`correlation_time`; 1 when
+    not given), clipped to
     [:data:`FITTED_SIGMA_FLOOR`, :data:`FITTED_SIGMA_CEILING`]. A robot with fewer than
-    ``min_samples`` residuals gets the team's pooled scale (the paper's values if the team has
-    fewer too). Odometry: the paper's."""
-    r, obs = landmark_residuals(problem, result.poses_lagged, result.T_BS, steps)
-    ok = np.isfinite(r).all(axis=1)
-    r, obs = r[ok], obs[ok]
+    ``min_samples`` residuals of a channel gets the team's pooled scale of it (the paper's value
+    if the team has fewer too). Odometry: the paper's."""
+    r, obs, _ = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
     N = len(problem.robots)
-    pooled = PAPER_RANGE_BEARING_SIGMA.copy()
-    if len(r) >= min_samples:
-        pooled = np.array([_robust_scale(r[:, 0]), _robust_scale(r[:, 1])])
-    sig = np.tile(pooled, (N, 1))
-    for i in range(N):
-        mine = r[obs == i]
-        if len(mine) >= min_samples:
-            sig[i] = [_robust_scale(mine[:, 0]), _robust_scale(mine[:, 1])]
+    sig = np.tile(PAPER_RANGE_BEARING_SIGMA, (N, 1))
+    for c in range(2):
+        ok = np.isfinite(r[:, c])
+        x, o = r[ok, c], obs[ok]
+        if len(x) >= min_samples:
+            sig[:, c] = _robust_scale(x)
+        for i in range(N):
+            if (o == i).sum() >= min_samples:
+                sig[i, c] = _robust_scale(x[o == i])
     if tau is not None:
         sig = sig * np.sqrt(tau)
     sig = np.clip(sig, FITTED_SIGMA_FLOOR, FITTED_SIGMA_CEILING)

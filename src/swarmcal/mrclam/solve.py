@@ -12,8 +12,9 @@ import numpy as np
 
 from swarmcal.evaluation import planar_errors
 from swarmcal.lie import SE2, wrap_angle
-from swarmcal.mrclam.config import DEG, ODOMETRY_RECENTRE_SOLVES, PlanarConfig
-from swarmcal.mrclam.noise import NoiseModel, _robust_scale, correlation_time, fit_noise, landmark_residuals
+from swarmcal.mrclam.config import DEG, FITTED_ODOMETRY_HEADING_FLOOR, ODOMETRY_RECENTRE_SOLVES, PlanarConfig
+from swarmcal.mrclam.noise import (NoiseModel, _robust_scale, correlation_time, fit_noise, landmark_residuals,
+                                  odometry_heading_sigma)
 from swarmcal.mrclam.problem import PlanarProblem, _compose, prepare
 from swarmcal.mrclam.reader import MrclamLog
 from swarmcal.mrclam.team import PlanarTeam
@@ -179,7 +180,10 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     of the first ``config.fit_seconds`` (of the first ``steps`` steps when given) of the robots
     ``local`` (default all), on the schedule of :data:`PILOT_MAX_ITERS_PER_STEP` without final
     iterations, with the lagged output and the beliefs' covariances (the fit uses neither the
-    smoothed poses nor covariances)."""
+    smoothed poses nor covariances). With ``fit_odometry_heading`` the odometry's heading sigma is
+    measured on the pilot too (:func:`odometry_heading_sigma`, on every landmark detection), at
+    least :data:`FITTED_ODOMETRY_HEADING_FLOOR` and at most the paper's; the paper's where it
+    cannot be measured."""
     paper = NoiseModel.paper(len(problem.robots), config.subsample)
     if config.range_sigma is not None:
         paper.range_bearing[:, 0] = config.range_sigma
@@ -192,7 +196,10 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
         if sigma.shape != paper.range_bearing.shape or not (sigma > 0).all():
             raise ValueError(f"range_bearing_sigma must be positive (range, bearing) pairs, one per robot "
                              f"({len(problem.robots)}), got shape {sigma.shape}")
-        return NoiseModel(paper.odometry, sigma, "given")
+        odometry = paper.odometry if config.odometry_sigma is None else np.asarray(config.odometry_sigma, dtype=float)
+        if odometry.shape != (3,) or not (odometry > 0).all():
+            raise ValueError(f"odometry_sigma must be 3 positive sigmas (x m, y m, theta rad), got {config.odometry_sigma!r}")
+        return NoiseModel(odometry, sigma, "given")
     if config.noise != "fitted":
         raise ValueError(f"unknown noise {config.noise!r}; expected 'paper' or 'fitted'")
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
@@ -214,6 +221,9 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     tau = correlation_time(used, pilot, steps_fit) if config.fit_correlation else None
     model = fit_noise(replace(problem, detections=det.select(hold)), pilot, steps_fit, tau=tau)
     model.tau = None if tau is None else tau.tolist()
+    heading = odometry_heading_sigma(problem, pilot, steps_fit) if config.fit_odometry_heading else math.nan
+    if math.isfinite(heading):   # the fit only narrows the paper's sigma
+        model.odometry[2] = min(max(heading, FITTED_ODOMETRY_HEADING_FLOOR), paper.odometry[2])
     return model
 
 
