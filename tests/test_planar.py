@@ -213,19 +213,24 @@ def test_the_fit_leaves_out_the_bearing_error_a_heading_error_explains():
 
 def test_the_odometry_heading_sigma_is_measured_against_the_bearings():
     """Odometry heading errors of 2 deg a step, three landmarks a step with 0.5 deg bearing noise,
-    taken at poses whose heading errs slowly by 3 deg: the odometry's sigma comes out within 5%;
-    with bearings too poor to tell (10 deg) it is not measured."""
+    taken at poses whose heading errs slowly by 3 deg: the odometry's sigma comes out within 5%,
+    also when the detections were taken at 0.3-0.7 of the step and moved to the step time with the
+    odometry (each then carries that fraction of the step's odometry error); with bearings too
+    poor to tell (10 deg) it is not measured."""
     from dataclasses import replace
 
     rng = np.random.default_rng(2)
     K = 6000
-    odometry_error = rng.normal(size=K - 1) * math.radians(2.0)
-    for bearing_deg, expected in ((0.5, 2.0), (10.0, None)):
+    odometry_error = rng.normal(size=K) * math.radians(2.0)
+    for bearing_deg, at, expected in ((0.5, None, 2.0), (0.5, (0.3, 0.7), 2.0), (10.0, None, None)):
         white = rng.normal(size=(K, 3, 2)) * [0.05, math.radians(bearing_deg)]
+        fraction = np.zeros(K) if at is None else rng.uniform(*at, size=K)
+        white[..., 1] -= (fraction * odometry_error)[:, None]     # h - z of a shifted detection
         p, res = _residual_problem(white)
         odometry = np.zeros((1, K - 1, 3))
-        odometry[0, :, 2] = odometry_error             # the robot stands still: the odometry's increment is its error
-        p = replace(p, odometry=odometry)
+        odometry[0, :, 2] = odometry_error[:-1]        # the robot stands still: the odometry's increment is its error
+        det = replace(p.detections, time=p.detections.time + np.repeat(fraction, 3))
+        p = replace(p, odometry=odometry, detections=det)
         res.poses_lagged[0, :, 2] = _ar1(rng.normal(size=K) * math.radians(3.0), 0.9)
         sigma = odometry_heading_sigma(p, res)
         if expected is None:
@@ -442,10 +447,11 @@ needs_data = pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not
 def test_dataset6_slice_end_to_end():
     """The first 60 s of dataset 6 with the default (fitted) noise, pilot on the same 60 s.
 
-    Measured (seeds 0-2, iterating each step to convergence): filter ATE 0.117-0.123 m,
-    fixed-lag 0.094-0.105 m, dead reckoning 0.342 m, batch LM on the same factors 0.092-0.106 m
-    (fixed-lag / LM = 1.00-1.02). The bounds leave a margin: filter below 0.45 x dead
-    reckoning, fixed-lag below 0.35 x dead reckoning and within 15% of LM.
+    Measured (seeds 0-1, iterating each step to convergence, the odometry heading sigma fitted to
+    2.0 deg): filter ATE 0.138 m, fixed-lag 0.079-0.081 m, ARE 5.6-5.7 deg, dead reckoning 0.342 m
+    (with the paper's 5 deg odometry heading, ``fit_odometry_heading=False``: 0.117-0.118, 0.086-0.089
+    m, 4.3-4.4 deg). The bounds leave a margin: filter below 0.45 x dead reckoning, fixed-lag below
+    0.35 x dead reckoning and within 15% of LM.
     """
     log = read_mrclam(DATASET6)
     cfg = PlanarConfig(fit_seconds=60.0)

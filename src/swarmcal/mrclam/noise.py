@@ -113,28 +113,38 @@ def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.n
 
 
 def odometry_heading_sigma(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,
-                           min_pairs: int = 30, max_measured: float = 0.25) -> float:
+                           shifted: bool = True, min_pairs: int = 30, max_measured: float = 0.25) -> float:
     """The odometry's heading sigma per step (rad), measured against the landmarks' bearings.
 
-    At a step where an observer sees ``m`` landmarks, its heading at ``result``'s fixed-lag pose
-    plus its mean bearing residual there is a heading measured by the bearings alone (to first
-    order it does not depend on the pose's heading). Its change over two consecutive such steps,
-    less the odometry's heading increment, is the odometry's error plus the two measured headings'
-    own, of variance ``s^2 (1/m_k + 1/m_k+1)`` (``s``: the observer's robust bearing scale of
-    :func:`sensor_residuals`). The odometry's variance is the mean square of those differences less
-    the mean of these. NaN (not measured) with fewer than ``min_pairs`` pairs, or where the measured
-    headings' part is over ``max_measured`` of the mean square (bearings too poor to tell, e.g. a
-    pilot whose calibration has not converged).
+    At a step ``k`` where an observer sees ``m`` landmarks, its heading at ``result``'s fixed-lag
+    pose plus its mean bearing residual there is a heading measured by the bearings alone (to first
+    order it does not depend on the pose's heading). The detections were moved to the step time
+    with the odometry (``shifted``, ``shift_measurements``), so that heading carries the fraction
+    ``f_k`` of the step's odometry error ``e_k`` accrued by the detections' mean time:
+    ``-f_k e_k``. Its change over two consecutive such steps, less the odometry's heading
+    increment, is ``-(1 - f_k) e_k - f_k+1 e_k+1`` plus the two measured headings' own errors, of
+    variance ``s^2 (1/m_k + 1/m_k+1)`` (``s``: the observer's robust bearing scale of
+    :func:`sensor_residuals`). So the odometry's variance is the mean square of those changes less
+    the mean of these, over the mean of ``(1 - f_k)^2 + f_k+1^2`` (1 when not ``shifted``).
+    NaN (not measured) with fewer than ``min_pairs`` pairs, or where the measured headings' part is
+    over ``max_measured`` of the mean square (bearings too poor to tell, e.g. a pilot whose
+    calibration has not converged).
     """
     r, obs = landmark_residuals(problem, result.poses_lagged, result.T_BS, steps)
     spec, _, step = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
+    d = problem.detections
+    sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
     N, K = result.poses_lagged.shape[:2]
+    dt = np.diff(problem.times[:K + 1]) if len(problem.times) > K else np.diff(np.r_[problem.times[:K], np.inf])
+    fraction = np.clip((d.time[sel] - problem.times[step]) / dt[step], 0.0, 1.0) if shifted else np.zeros(len(step))
     ok = np.isfinite(r[:, 1])
-    count, total = np.zeros((N, K)), np.zeros((N, K))
+    count, total, accrued = np.zeros((N, K)), np.zeros((N, K)), np.zeros((N, K))
     np.add.at(count, (obs[ok], step[ok]), 1.0)
     np.add.at(total, (obs[ok], step[ok]), r[ok, 1])
+    np.add.at(accrued, (obs[ok], step[ok]), fraction[ok])
     seen = count > 0
     heading = np.where(seen, result.poses_lagged[..., 2] + total / np.maximum(count, 1.0), np.nan)
+    f = accrued / np.maximum(count, 1.0)
     error = wrap_angle(heading[:, 1:] - heading[:, :-1] - problem.odometry[:, :K - 1, 2])
     scale = np.array([_robust_scale(spec[obs == i, 1]) for i in range(N)])
     scale = np.where(np.isfinite(scale), scale, _robust_scale(spec[:, 1]))
@@ -143,7 +153,8 @@ def odometry_heading_sigma(problem: PlanarProblem, result: "PlanarResult", steps
     if pair.sum() < min_pairs:
         return float("nan")
     square, part = float(np.mean(error[pair] ** 2)), float(np.mean(measured[pair]))
-    return math.sqrt(square - part) if part <= max_measured * square else float("nan")
+    gain = float(np.mean(((1.0 - f[:, :-1]) ** 2 + f[:, 1:] ** 2)[pair]))
+    return math.sqrt((square - part) / gain) if part <= max_measured * square else float("nan")
 
 
 def fit_noise(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,

@@ -221,7 +221,8 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     tau = correlation_time(used, pilot, steps_fit) if config.fit_correlation else None
     model = fit_noise(replace(problem, detections=det.select(hold)), pilot, steps_fit, tau=tau)
     model.tau = None if tau is None else tau.tolist()
-    heading = odometry_heading_sigma(problem, pilot, steps_fit) if config.fit_odometry_heading else math.nan
+    heading = (odometry_heading_sigma(problem, pilot, steps_fit, config.shift_measurements)
+               if config.fit_odometry_heading else math.nan)
     if math.isfinite(heading):   # the fit only narrows the paper's sigma
         model.odometry[2] = min(max(heading, FITTED_ODOMETRY_HEADING_FLOOR), paper.odometry[2])
     return model
