@@ -135,8 +135,8 @@ def odometry_heading_sigma(problem: PlanarProblem, result: "PlanarResult", steps
     d = problem.detections
     sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
     N, K = result.poses_lagged.shape[:2]
-    dt = np.diff(problem.times[:K + 1]) if len(problem.times) > K else np.diff(np.r_[problem.times[:K], np.inf])
-    fraction = np.clip((d.time[sel] - problem.times[step]) / dt[step], 0.0, 1.0) if shifted else np.zeros(len(step))
+    dt = problem.times[1] - problem.times[0] if len(problem.times) > 1 else 1.0
+    fraction = np.clip((d.time[sel] - problem.times[step]) / dt, 0.0, 1.0) if shifted else np.zeros(len(step))
     ok = np.isfinite(r[:, 1])
     count, total, accrued = np.zeros((N, K)), np.zeros((N, K)), np.zeros((N, K))
     np.add.at(count, (obs[ok], step[ok]), 1.0)
@@ -163,8 +163,7 @@ def fit_noise(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray 
     ones, see :func:`noise_model`): the robust scales (1.4826 MAD) of their residuals
     (:func:`sensor_residuals`) at ``result``'s fixed-lag poses and final ``T_BS``, times
     ``sqrt(tau)`` (``tau (2,)``: the residuals' correlation times, :func:`correlation_time`; 1 when
-    not given), clipped to
-    [:data:`FITTED_SIGMA_FLOOR`, :data:`FITTED_SIGMA_CEILING`]. A robot with fewer than
+    not given), clipped to [:data:`FITTED_SIGMA_FLOOR`, :data:`FITTED_SIGMA_CEILING`]. A robot with fewer than
     ``min_samples`` residuals of a channel gets the team's pooled scale of it (the paper's value
     if the team has fewer too). Odometry: the paper's."""
     r, obs, _ = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
