@@ -495,8 +495,8 @@ def _add_mrclam_model_args(s: argparse.ArgumentParser) -> None:
     g.add_argument("--odometry-calib", action="store_true",
                    help="also estimate each robot's velocity-command delay and turn-rate scale (beyond the paper)")
     g.add_argument("--noise", choices=["fitted", "paper"], default=d.noise,
-                   help="range-bearing sigmas: fitted to the data by a pilot solve (default) or the paper's "
-                        "0.08 m / 2 deg")
+                   help="noise model: fitted to the data by a pilot solve (the range-bearing sigmas and the "
+                        "odometry's heading sigma; default) or the paper's (0.08 m / 2 deg; odometry 5 deg a step)")
     g.add_argument("--range-sigma", type=float, metavar="M",
                    help="replace the paper's range sigma (m): the model with --noise paper, the pilot's with fitted")
     g.add_argument("--bearing-sigma-deg", type=float, metavar="DEG",
