@@ -24,9 +24,11 @@ from pathlib import Path
 
 from swarmcal.deploy.messages import check_robot_id
 from swarmcal.deploy import source as source_io
-from swarmcal.deploy.node import gather
+from swarmcal.deploy.node import InProcessTeam, gather
 from swarmcal.deploy.process import write_solver_config
+from swarmcal import kernels
 from swarmcal.io import Dataset, Estimate, read_dataset
+from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig
 
 _FAULT_RE = re.compile(r"(kill|partition|leave):([^@]+)@([0-9.]+)(?:\+([0-9.]+))?")
@@ -104,6 +106,28 @@ class SwarmRun:
     metrics: dict | None = None
 
 
+#: the tiny team of :func:`warm_kernels`: its steps, and the window of its windowed run
+WARM_STEPS, WARM_WINDOW = 5, 3
+
+
+def warm_kernels(solver: SolverConfig | None) -> None:
+    """Compile the robot code's numba kernels here, once, into numba's on-disk cache, so that the
+    robot processes load them rather than each compile them at the same time (a fresh install:
+    ``docs/deployment.md``, "The first run on a fresh install"). Runs a 2-robot team of the robots'
+    own code (:class:`~swarmcal.deploy.node.InProcessTeam`) on a tiny simulated dataset with
+    ``solver``'s settings, with and without a window, through its final and covariance phases;
+    about 1 s once the cache holds them. Nothing without numba or with the numpy backend."""
+    base = solver or SolverConfig()
+    if not kernels.AVAILABLE or base.backend == "numpy":
+        return
+    ds = simulate(SimConfig(robots=2, steps=WARM_STEPS, seed=0))
+    for window in (None, WARM_WINDOW):
+        team = InProcessTeam(ds, dataclasses.replace(base, window=window, iters_per_step=2, max_iters_per_step=0,
+                                                     final_iters=2))
+        team.run(final=True)
+        team.covariance_phase()
+
+
 def launch_swarm(dataset: Path, out: Path, extra: list[str] | None = None, timeout: float = 600.0,
                  per_robot: dict[str, list[str]] | None = None, tls_dir: Path | None = None,
                  roster: Path | None = None, team: str = "default") -> tuple[Estimate, list[dict]]:
@@ -151,6 +175,8 @@ def run_swarm(dataset: Path, out: Path, solver: SolverConfig | None = None, extr
             args[r] += ["--duration", str(duration)]
     if fmt == "mrclam" and solver is not None and solver.noise == "fitted":
         solver = source_io.team_noise_model(dataset, solver, duration)
+    if fmt != "mrclam":
+        warm_kernels(solver)
     if solver is not None:
         path = write_solver_config(solver, out / "solver-config.json")
         for r in robots:
