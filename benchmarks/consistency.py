@@ -32,7 +32,9 @@ Vicon ground truth; ``--exact`` adds the union graph's exact marginals at the sa
 (``local_marginals(..., merged=True)`` on every step, a reference no robot can compute alone).
 Every ``--mrclam`` run also reports the odometry's actual per-step error against Vicon (a diagnosis of
 the model, no solver reads it): std and lag-1 correlation of (x, y, theta); ``--mrclam-odometry-sigma
-X,Y,DEG`` replaces the model's odometry sigmas (the paper's 0.05 m, 0.01 m, 5 deg per step) by these.
+X,Y,DEG`` replaces the model's odometry sigmas (the fit's, or the paper's 0.05 m, 0.01 m, 5 deg per step) by
+these. ``--mrclam DIR --mrclam-swarm OUT``: the same statistics of what the robot processes of ``swarmcal swarm
+DIR --out OUT`` wrote (:func:`mrclam_swarm`).
 
 ``--window W``: per seed and method (``--methods``), one windowed solve (``SolverConfig(seed=s, window=W,
 covariance=method)``, joint marginalisation, the smoothed output kept) and each of its three outputs with
@@ -259,6 +261,31 @@ def mrclam(directory: str, steps: int | None = None, methods: tuple[str, ...] = 
     return out
 
 
+def mrclam_swarm(directory: str, swarm_out: str) -> dict:
+    """``--mrclam-swarm``: the consistency of what the robot processes of ``swarmcal swarm DIR --out
+    OUT`` wrote (each robot's ``robots/<id>/robot.npz``: its three outputs and their covariances), in
+    ``--mrclam``'s JSON shape under the method "swarm" (their covariance method is the config's, MR.CLAM's
+    ``local``; no CPU time is recorded per covariance)."""
+    from pathlib import Path
+
+    from swarmcal.deploy.source import ROBOT_FILE
+    from swarmcal.lie import SE2
+    from swarmcal.mrclam.config import PlanarConfig
+    from swarmcal.mrclam.problem import prepare
+    from swarmcal.mrclam.reader import read_mrclam
+
+    problem = prepare(read_mrclam(directory, allow_missing_robots=True), PlanarConfig())
+    parts = [dict(np.load(Path(swarm_out) / "robots" / f"Robot{k}" / ROBOT_FILE)) for k in problem.robots]
+    K = len(parts[0]["times"])
+    row: dict = {"cost": {"robots": len(parts), "covariance_cpu_s_per_robot_step": float("nan")}}
+    for name in ("filter", "lagged", "smoothed"):
+        xyt = np.stack([q[f"poses_{name}"] for q in parts])
+        poses = SE2.from_xytheta(xyt.reshape(-1, 3)).reshape(xyt.shape[:2] + (3, 3))
+        cov = np.stack([q[f"{name}_cov" if f"{name}_cov" in q else "lagged_cov"] for q in parts])
+        row[name] = planar_consistency(poses, cov, problem.groundtruth[:, :K])
+    return {"dataset": directory, "swarm": swarm_out, "steps": K, "swarm_robots": row}
+
+
 def mrclam_table(path: str) -> str:
     """The markdown table of a ``--mrclam`` JSON: per output and method, mean z^2 (ANEES [95% bounds],
     beyond 3 sigma) of translation and rotation, and the method's CPU time per robot and step."""
@@ -266,7 +293,7 @@ def mrclam_table(path: str) -> str:
     lines = ["| output | covariance | samples | translation (x, y, world) | rotation (theta) "
              "| CPU s per robot-step |", "|---|---|---|---|---|---|"]
     for output in ("filter", "lagged", "smoothed"):
-        for method in ("beliefs", "local", "pam", "exact"):
+        for method in ("beliefs", "local", "pam", "exact", "swarm_robots"):
             if method not in doc:
                 continue
             r = doc[method]
@@ -277,8 +304,9 @@ def mrclam_table(path: str) -> str:
                 cells.append(f"{s['mean_z2']:.2f} ({s['anees']:.2f} [{lo:.2f}, {hi:.2f}], "
                              f"{100 * s['beyond_3sigma']:.1f}%)")
             cost = r["cost"]["covariance_cpu_s_per_robot_step"]
+            cost = "-" if cost != cost else f"{cost:.4f}"   # NaN: not recorded (the robot processes)
             lines.append(f"| {output} | {method} | {r[output]['translation']['samples']} | " + " | ".join(cells) +
-                         f" | {cost:.4f} |")
+                         f" | {cost} |")
     return "\n".join(lines)
 
 
@@ -486,6 +514,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--mrclam-steps", type=int, default=None, help="only the first steps of the log")
     p.add_argument("--nodes", action="store_true", help="the robot node's covariances (see nodes()); --out: JSONL")
     p.add_argument("--exact", action="store_true", help="--mrclam: also the union graph's exact marginals")
+    p.add_argument("--mrclam-swarm", metavar="OUT", help="--mrclam: instead, what the robot processes of "
+                   "`swarmcal swarm DIR --out OUT` wrote (see mrclam_swarm); --out: JSON")
     p.add_argument("--mrclam-settings", type=json.loads, default=None, metavar="JSON",
                    help='--mrclam: PlanarConfig fields changed from the defaults, e.g. \'{"fit_correlation": false}\'')
     p.add_argument("--mrclam-odometry-sigma", type=odometry_sigmas, default=None, metavar="X,Y,DEG",
@@ -527,7 +557,8 @@ def main(argv: list[str] | None = None) -> None:
         print(mrclam_table(a.mrclam_table))
         return
     if a.mrclam:
-        text = json.dumps(mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact,
+        text = json.dumps(mrclam_swarm(a.mrclam, a.mrclam_swarm) if a.mrclam_swarm else
+                          mrclam(a.mrclam, a.mrclam_steps, tuple(a.methods.split(",")), a.exact,
                                  a.mrclam_settings, a.mrclam_odometry_sigma), indent=1)
         if a.out:
             open(a.out, "w").write(text + "\n")
