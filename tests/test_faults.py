@@ -176,9 +176,14 @@ def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
     r1 = ds.robots[1]
     cfg = SolverConfig(iters_per_step=5, window=3, final_iters=0)
     run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "3", "--state-every", "1"],
-                    [parse_fault(f"kill:{r1}@4+1")], timeout=150)   # (once it has saved a step, even a slow start)
+                    [parse_fault(f"kill:{r1}@4+1")], timeout=150)
     stats = {s["robot"]: s for s in run.robots}
-    assert stats[r1]["state"]["resumed_from_step"] >= 1 and stats[r1]["steps_added"] == ds.steps + 1
+    assert [d["to_s"] is not None for d in run.down.get(r1, [])] == [True], run.down   # killed once, and back
+    # it resumes from its last saved step, or from its logs if the kill came before its first save (a fresh
+    # clone's CI once killed it still in step 0, its first lane phase regrouping while the robots found each
+    # other): behind its peers either way
+    resumed = stats[r1]["state"]["resumed_from_step"]
+    assert (resumed is None or resumed >= 0) and stats[r1]["steps_added"] == ds.steps + 1, stats[r1]["state"]
     for s in stats.values():   # every robot ends every step with its lane phase, or gives it up and says why
         r = s["reasons"]
         assert r.get("lane phase", 0) > 0 and len(s["lane_phases_given_up"]) == r.get("lane phase given up", 0), r
