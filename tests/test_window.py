@@ -151,7 +151,7 @@ def test_a_given_noise_model_is_used_as_given():
 def test_the_launcher_gives_every_robot_the_fitted_model_odometry_included():
     """``swarmcal swarm``'s noise model for the robots is the in-process fit, its measured odometry
     heading sigma with it, and the gatherer reports the same."""
-    from swarmcal.deploy.source import problem_odometry_sigma, team_noise_model
+    from swarmcal.deploy.source import team_noise_model
     from swarmcal.mrclam import NoiseModel, PlanarConfig, noise_model, prepare, read_mrclam
 
     cfg = PlanarConfig()
@@ -159,7 +159,7 @@ def test_the_launcher_gives_every_robot_the_fitted_model_odometry_included():
     model = noise_model(prepare(read_mrclam(DATASET6, allow_missing_robots=True), cfg), cfg, steps=91)
     assert given.noise == "given" and given.range_bearing_sigma == model.range_bearing.tolist()
     assert given.odometry_sigma == model.odometry.tolist() and model.odometry[2] < NoiseModel.paper(1).odometry[2]
-    np.testing.assert_array_equal(problem_odometry_sigma(given), model.odometry)
+    np.testing.assert_array_equal(given.odometry_sigmas(), model.odometry)   # what the gatherer reports
 
 
 @pytest.mark.skipif(not DATASET6.is_dir(), reason=f"MR.CLAM data not found at {MRCLAM}")

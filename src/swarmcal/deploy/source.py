@@ -117,7 +117,7 @@ def gather_mrclam(directory: Path, config, out: Path, robot_dirs: dict[str, Path
     smoothed = stack.get("poses_smoothed")
     dr = dead_reckoning(problem)[:, :K]
     sub = dataclasses.replace(problem, times=problem.times[:K], groundtruth=problem.groundtruth[:, :K])
-    noise = NoiseModel(problem_odometry_sigma(config), stack["range_bearing_sigma"], config.noise)
+    noise = NoiseModel(config.odometry_sigmas(), stack["range_bearing_sigma"], config.noise)
     result = PlanarResult(
         name=problem.name, robots=list(problem.robots), times=parts[0]["times"], poses=stack["poses_filter"],
         poses_lagged=stack["poses_lagged"], poses_smoothed=smoothed, T_BS=stack["T_BS"], t_BM=stack["t_BM"],
@@ -134,15 +134,6 @@ def gather_mrclam(directory: Path, config, out: Path, robot_dirs: dict[str, Path
     write_mrclam_estimate(result, out, plot=plot)
     (out / "robots.json").write_text(json.dumps(stats, indent=1, default=str) + "\n")
     return result.metrics
-
-
-def problem_odometry_sigma(config) -> np.ndarray:
-    """The odometry sigmas of a MR.CLAM run: the given ones, else the paper's scaled to the step period."""
-    from swarmcal.mrclam.noise import NoiseModel
-
-    if config.noise == "given" and config.odometry_sigma is not None:
-        return np.asarray(config.odometry_sigma, dtype=float)
-    return NoiseModel.paper(1, config.subsample).odometry
 
 
 def team_noise_model(directory: str | Path, config, duration: float | None = None):

@@ -22,11 +22,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from swarmcal import kernels
 from swarmcal.deploy.messages import check_robot_id
 from swarmcal.deploy import source as source_io
 from swarmcal.deploy.node import InProcessTeam, gather
 from swarmcal.deploy.process import write_solver_config
-from swarmcal import kernels
 from swarmcal.io import Dataset, Estimate, read_dataset
 from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig

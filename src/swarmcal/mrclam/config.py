@@ -115,3 +115,15 @@ class PlanarConfig(SolverConfig):
             raise ValueError("noise 'given' needs range_bearing_sigma (each robot's range and bearing sigmas)")
         if not self.subsample > 0:
             raise ValueError(f"subsample must be positive, got {self.subsample}")
+        if self.odometry_sigma is not None:
+            sigma = np.asarray(self.odometry_sigma, dtype=float)
+            if self.noise != "given" or sigma.shape != (3,) or not (sigma > 0).all():
+                raise ValueError(f"odometry_sigma must be 3 positive sigmas (x m, y m, theta rad), with noise "
+                                 f"'given'; got {self.odometry_sigma!r} with noise {self.noise!r}")
+
+    def odometry_sigmas(self) -> np.ndarray:
+        """The odometry's sigmas ``(3,)`` per step: ``odometry_sigma`` when given, else the paper's at the
+        step period."""
+        if self.odometry_sigma is not None:
+            return np.asarray(self.odometry_sigma, dtype=float)
+        return PAPER_ODOMETRY_SIGMA * math.sqrt(self.subsample)

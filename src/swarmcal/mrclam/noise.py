@@ -35,23 +35,48 @@ def _robust_scale(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x)))) if len(x) else float("nan")
 
 
+def landmark_rows(problem: PlanarProblem, steps: np.ndarray | None = None) -> np.ndarray:
+    """Mask ``(M_all,)`` of ``problem``'s landmark detections (of the ``steps`` when given)."""
+    d = problem.detections
+    return ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
+
+
 def landmark_residuals(problem: PlanarProblem, poses: np.ndarray, T_BS: np.ndarray,
                        steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(range, bearing) residuals ``(M, 2)`` of the landmark detections at ``poses (N, K, 3)`` and
     ``T_BS (N, 3)``, against the surveyed landmarks, and their observers ``(M,)``.
 
-    ``steps``: restrict to detections of these steps. Rows with non-finite poses are NaN.
+    ``steps``: restrict to detections of these steps (:func:`landmark_rows`). Rows with non-finite poses are NaN.
     """
     d = problem.detections
-    sel = ~d.is_robot
-    if steps is not None:
-        sel &= np.isin(d.step, steps)
+    sel = landmark_rows(problem, steps)
     obs, st = d.observer[sel], d.step[sel]
     T_WS = _compose(poses[obs, st], T_BS[obs])
     h = range_bearing(_act_inverse(T_WS, problem.landmark_positions[d.target[sel]]))
     r = h - d.z[sel]
     r[:, 1] = wrap_angle(r[:, 1])
     return r, obs
+
+
+def _step_sums(values: np.ndarray, obs: np.ndarray, step: np.ndarray, shape: tuple[int, int]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Per (observer, step) ``shape``: the count and the sum of the finite ``values (M,)``."""
+    ok = np.isfinite(values)
+    count, total = np.zeros(shape), np.zeros(shape)
+    np.add.at(count, (obs[ok], step[ok]), 1.0)
+    np.add.at(total, (obs[ok], step[ok]), values[ok])
+    return count, total
+
+
+def _less_step_mean(r: np.ndarray, obs: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Residuals ``r (M, 2)`` with each (observer, step)'s mean bearing removed, the ``m >= 2`` that remain
+    scaled by ``sqrt(m / (m - 1))`` (NaN where ``m = 1``); see :func:`sensor_residuals`."""
+    count, total = _step_sums(r[:, 1], obs, step, (int(obs.max(initial=0)) + 1, int(step.max(initial=0)) + 1))
+    m, mean = count[obs, step], total[obs, step] / np.maximum(count[obs, step], 1.0)
+    out = r.copy()
+    out[:, 1] = np.where(np.isfinite(r[:, 1]) & (m >= 2), (r[:, 1] - mean) * np.sqrt(m / np.maximum(m - 1, 1)),
+                         np.nan)
+    return out
 
 
 def sensor_residuals(problem: PlanarProblem, poses: np.ndarray, T_BS: np.ndarray,
@@ -66,17 +91,12 @@ def sensor_residuals(problem: PlanarProblem, poses: np.ndarray, T_BS: np.ndarray
     a white error's scale (NaN where ``m = 1``). The ranges are kept: a heading error leaves them.
     """
     r, obs = landmark_residuals(problem, poses, T_BS, steps)
-    d = problem.detections
-    sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
-    step = d.step[sel]
-    ok = np.isfinite(r[:, 1])
-    _, group, m = np.unique(np.where(ok, obs * (int(step.max(initial=0)) + 1) + step, -1),
-                            return_inverse=True, return_counts=True)
-    mean = np.bincount(group, np.where(ok, r[:, 1], 0.0)) / m
-    m = m[group]
-    r = r.copy()
-    r[:, 1] = np.where(ok & (m >= 2), (r[:, 1] - mean[group]) * np.sqrt(m / np.maximum(m - 1, 1)), np.nan)
-    return r, obs, step
+    step = problem.detections.step[landmark_rows(problem, steps)]
+    return _less_step_mean(r, obs, step), obs, step
+
+
+def _step_period(problem: PlanarProblem) -> float:
+    return problem.times[1] - problem.times[0] if len(problem.times) > 1 else 1.0
 
 
 def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray | None = None,
@@ -90,10 +110,8 @@ def correlation_time(problem: PlanarProblem, result: "PlanarResult", steps: np.n
     ``tau = 1 + 2 sum rho_l`` over the lags before ``rho`` first drops below 0.05 (or too few
     pairs), at most ``max_lag``. ``tau = 1`` for white residuals.
     """
-    d = problem.detections
     r, obs, step = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
-    sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
-    key = obs * 1000 + d.target[sel]
+    key = obs * 1000 + problem.detections.target[landmark_rows(problem, steps)]
     keys, row = np.unique(key, return_inverse=True)
     table = np.full((len(keys), int(step.max()) + 1 + max_lag, 2), np.nan) if len(step) else np.zeros((0, 1, 2))
     table[row, step] = r
@@ -131,17 +149,14 @@ def odometry_heading_sigma(problem: PlanarProblem, result: "PlanarResult", steps
     calibration has not converged).
     """
     r, obs = landmark_residuals(problem, result.poses_lagged, result.T_BS, steps)
-    spec, _, step = sensor_residuals(problem, result.poses_lagged, result.T_BS, steps)
-    d = problem.detections
-    sel = ~d.is_robot if steps is None else ~d.is_robot & np.isin(d.step, steps)
+    sel = landmark_rows(problem, steps)
+    step = problem.detections.step[sel]
+    spec = _less_step_mean(r, obs, step)
     N, K = result.poses_lagged.shape[:2]
-    dt = problem.times[1] - problem.times[0] if len(problem.times) > 1 else 1.0
-    fraction = np.clip((d.time[sel] - problem.times[step]) / dt, 0.0, 1.0) if shifted else np.zeros(len(step))
-    ok = np.isfinite(r[:, 1])
-    count, total, accrued = np.zeros((N, K)), np.zeros((N, K)), np.zeros((N, K))
-    np.add.at(count, (obs[ok], step[ok]), 1.0)
-    np.add.at(total, (obs[ok], step[ok]), r[ok, 1])
-    np.add.at(accrued, (obs[ok], step[ok]), fraction[ok])
+    fraction = (np.clip((problem.detections.time[sel] - problem.times[step]) / _step_period(problem), 0.0, 1.0)
+                if shifted else np.zeros(len(step)))
+    count, total = _step_sums(r[:, 1], obs, step, (N, K))
+    _, accrued = _step_sums(np.where(np.isfinite(r[:, 1]), fraction, np.nan), obs, step, (N, K))
     seen = count > 0
     heading = np.where(seen, result.poses_lagged[..., 2] + total / np.maximum(count, 1.0), np.nan)
     f = accrued / np.maximum(count, 1.0)
@@ -180,5 +195,4 @@ def fit_noise(problem: PlanarProblem, result: "PlanarResult", steps: np.ndarray 
     if tau is not None:
         sig = sig * np.sqrt(tau)
     sig = np.clip(sig, FITTED_SIGMA_FLOOR, FITTED_SIGMA_CEILING)
-    dt = problem.times[1] - problem.times[0] if len(problem.times) > 1 else 1.0
-    return NoiseModel(PAPER_ODOMETRY_SIGMA * math.sqrt(dt), sig, "fitted")
+    return NoiseModel(PAPER_ODOMETRY_SIGMA * math.sqrt(_step_period(problem)), sig, "fitted")

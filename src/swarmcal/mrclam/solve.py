@@ -196,10 +196,7 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
         if sigma.shape != paper.range_bearing.shape or not (sigma > 0).all():
             raise ValueError(f"range_bearing_sigma must be positive (range, bearing) pairs, one per robot "
                              f"({len(problem.robots)}), got shape {sigma.shape}")
-        odometry = paper.odometry if config.odometry_sigma is None else np.asarray(config.odometry_sigma, dtype=float)
-        if odometry.shape != (3,) or not (odometry > 0).all():
-            raise ValueError(f"odometry_sigma must be 3 positive sigmas (x m, y m, theta rad), got {config.odometry_sigma!r}")
-        return NoiseModel(odometry, sigma, "given")
+        return NoiseModel(config.odometry_sigmas(), sigma, "given")
     if config.noise != "fitted":
         raise ValueError(f"unknown noise {config.noise!r}; expected 'paper' or 'fitted'")
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
