@@ -302,7 +302,7 @@ CASES = {
                                             ["groundtruth/calibration.csv", f"missing row for robot '{C_ROBOT}'"]),
     "unknown format": (lambda r: edit_meta(r, format="other"),
                        ["meta.json", "unknown format 'other'", "expected 'swarmcal-dataset'"]),
-    "unsupported version": (lambda r: edit_meta(r, version=2), ["meta.json", "unsupported version 2", "expected 1"]),
+    "unsupported version": (lambda r: edit_meta(r, version=3), ["meta.json", "unsupported version 3", "expected one of 1, 2"]),
     "version not an integer": (lambda r: edit_meta(r, version="1"), ["meta.json", "unsupported version '1'"]),
     "unsupported dim": (lambda r: edit_meta(r, dim=2), ["meta.json", "unsupported dim 2"]),
     "bad robot id in meta": (lambda r: edit_meta(r, robots=["a", "b c", "d"]), ["meta.json", "'b c'"]),

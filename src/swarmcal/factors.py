@@ -46,6 +46,9 @@ Jacobians = list[Array]
 
 _POSE_GROUPS = {2: SE2, 3: SE3}
 
+#: Distance (m) below which a range or the horizontal part of a bearing counts as zero in Jacobians.
+SINGULAR = 1e-12
+
 
 def _pose_group(dim: int) -> Group:
     """SE(dim) for ``dim`` in {2, 3}."""
@@ -137,13 +140,16 @@ def _range_bearing(p: Array, jacobian: bool) -> tuple[Array, Array | None]:
     h = np.stack([r, *angles], axis=-1)
     if not jacobian:
         return h, None
+    # At the singular points (a zero range; x = y = 0, the poles) the derivative does not exist; there
+    # the rows divide by SINGULAR instead of zero: finite, and exact wherever the derivative exists.
+    rho2_s, r_s = np.maximum(rho2, SINGULAR**2), np.maximum(r, SINGULAR)
     d_azimuth = np.zeros_like(p)
-    d_azimuth[..., 0] = -y / rho2
-    d_azimuth[..., 1] = x / rho2
-    rows = [p / r[..., None], d_azimuth]
+    d_azimuth[..., 0] = -y / rho2_s
+    d_azimuth[..., 1] = x / rho2_s
+    rows = [p / r_s[..., None], d_azimuth]
     if p.shape[-1] == 3:
-        z_r2 = p[..., 2] / r2
-        rows.append(np.stack([-z_r2 * x / rho, -z_r2 * y / rho, rho / r2], axis=-1))
+        rho_s, z_r2 = np.sqrt(rho2_s), p[..., 2] / (r_s * r_s)
+        rows.append(np.stack([-z_r2 * x / rho_s, -z_r2 * y / rho_s, rho / (r_s * r_s)], axis=-1))
     return h, np.stack(rows, axis=-2)
 
 
@@ -419,6 +425,47 @@ class MarkerCalibration(Factor):
 
 
 @dataclasses.dataclass(frozen=True)
+class TagCalibration(Factor):
+    """Tag calibration relation: ``a_W = (T_WB * t_BA, b)`` for a point sensor A (a UWB antenna) with a
+    constant range offset ``b`` (its antenna delay, m).
+
+    Slots ``(a_W: R^(dim+1), T_WB: SE(dim), a_B: R^(dim+1))``, a tag's world point and offset at one
+    step and its calibration ``a_B = (t_BA, b)``; no measurement;
+    ``r = (T_WB * t_BA - t_WA, b_B - b_W)`` (world frame, m), ``dim`` in {2, 3}.
+    """
+
+    dim: int
+
+    def __post_init__(self) -> None:
+        _pose_group(self.dim)
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return (Rn(self.dim + 1), _pose_group(self.dim), Rn(self.dim + 1))
+
+    @property
+    def residual_dim(self) -> int:
+        return self.dim + 1
+
+    @property
+    def measurement_shape(self) -> None:
+        return None
+
+    def _evaluate(self, values, measurement, jacobians):
+        a_W, T_WB, a_B = values
+        d = self.dim
+        p_W, dp_dT, dp_dt = _to_world(_pose_group(d), T_WB, a_B[..., :d], jacobians)
+        r = np.concatenate([p_W - a_W[..., :d], a_B[..., d:] - a_W[..., d:]], axis=-1)
+        if not jacobians:
+            return r, None
+        lead = r.shape[:-1]
+        J_W, J_T, J_B = -_eye(d + 1, lead), np.zeros(lead + (d + 1, dp_dT.shape[-1])), _eye(d + 1, lead)
+        J_T[..., :d, :] = dp_dT
+        J_B[..., :d, :d] = dp_dt
+        return r, [J_W, J_T, J_B]
+
+
+@dataclasses.dataclass(frozen=True)
 class RangeBearing(Factor):
     """Range-bearing from a sensor to a marker (the paper's l_s), ``dim`` in {2, 3}.
 
@@ -565,6 +612,7 @@ __all__ = [
     "Between",
     "SensorCalibration",
     "MarkerCalibration",
+    "TagCalibration",
     "RangeBearing",
     "RangeBearingFourVariable",
     "Marginal",

@@ -21,7 +21,7 @@ import json
 import math
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,8 @@ from swarmcal.lie import SE3, SO3
 
 FORMAT = "swarmcal-dataset"
 VERSION = 1
+#: version 2 adds the optional files of more sensors (landmarks, tags and the catalogue's sensors)
+VERSIONS = (1, 2)
 QUATERNION_TOLERANCE = 1e-3
 ROBOT_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
@@ -54,6 +56,9 @@ class GroundTruth:
     T_BS: np.ndarray
     t_BM: np.ndarray
     outliers: np.ndarray | None = None
+    #: version 2: the tags' calibration ``(A, 4)`` [t_BA (3,), range offset (m)] in the order of
+    #: :attr:`Dataset.tags` (``groundtruth/tags.csv``), None when absent
+    tags: np.ndarray | None = None
 
 
 @dataclass
@@ -78,6 +83,42 @@ class Estimate:
     pose_cov: np.ndarray | None = None
     bs_cov: np.ndarray | None = None
     bm_cov: np.ndarray | None = None
+    #: version 2: the tags' calibration ``(A, 4)`` [t_BA, range offset (m)] (``tags.csv``) and its
+    #: marginal sigmas ``(A, 4)``, in the order of :attr:`Dataset.tags`
+    tags: np.ndarray | None = None
+    tag_sigma: np.ndarray | None = None
+
+
+@dataclass
+class Landmarks:
+    """Surveyed or guessed points of the world (``landmarks.csv``): ``ids`` (L,), ``position (L, 3)``
+    m, ``sigma (L,)`` m per axis (the prior's)."""
+
+    ids: list[str]
+    position: np.ndarray
+    sigma: np.ndarray
+
+
+@dataclass
+class Tags:
+    """Point sensors on the robots (``tags.csv``, UWB antennas): ``robot (A,)`` robot index, ``ids``
+    (A,), the prior of their lever arm ``position (A, 3)`` (t_BA, m) with ``sigma (A,)`` per axis, and
+    of their constant range offset (antenna delay), mean 0 with ``offset_sigma (A,)`` (the optional
+    column ``sigma_offset``; 0: not estimated)."""
+
+    robot: np.ndarray
+    ids: list[str]
+    position: np.ndarray
+    sigma: np.ndarray
+    offset_sigma: np.ndarray
+
+    def slots(self, robots: int) -> np.ndarray:
+        """``(A,)`` each tag's index among its robot's tags (the order of the file)."""
+        slot = np.zeros(len(self.ids), dtype=np.int64)
+        for i in range(robots):
+            mine = np.flatnonzero(self.robot == i)
+            slot[mine] = np.arange(len(mine))
+        return slot
 
 
 @dataclass
@@ -110,6 +151,16 @@ class Dataset:
     meas_z: np.ndarray
     meas_sigma: np.ndarray
     groundtruth: GroundTruth | None = None
+    landmarks: Landmarks | None = None
+    tags: Tags | None = None
+    #: version 2: the observations of the catalogue's other sensors, by sensor name
+    #: (:class:`swarmcal.sensors.Observations`)
+    observations: dict = field(default_factory=dict)
+
+    @property
+    def version(self) -> int:
+        """The format version the dataset needs: 2 when it has any file of version 2."""
+        return 2 if self.landmarks is not None or self.tags is not None or self.observations else 1
 
     def initial_guess(self) -> Estimate:
         """The spec's initial guess: T_WB(0) = prior, T_WB(t) = T_WB(t-1) odometry(t), factory calibration."""
@@ -123,7 +174,7 @@ class Dataset:
 # ------------------------------------------------------------------------ schemas
 # A schema maps column name -> kind, in the spec's column order.
 
-ROBOT, STEP, NUMBER, SIGMA = "robot", "step", "number", "sigma"
+ROBOT, STEP, NUMBER, SIGMA, TEXT = "robot", "step", "number", "sigma", "text"
 
 
 def _pose_columns(prefix: str = "") -> dict[str, str]:
@@ -249,6 +300,8 @@ def _convert(table: _Table, name: str, kind: str, values: list[str]) -> np.ndarr
         out = np.array([min(max(_parse(int, v, lo - 1), lo - 1), hi + 1) for v in values], dtype=np.int64)
         bad = np.flatnonzero((out < lo) | (out > hi))
         expected = f"an integer step in {lo}..{hi}"
+    elif kind == TEXT:
+        return np.array(values, dtype=object)
     else:
         out = np.array([_parse(float, v, math.nan) for v in values], dtype=float)
         ok = np.isfinite(out) & ((out > 0) if kind == SIGMA else True)
@@ -398,8 +451,8 @@ def _read_meta(root: Path) -> dict:
             raise fail(f"missing key '{key}'")
     if meta["format"] != FORMAT:
         raise fail(f"unknown format {meta['format']!r}, expected '{FORMAT}'")
-    if type(meta["version"]) is not int or meta["version"] != VERSION:
-        raise fail(f"unsupported version {meta['version']!r}, expected {VERSION}")
+    if type(meta["version"]) is not int or meta["version"] not in VERSIONS:
+        raise fail(f"unsupported version {meta['version']!r}, expected one of {', '.join(map(str, VERSIONS))}")
     if meta.get("dim", 3) != 3:
         raise fail(f"unsupported dim {meta['dim']!r}, expected 3")
     robots = meta["robots"]
@@ -428,6 +481,135 @@ def _by_event(table: _Table) -> np.ndarray:
     return np.argsort(_keys(table, ["t", "observer", "target"])[0], kind="stable")
 
 
+LANDMARKS = {"id": TEXT, "x": NUMBER, "y": NUMBER, "z": NUMBER, "sigma_t": SIGMA}
+TAGS = {"robot": ROBOT, "tag": TEXT, "x": NUMBER, "y": NUMBER, "z": NUMBER, "sigma_t": SIGMA}
+#: beyond the spec's tags.csv: the prior std of the tag's range offset (absent or 0: not estimated)
+TAG_OFFSET = {"sigma_offset": NUMBER}
+GROUNDTRUTH_TAGS = {"robot": ROBOT, "tag": TEXT, "x": NUMBER, "y": NUMBER, "z": NUMBER}
+#: beyond the spec's groundtruth/tags.csv and an estimate's tags.csv: the range offset (m), its sigma
+TAG_OFFSET_VALUE = {"offset": NUMBER}
+TAG_SIGMA = _sigma_columns(("sigma_x", "sigma_y", "sigma_z"))
+TAG_OFFSET_SIGMA = {"sigma_offset": SIGMA}
+
+
+@dataclass
+class Context:
+    """What a sensor's rows refer to (:meth:`swarmcal.sensors.Sensor.parse`): the dataset's robots,
+    tags and landmarks."""
+
+    robots: list[str]
+    tags: Tags | None
+    landmarks: Landmarks | None
+
+    def tag_slots(self, table: "_Table", robot: np.ndarray, column: str, empty: np.ndarray | None = None) -> np.ndarray:
+        """``(M,)`` the slot of tag ``table[column]`` among robot ``robot (M,)``'s tags; -1 where ``empty``
+        (rows whose tag must be empty, e.g. to a landmark)."""
+        slots = self.tags.slots(len(self.robots)) if self.tags is not None else np.zeros(0, dtype=np.int64)
+        known = {} if self.tags is None else {(int(r), t): int(k) for r, t, k in zip(self.tags.robot, self.tags.ids, slots)}
+        out = np.full(len(robot), -1, dtype=np.int64)
+        for row, (r, tag) in enumerate(zip(robot, table[column])):
+            if empty is not None and empty[row]:
+                if tag != "":
+                    raise table.error(row, f"column '{column}' is '{tag}', expected empty (the target is a landmark)")
+            elif (int(r), tag) in known:
+                out[row] = known[(int(r), tag)]
+            else:
+                raise table.error(row, f"column '{column}' is '{tag}', expected a tag of robot "
+                                       f"'{self.robots[r]}' listed in tags.csv")
+        return out
+
+    def targets(self, table: "_Table", column: str = "target") -> tuple[np.ndarray, np.ndarray]:
+        """``(robot (M,), landmark (M,))`` indices of ``table[column]``, a robot or a landmark id (-1 the other)."""
+        robots = {r: i for i, r in enumerate(self.robots)}
+        landmarks = {} if self.landmarks is None else {l: i for i, l in enumerate(self.landmarks.ids)}
+        values = table[column]
+        robot = np.array([robots.get(v, -1) for v in values], dtype=np.int64)
+        landmark = np.array([landmarks.get(v, -1) for v in values], dtype=np.int64)
+        bad = np.flatnonzero((robot < 0) & (landmark < 0))
+        if bad.size:
+            raise table.error(bad[0], f"column '{column}' is '{values[bad[0]]}', expected a robot id listed in "
+                                      f"meta.json or a landmark id listed in landmarks.csv")
+        return robot, landmark
+
+
+def unique_rows(table: "_Table", keys: Sequence[np.ndarray], what: str) -> None:
+    """Rejects two rows with the same ``keys`` (arrays ``(M,)`` each), naming both lines."""
+    seen: dict[tuple, int] = {}
+    for row, key in enumerate(zip(*keys)):
+        if key in seen:
+            raise table.error(row, f"duplicate row for {what} (first on line {table.lines[seen[key]]}), "
+                                   f"expected at most one")
+        seen[key] = row
+
+
+def _read_landmarks(root: Path, robots: list[str]) -> Landmarks | None:
+    table = _read_table(root, "landmarks.csv", LANDMARKS, robots, required=False)
+    if table is None:
+        return None
+    ids = list(table["id"])
+    for row, lid in enumerate(ids):
+        if not ROBOT_ID.fullmatch(lid):
+            raise table.error(row, f"column 'id' is '{lid}', expected an id matching [A-Za-z0-9_.-]+")
+        if lid in robots:
+            raise table.error(row, f"column 'id' is '{lid}', a robot id; expected an id distinct from the robots'")
+    unique_rows(table, [table["id"]], "this landmark id")
+    return Landmarks(ids, table.stack(("x", "y", "z")), table["sigma_t"])
+
+
+def _read_tags(root: Path, name: str, robots: list[str], schema: dict, optional: Sequence[dict]) -> _Table | None:
+    table = _read_table(root, name, schema, robots, optional=optional, required=False)
+    if table is not None:
+        for row, tag in enumerate(table["tag"]):
+            if not ROBOT_ID.fullmatch(tag):
+                raise table.error(row, f"column 'tag' is '{tag}', expected an id matching [A-Za-z0-9_.-]+")
+        unique_rows(table, [table["robot"], table["tag"]], "this robot and tag")
+    return table
+
+
+def _tags(table: _Table | None) -> Tags | None:
+    if table is None:
+        return None
+    offset = table["sigma_offset"] if "sigma_offset" in table else np.zeros(len(table.lines))
+    bad = np.flatnonzero(offset < 0)
+    if bad.size:
+        raise table.error(bad[0], f"column 'sigma_offset' is '{offset[bad[0]]}', expected a number >= 0 "
+                                  f"(0: the offset is not estimated)")
+    return Tags(table["robot"], list(table["tag"]), table.stack(("x", "y", "z")), table["sigma_t"], offset)
+
+
+def _tag_values(table: _Table, tags: Tags | None, robots: list[str]) -> np.ndarray:
+    """``(A, 4)`` [x, y, z, offset] of ``table``'s rows (ground truth or estimate) in ``tags``' order."""
+    where = {} if tags is None else {(int(r), t): k for k, (r, t) in enumerate(zip(tags.robot, tags.ids))}
+    out = np.full((len(where), 4), np.nan)
+    out[:, 3] = 0.0
+    for row, key in enumerate(zip(table["robot"], table["tag"])):
+        if (int(key[0]), key[1]) not in where:
+            raise table.error(row, f"tag '{key[1]}' of robot '{robots[key[0]]}' is not in the dataset's tags.csv")
+        k = where[(int(key[0]), key[1])]
+        out[k, :3] = [table[c][row] for c in ("x", "y", "z")]
+        if "offset" in table:
+            out[k, 3] = table["offset"][row]
+    if np.isnan(out).any():
+        missing = int(np.flatnonzero(np.isnan(out).any(1))[0])
+        raise table.error(None, f"missing row for tag '{tags.ids[missing]}' of robot '{robots[tags.robot[missing]]}'")
+    return out
+
+
+def _read_observations(root: Path, ctx: Context, steps: int) -> dict:
+    """Every catalogue sensor's file present in ``root`` (range-bearing's measurements.csv aside)."""
+    from swarmcal import sensors   # the catalogue builds on this module
+
+    out = {}
+    for name in sensors.names():
+        sensor = sensors.get(name)
+        if name == "range_bearing" or not hasattr(sensor, "columns"):
+            continue
+        table = _read_table(root, sensor.file, sensor.columns, ctx.robots, steps=(0, steps), required=False)
+        if table is not None:
+            out[name] = sensor.parse(table, ctx)
+    return out
+
+
 def read_dataset(path: str | Path) -> Dataset:
     """Read and validate a dataset directory (``groundtruth/`` optional)."""
     root = Path(path)
@@ -438,7 +620,15 @@ def read_dataset(path: str | Path) -> Dataset:
     prior = _read_table(root, "prior.csv", PRIOR, robots)
     calib = _read_table(root, "calibration_prior.csv", CALIBRATION_PRIOR, robots)
     odom = _read_table(root, "odometry.csv", ODOMETRY, robots, steps=(1, T))
-    meas = _read_table(root, "measurements.csv", MEASUREMENTS, robots, steps=(0, T))
+    version = meta["version"]
+    meas = _read_table(root, "measurements.csv", MEASUREMENTS, robots, steps=(0, T), required=version == 1)
+    if meas is None:   # version 2 without range-bearing
+        meas = _Table(root / "measurements.csv", robots, (0, T))
+        meas.columns = {c: np.zeros(0, dtype=int if k in (ROBOT, STEP) else float) for c, k in MEASUREMENTS.items()}
+        meas.kinds = dict(MEASUREMENTS)
+    landmarks, tags = (_read_landmarks(root, robots), _tags(_read_tags(root, "tags.csv", robots, TAGS, [TAG_OFFSET]))) \
+        if version == 2 else (None, None)
+    observations = _read_observations(root, Context(robots, tags, landmarks), T) if version == 2 else {}
     p_rows, c_rows, o_rows, m_rows = _by_robot(prior), _by_robot(calib), _by_robot(odom), _by_event(meas)
     return Dataset(
         robots=robots,
@@ -457,11 +647,14 @@ def read_dataset(path: str | Path) -> Dataset:
         meas_target=meas["target"][m_rows],
         meas_z=meas.stack(("range", "azimuth", "elevation"))[m_rows],
         meas_sigma=meas.stack(("sigma_range", "sigma_azimuth", "sigma_elevation"))[m_rows],
-        groundtruth=_read_groundtruth(root / "groundtruth", robots, T),
+        groundtruth=_read_groundtruth(root / "groundtruth", robots, T, tags),
+        landmarks=landmarks,
+        tags=tags,
+        observations=observations,
     )
 
 
-def _read_groundtruth(root: Path, robots: list[str], T: int) -> GroundTruth | None:
+def _read_groundtruth(root: Path, robots: list[str], T: int, tags: Tags | None = None) -> GroundTruth | None:
     if not root.is_dir():
         return None
     poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, T))
@@ -473,7 +666,13 @@ def _read_groundtruth(root: Path, robots: list[str], T: int) -> GroundTruth | No
         T_BS=_poses(calib, "bs_")[c_rows],
         t_BM=calib.stack(_MARKER)[c_rows],
         outliers=None if out is None else np.stack([out["t"], out["observer"], out["target"]], -1)[_by_event(out)],
+        tags=_ground_truth_tags(root, robots, tags),
     )
+
+
+def _ground_truth_tags(root: Path, robots: list[str], tags: Tags | None) -> np.ndarray | None:
+    table = _read_tags(root, "tags.csv", robots, GROUNDTRUTH_TAGS, [TAG_OFFSET_VALUE])
+    return None if table is None else _tag_values(table, tags, robots)
 
 
 def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
@@ -484,6 +683,7 @@ def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
     poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, dataset.steps), optional=[POSE_SIGMA])
     calib = _read_table(root, "calibration.csv", CALIBRATION, robots, optional=[BS_SIGMA, BM_SIGMA])
     p_rows, c_rows = _by_robot(poses), _by_robot(calib)
+    tags = _read_tags(root, "tags.csv", robots, {**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, [TAG_SIGMA, TAG_OFFSET_SIGMA])
     est = Estimate(
         robots=robots,
         poses=_shaped(p_rows, _poses(poses), N),
@@ -492,6 +692,7 @@ def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
         pose_sigma=_shaped(p_rows, poses.stack(POSE_SIGMA), N) if "sigma_x" in poses else None,
         bs_sigma=calib.stack(BS_SIGMA)[c_rows] if "bs_sigma_x" in calib else None,
         bm_sigma=calib.stack(BM_SIGMA)[c_rows] if "bm_sigma_x" in calib else None,
+        tags=None if tags is None else _tag_values(tags, dataset.tags, robots),
     )
     _read_covariance(root, est, dataset.steps)
     return est
@@ -626,6 +827,8 @@ def _format(kind: str, values: np.ndarray, robots: Sequence[str]) -> list[str]:
         return [robots[i] for i in values]
     if kind == STEP:
         return [str(int(v)) for v in values]
+    if kind == TEXT:
+        return [str(v) for v in values]
     return [repr(float(v)) for v in values]
 
 
@@ -680,7 +883,7 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
     N, T, robots = len(ds.robots), ds.steps, ds.robots
-    meta = {"format": FORMAT, "version": VERSION, "dim": 3, "robots": list(robots), "steps": T,
+    meta = {"format": FORMAT, "version": ds.version, "dim": 3, "robots": list(robots), "steps": T,
             "description": ds.description}
     (root / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
 
@@ -697,6 +900,22 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
             **_columns(("range", "azimuth", "elevation"), ds.meas_z),
             **_columns(("sigma_range", "sigma_azimuth", "sigma_elevation"), ds.meas_sigma)}),
     }
+    if ds.version == 2 and not len(ds.meas_t):
+        tables["measurements.csv"] = (MEASUREMENTS, None)   # optional in version 2
+    lm, tags = ds.landmarks, ds.tags
+    tables["landmarks.csv"] = (LANDMARKS, None if lm is None else {
+        "id": lm.ids, **_columns(("x", "y", "z"), lm.position), "sigma_t": lm.sigma})
+    tables["tags.csv"] = ({**TAGS, **TAG_OFFSET}, None if tags is None else {
+        "robot": tags.robot, "tag": tags.ids, **_columns(("x", "y", "z"), tags.position), "sigma_t": tags.sigma,
+        "sigma_offset": tags.offset_sigma})
+    from swarmcal import sensors   # the catalogue builds on this module
+
+    ctx = Context(list(robots), tags, lm)
+    for name in sensors.names():
+        sensor = sensors.get(name)
+        if name != "range_bearing" and hasattr(sensor, "columns"):
+            obs = ds.observations.get(name)
+            tables[sensor.file] = (sensor.columns, None if obs is None else sensor.values(obs, ctx))
     for name, (schema, values) in tables.items():
         _write_table(root, name, schema, values, robots, compress)
 
@@ -709,6 +928,8 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
         "calibration.csv": (CALIBRATION, None if gt is None else _calibration_values(gt.T_BS, gt.t_BM)),
         "outliers.csv": (OUTLIERS, None if gt is None or gt.outliers is None
                          else _columns(("t", "observer", "target"), np.asarray(gt.outliers, dtype=int))),
+        "tags.csv": ({**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, None if gt is None or gt.tags is None else
+                     {"robot": tags.robot, "tag": tags.ids, **_columns(("x", "y", "z", "offset"), gt.tags)}),
     }
     for name, (schema, values) in gt_tables.items():
         _write_table(gt_root, name, schema, values, robots, compress)
@@ -716,9 +937,23 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
         gt_root.rmdir()  # a stale, now empty groundtruth/ would read as an incomplete one
 
 
-def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = None) -> None:
+def _write_tags(root: Path, est: Estimate, tags: Tags | None) -> None:
+    """``tags.csv`` of an estimate: each tag's lever arm, range offset and, when known, their sigmas."""
+    schema, values = {**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, None
+    if est.tags is not None:
+        if tags is None:
+            raise ValueError("an estimate with tags needs the dataset's tags to name them")
+        values = {"robot": tags.robot, "tag": tags.ids, **_columns(("x", "y", "z", "offset"), est.tags)}
+        if est.tag_sigma is not None:
+            schema |= {**TAG_SIGMA, **TAG_OFFSET_SIGMA}
+            values |= _columns((*TAG_SIGMA, "sigma_offset"), np.maximum(est.tag_sigma, 1e-300))
+    _write_table(root, "tags.csv", schema, values, est.robots)
+
+
+def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = None, tags: Tags | None = None) -> None:
     """Write ``est`` as an estimate directory; optional sigma columns when present, covariance.csv when it has
-    full covariances (the sigma columns are then their diagonals' square roots), ``solver_stats`` -> solver.json."""
+    full covariances (the sigma columns are then their diagonals' square roots), ``solver_stats`` -> solver.json;
+    ``tags.csv`` when it has tags (``tags``: the dataset's, which name them)."""
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
     N, steps = est.poses.shape[:2]
@@ -734,6 +969,7 @@ def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = 
             calib_values.update(_columns(schema, sigma))
     _write_table(root, "poses.csv", pose_schema, pose_values, est.robots)
     _write_table(root, "calibration.csv", calib_schema, calib_values, est.robots)
+    _write_tags(root, est, tags)
     _write_covariance(root, est)
     stats = root / "solver.json"
     if solver_stats is None:

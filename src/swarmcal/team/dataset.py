@@ -18,7 +18,9 @@ from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
 from swarmcal.marginals import team_covariance
 from swarmcal.team.config import Formulation, SolverConfig
-from swarmcal.team.graph import TeamGraph, edge_id, pose_sigma
+from swarmcal import sensors
+from swarmcal.sensors import Observations
+from swarmcal.team.graph import TeamGraph, pose_sigma, tag_priors
 from swarmcal.team.solve import Run, run
 
 
@@ -31,9 +33,26 @@ class Team(TeamGraph):
         ds = self.ds = dataset
         N = len(ds.robots)
         prior = (ds.T_BS, pose_sigma(SE3, ds.bs_sigma), ds.t_BM, np.repeat(ds.bm_sigma[:, None], 3, axis=1))
+        self.observations = dict(ds.observations)
+        if len(ds.meas_t) or not self.observations:
+            self.observations["range_bearing"] = Observations(ds.meas_t, ds.meas_observer, ds.meas_target, ds.meas_z,
+                                                              ds.meas_sigma)
+        if self.observations.keys() - {"range_bearing"} and formulation != "restructured":
+            raise ValueError(f"the sensors {', '.join(sorted(self.observations))} are solved in the restructured "
+                             f"formulation only")
+        catalogue = [sensors.get(name) for name in self.observations]
+        L = 0 if ds.landmarks is None else len(ds.landmarks.ids)
         super().__init__(SE3, N, config, ds.T_BS, ds.t_BM, prior, owners=owners, local=local,
-                         formulation=formulation)
-        self._meas_bounds = np.searchsorted(ds.meas_t, np.arange(ds.steps + 2))
+                         formulation=formulation, landmarks=L, tags=tag_priors(ds.tags, N, 3),
+                         sensors=[s for s in catalogue if s.name != "range_bearing"])
+        self._catalogue = catalogue
+        self._bounds = {name: obs.step_bounds(ds.steps + 1) for name, obs in self.observations.items()}
+        if L:   # each robot holds its own copy of every landmark (an anchor), with the landmark's prior
+            lm = ds.landmarks
+            m = self.mine
+            self.lm = np.full((N, L), -1)
+            self.lm[m] = self.add_landmarks(np.tile(lm.position, (len(m), 1)), np.repeat(m, L),
+                                            np.repeat(np.tile(lm.sigma, len(m))[:, None], 3, axis=1)).reshape(-1, L)
 
     def add_step(self, t: int) -> None:
         """Add step ``t``: new variables by dead reckoning and the current calibration, then factors."""
@@ -45,9 +64,17 @@ class Team(TeamGraph):
             self.add_poses(t, SE3.compose(self.T_WB(t - 1), ds.odometry[m, t - 1]))
             self.add_odometry(t, ds.odometry[m, t - 1], pose_sigma(SE3, ds.odometry_sigma[m, t - 1]))
         self.comm.positions = self._positions(t)
-        rows = slice(self._meas_bounds[t], self._meas_bounds[t + 1])
-        obs, tgt = ds.meas_observer[rows], ds.meas_target[rows]
-        self.add_range_bearing(t, obs, tgt, ds.meas_z[rows], ds.meas_sigma[rows], edge_id(t, obs, tgt))
+        for sensor in self._catalogue:
+            bounds = self._bounds[sensor.name]
+            sensor.add(self, t, self.observations[sensor.name].at(slice(bounds[t], bounds[t + 1])))
+
+    def tag_values(self) -> np.ndarray | None:
+        """``(A, 4)`` the dataset's tags' current calibration [t_BA, offset] (all robots local), None without tags."""
+        tags = self.ds.tags
+        if tags is None or not self.local.all():
+            return None
+        idx = self.ba[tags.robot, tags.slots(self.N)]
+        return self.graph.stores["t_BA"].values[idx].copy()
 
     def _positions(self, t: int) -> np.ndarray:
         """Robot positions ``(N, 3)`` for the radio range: the truth where known, else the estimate."""
@@ -64,7 +91,7 @@ class Team(TeamGraph):
         for t in range(done, ds.steps + 1):
             poses[:, t] = SE3.compose(poses[:, t - 1], ds.odometry[m, t - 1])
         T_BS, t_BM = self.calibration()
-        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM)
+        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self.tag_values())
         if with_sigma and done == ds.steps + 1:
             cov = self.graph.stores["T_WB"].covariance()[self.wb[m, :done]]
             add_sigmas(est, cov, self, self.config.calibrate)
@@ -74,7 +101,7 @@ class Team(TeamGraph):
         """The estimate of a solve ``result`` (:func:`~swarmcal.team.solve.run`) for ``output``."""
         T_BS, t_BM = self.calibration()
         est = Estimate(robots=[self.ds.robots[i] for i in self.mine], poses=result.poses(output).copy(),
-                       T_BS=T_BS, t_BM=t_BM)
+                       T_BS=T_BS, t_BM=t_BM, tags=self.tag_values())
         self.covariance_cost = team_covariance(est, self, result.covariance(output), self.config.covariance,
                                                self.config.seed, output, result.marginals)
         return est

@@ -25,6 +25,9 @@ neighbours' priors. Index tables follow the store compaction.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from swarmcal import factors
@@ -32,6 +35,9 @@ from swarmcal.gbp import FactorGraph, JointMarginal
 from swarmcal.lie import SE2, SE3, Group, Rn
 from swarmcal.team.comm import CommunicationModel
 from swarmcal.team.config import Formulation, SolverConfig
+
+if TYPE_CHECKING:
+    from swarmcal.sensors import Sensor
 
 #: The point dimension of each pose group.
 POINT_DIM = {SE2: 2, SE3: 3}
@@ -41,6 +47,27 @@ def pose_sigma(group: Group, sig: np.ndarray) -> np.ndarray:
     """``(..., 2) [sigma_t, sigma_r]`` -> residual sigmas ``(..., tangent_dim)`` of ``group``."""
     d = POINT_DIM[group]
     return np.repeat(np.asarray(sig, dtype=float), [d, group.tangent_dim - d], axis=-1)
+
+
+#: Prior std (m) of a tag's range offset that is not estimated: it stays at 0.
+OFFSET_HELD = 1e-4
+#: Prior std (m) of the lever arms of padding tags (a robot with fewer tags than another).
+PADDING_STD = 1.0
+
+
+def tag_priors(tags, robots: int, d: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The team graph's ``tags`` argument from :class:`~swarmcal.io.Tags` (None: no tags): the prior
+    mean ``(N, A, d+1)`` [t_BA, offset 0] and sigma of ``A`` tag slots per robot, ``A`` the most tags
+    a robot has; the slots of robots with fewer are padding that no factor measures."""
+    if tags is None:
+        return None
+    slot = tags.slots(robots)
+    A = int(slot.max(initial=-1)) + 1
+    mean, sigma = np.zeros((robots, A, d + 1)), np.full((robots, A, d + 1), PADDING_STD)
+    mean[tags.robot, slot, :d] = tags.position[:, :d]
+    sigma[tags.robot, slot, :d] = tags.sigma[:, None]
+    sigma[tags.robot, slot, d] = np.where(tags.offset_sigma > 0, tags.offset_sigma, OFFSET_HELD)
+    return mean, sigma
 
 
 def edge_id(t: np.ndarray | int, observer: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -69,7 +96,8 @@ class TeamGraph:
                  calibration_prior: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
                  owners: np.ndarray | None = None, local: np.ndarray | None = None,
                  odometry_calibration: tuple[np.ndarray, np.ndarray] | None = None,
-                 landmarks: int = 0, formulation: Formulation = "restructured") -> None:
+                 landmarks: int = 0, formulation: Formulation = "restructured",
+                 tags: tuple[np.ndarray, np.ndarray] | None = None, sensors: Sequence[Sensor] = ()) -> None:
         """``T_BS0 (N, *G)``, ``t_BM0 (N, d)``: initial calibration; ``calibration_prior``: ``(T_BS mean,
         sigma (N, dof), t_BM mean, sigma (N, d))`` (priors only with ``config.calibrate``);
         ``owners (N,)``: the process owning robot ``i``'s sub-graph (default: itself; zeros: one
@@ -78,10 +106,14 @@ class TeamGraph:
         odometry calibration with :class:`~swarmcal.factors.CalibratedBetween` odometry;
         ``landmarks``: number of landmark variables there may be; ``formulation``: "restructured" or
         "four_variable" (Fig. 4 left, range-bearing on ``T_WB``, ``T_BS``, ``T_WB``, ``t_BM``, no
-        ``T_WS`` / ``t_WM``: what the centralised baselines solve; no window)."""
+        ``T_WS`` / ``t_WM``: what the centralised baselines solve; no window); ``tags``: ``(a_B prior
+        mean (N, A, d+1), sigma (N, A, d+1))`` of ``A`` tags per robot (lever arm and range offset,
+        :class:`~swarmcal.factors.TagCalibration`); ``sensors``: the catalogue's sensors whose factor
+        batches the graph holds (:mod:`swarmcal.sensors`) beside range-bearing's own."""
         if group not in POINT_DIM:
             raise ValueError(f"the team's pose group must be SE2 or SE3, not {group!r}")
         self.group, self.config, self.formulation = group, config, formulation
+        self.T_BS0 = np.asarray(T_BS0)
         d = self.d = POINT_DIM[group]
         N = self.N = robots
         self.robot = np.arange(N) if owners is None else np.asarray(owners, dtype=np.int64)
@@ -114,7 +146,17 @@ class TeamGraph:
         g.add_batch("sensor_prior", factors.Prior(group), ["T_BS"])
         g.add_batch("marker_prior", factors.Prior(P), ["t_BM"])
         g.add_batch("landmark_prior", factors.Prior(P), ["landmark"])
+        self.A = 0 if tags is None else np.shape(tags[0])[1]
+        if self.A:
+            g.add_store("t_BA", Rn(d + 1))
+            g.add_store("t_WA", Rn(d + 1))
+            g.add_batch("tag_calibration", factors.TagCalibration(d), ["t_WA", "T_WB", "t_BA"])
+            g.add_batch("tag_prior", factors.Prior(Rn(d + 1)), ["t_BA"])
+        self.sensors = tuple(sensors)
+        for sensor in self.sensors:
+            sensor.declare(self)
         kept = ["T_WB", "T_BS", "t_BM"] + (["odometry_calibration"] if self.calibrated_odometry else [])
+        kept += ["t_BA"] * self.A
         g.add_batch("marginal", factors.Marginal(tuple(g.stores[k].group for k in kept)), kept)
         s, m, r = g.stores, self.mine, self.robot[self.mine]
         fixed = not config.calibrate
@@ -129,8 +171,14 @@ class TeamGraph:
             c0, c_sigma = odometry_calibration
             self.oc[m] = s["odometry_calibration"].add(np.asarray(c0)[m], owner=r)
             g.add_factors("odometry_calibration_prior", [self.oc[m]], np.zeros((len(m), 2)), c_sigma, r)
+        self.ba = np.full((N, self.A), -1)
+        if self.A:
+            a0, a_sigma = (np.asarray(a, dtype=float)[m] for a in tags)
+            self.ba[m] = s["t_BA"].add(a0.reshape(-1, d + 1), owner=np.repeat(r, self.A)).reshape(-1, self.A)
+            g.add_factors("tag_prior", [self.ba[m].ravel()], a0.reshape(-1, d + 1), a_sigma.reshape(-1, d + 1),
+                          np.repeat(r, self.A))
         self.lm = np.full(landmarks, -1)
-        self._tables = np.full((3, N, 16), -1)   # wb, ws, wm with room to grow
+        self._tables = np.full((3 + self.A, N, 16), -1)   # wb, ws, wm, wa per tag with room to grow
         self.comm = CommunicationModel(config.comm_failure, config.comm_range, np.random.default_rng(config.seed + 1))
         self.steps_added = 0
         self.oldest = 0
@@ -157,11 +205,24 @@ class TeamGraph:
     def wm(self) -> np.ndarray:
         return self._tables[2, :, : self.steps_added]
 
+    @property
+    def wa(self) -> np.ndarray:
+        """``(N, A, steps_added)`` store indices of the tags' world points ``a_W(k)`` (a view)."""
+        return self._tables[3:, :, : self.steps_added].transpose(1, 0, 2)
+
+    def static(self) -> list[tuple[str, np.ndarray]]:
+        """The local robots' static variables, per slot of the window's marginal factor after the pose:
+        ``(store name, indices (n_local,))``."""
+        m = self.mine
+        slots = [("T_BS", self.bs[m]), ("t_BM", self.bm[m])]
+        slots += [("odometry_calibration", self.oc[m])] if self.calibrated_odometry else []
+        return slots + [("t_BA", self.ba[m, j]) for j in range(self.A)]
+
     def add_poses(self, k: int, T_WB: np.ndarray) -> None:
         """New variables of step ``k`` for the local robots at ``T_WB (n_local, *G)``, with their
         calibration factors (restructured formulation)."""
         if k >= self._tables.shape[2]:
-            grow = np.full((3, self.N, max(k + 1, 2 * self._tables.shape[2]) - self._tables.shape[2]), -1)
+            grow = np.full((len(self._tables), self.N, max(k + 1, 2 * self._tables.shape[2]) - self._tables.shape[2]), -1)
             self._tables = np.concatenate([self._tables, grow], axis=2)
         self.steps_added = max(self.steps_added, k + 1)
         g, s, m = self.graph, self.graph.stores, self.mine
@@ -173,6 +234,11 @@ class TeamGraph:
             c = self.config.calib_sigma
             g.add_factors("sensor_calibration", [self.ws[m, k], self.wb[m, k], self.bs[m]], None, c, r)
             g.add_factors("marker_calibration", [self.wm[m, k], self.wb[m, k], self.bm[m]], None, c, r)
+        for j in range(self.A):
+            a_B = s["t_BA"].values[self.ba[m, j]]
+            a_W = np.concatenate([self.group.act(T_WB, a_B[:, :self.d]), a_B[:, self.d:]], axis=1)
+            self._tables[3 + j, m, k] = s["t_WA"].add(a_W, owner=r)
+            g.add_factors("tag_calibration", [self._tables[3 + j, m, k], self.wb[m, k], self.ba[m, j]], None, c, r)
 
     def add_prior(self, k: int, mean: np.ndarray, sigma: np.ndarray) -> None:
         """A pose prior on the local robots' ``T_WB(k)``: ``mean (n_local, *G)``, ``sigma (n_local, dof)``."""
@@ -230,6 +296,49 @@ class TeamGraph:
             self.graph.add_factors("landmark_range_bearing", [self.ws[o, k], landmark[mine]], z[mine],
                                    np.broadcast_to(sigma, z.shape)[mine], self.robot[o])
 
+    def tag_points(self, k: int, robot: np.ndarray, tag: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
+        """Store indices ``(M,)`` of the world points ``a_W(k)`` of tags ``tag (M,)`` of robots ``robot (M,)``;
+        another robot's is mirrored, first placed at ``guess (M, d+1)`` (as :meth:`add_range_bearing`
+        mirrors markers)."""
+        row = 3 + np.asarray(tag)
+
+        def put(rows: np.ndarray, idx: np.ndarray) -> None:
+            self._tables[row[rows], robot[rows], k] = idx
+
+        return self._crossing(self._tables[row, robot, k], row * self.N + robot, "t_WA", robot, guess, put)
+
+    def markers(self, k: int, observer: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Store indices ``(M,)`` of the targets' ``t_WM(k)``; another robot's is mirrored, first placed at
+        the observer's sensor."""
+
+        def put(rows: np.ndarray, idx: np.ndarray) -> None:
+            self._tables[2, target[rows], k] = idx
+
+        guess = self.group.translation(self.graph.stores["T_WS"].values[self.ws[observer, k]])
+        return self._crossing(self.wm[target, k], target, "t_WM", target, guess, put)
+
+    def _crossing(self, idx: np.ndarray, key: np.ndarray, store: str, robot: np.ndarray, guess: np.ndarray | None,
+                  put) -> np.ndarray:
+        """``idx (M,)`` with its missing entries (-1: another robot's variable not seen yet) created as
+        mirrors in ``store`` owned by ``robot (M,)`` at ``guess (M, ...)``, one per distinct ``key (M,)``,
+        and recorded by ``put(rows, indices)``."""
+        idx = np.array(idx)
+        new = np.flatnonzero(idx < 0)
+        if new.size:
+            if self.local[robot[new]].any():
+                raise ValueError(f"a local robot's {store} of this step is missing")
+            _, first, inverse = np.unique(key[new], return_index=True, return_inverse=True)
+            rows = new[first]
+            created = self.graph.stores[store].add(np.asarray(guess)[rows], owner=self.robot[robot[rows]], remote=True)
+            put(rows, created)
+            idx[new] = created[inverse]
+        return idx
+
+    def landmark_of(self, observer: np.ndarray, landmark: np.ndarray) -> np.ndarray:
+        """Store indices ``(M,)`` of landmarks ``landmark (M,)`` as observer ``observer (M,)`` holds them
+        (per-robot anchors ``lm (N, L)``, or shared ``lm (L,)``)."""
+        return self.lm[observer, landmark] if self.lm.ndim == 2 else self.lm[landmark]
+
     # -- the window -----------------------------------------------------------------------
     def marginalise_step(self, k: int, lanes: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Eliminate the variables of step ``k`` (every robot's, mirrors included) and remap the index
@@ -237,17 +346,19 @@ class TeamGraph:
         ``lanes``: Perturb-and-MAP's lane steps to carry (:class:`~swarmcal.gbp.JointMarginal`; joint
         marginalisation only)."""
         m = self.mine
-        removed = {"T_WB": self.wb[m, k], "T_WS": self.ws[m, k], "t_WM": self.wm[m, k]}
+        removed = [("T_WB", self.wb[m, k]), ("T_WS", self.ws[m, k]), ("t_WM", self.wm[m, k])]
+        removed += [("t_WA", self.wa[m, j, k]) for j in range(self.A)]
         joint = None
         if self.config.marginalisation == "joint":
-            kept = [self.wb[m, k + 1], self.bs[m], self.bm[m]] + ([self.oc[m]] if self.calibrated_odometry else [])
-            joint = JointMarginal("marginal", list(removed.items()), kept, self.robot[m], lanes=lanes,
-                                  links=self.comm.links)
+            kept = [self.wb[m, k + 1]] + [idx for _, idx in self.static()]
+            joint = JointMarginal("marginal", removed, kept, self.robot[m], lanes=lanes, links=self.comm.links)
         elif lanes is not None:
             raise ValueError("lanes are carried by joint marginalisation only")
-        mirrors = self.wm[~self.local, k]
-        variables = dict(removed, t_WM=np.concatenate([removed["t_WM"], mirrors[mirrors >= 0]]))
-        remap = self.graph.marginalise(variables, joint)
+        variables: dict[str, list[np.ndarray]] = {}
+        mirrors = [("t_WM", self.wm[~self.local, k])] + ([("t_WA", self.wa[~self.local, :, k].ravel())] if self.A else [])
+        for name, idx in removed + mirrors:
+            variables.setdefault(name, []).append(idx[idx >= 0])
+        remap = self.graph.marginalise({name: np.concatenate(idx) for name, idx in variables.items()}, joint)
         if joint is not None and self.config.keeps_conditionals:
             c = joint.conditional
             D = self.group.tangent_dim
@@ -255,16 +366,23 @@ class TeamGraph:
                                       c.covariance[:, :D, :D]))
             if c.offset_lanes is not None:
                 self.conditional_lanes[k] = c.offset_lanes[:, :D].copy()   # (not a view that keeps all of them)
-        self.wb[:, k] = self.ws[:, k] = self.wm[:, k] = -1
-        for i, name in enumerate(("T_WB", "T_WS", "t_WM")):
+        self._tables[:, :, k] = -1
+        for i, name in enumerate(self._table_stores()):
             table = self._tables[i]
             table[...] = np.where(table >= 0, remap[name][np.maximum(table, 0)], -1)
-        for name, attr in (("T_BS", "bs"), ("t_BM", "bm"), ("landmark", "lm"), ("odometry_calibration", "oc")):
+        for name, attr in self._STATIC_TABLES:
             table = getattr(self, attr)
             if name in remap:
                 setattr(self, attr, np.where(table >= 0, remap[name][np.maximum(table, 0)], -1))
         self.oldest = k + 1
         return remap
+
+    #: the static index tables and their stores
+    _STATIC_TABLES = (("T_BS", "bs"), ("t_BM", "bm"), ("landmark", "lm"), ("odometry_calibration", "oc"), ("t_BA", "ba"))
+
+    def _table_stores(self) -> list[str]:
+        """The store of each row of the per-step tables: ``T_WB``, ``T_WS``, ``t_WM``, then ``t_WA`` per tag."""
+        return ["T_WB", "T_WS", "t_WM"] + ["t_WA"] * self.A
 
     def smoothed(self) -> np.ndarray:
         """``T_WB`` of every step added ``(n_local, K, *G)``: the window's current values and, before
@@ -277,9 +395,7 @@ class TeamGraph:
         for k in range(self.oldest, self.steps_added):
             out[:, k] = s["T_WB"].values[self.wb[m, k]]
         groups = self.graph.batches["marginal"].factor.groups
-        static = [s["T_BS"].values[self.bs[m]], s["t_BM"].values[self.bm[m]]]
-        if self.calibrated_odometry:
-            static.append(s["odometry_calibration"].values[self.oc[m]])
+        static = [s[name].values[idx] for name, idx in self.static()]
         for k, x, kept, gain, offset, _ in reversed(self.conditionals):
             d = np.concatenate([g.minus(v, x0) for g, v, x0 in zip(groups, [out[:, k + 1]] + static, kept)], axis=1)
             out[:, k] = self.group.plus(x, offset + (gain @ d[..., None])[..., 0])
@@ -333,9 +449,7 @@ class TeamGraph:
     def separator(self) -> list[tuple[str, np.ndarray]]:
         """The variables of the window's oldest step that the conditionals condition on, per slot of the
         marginal factor ``(store name, indices (n_local,))``: its ``T_WB`` and the static variables."""
-        m = self.mine
-        slots = [("T_WB", self.wb[m, self.oldest]), ("T_BS", self.bs[m]), ("t_BM", self.bm[m])]
-        return slots + ([("odometry_calibration", self.oc[m])] if self.calibrated_odometry else [])
+        return [("T_WB", self.wb[self.mine, self.oldest])] + self.static()
 
     # -- solving --------------------------------------------------------------------------
     def iterate(self, n: int, most: int = 0, tol: float = 0.0, mask=None) -> int:
@@ -415,8 +529,8 @@ class TeamGraph:
     def state(self) -> tuple[dict[str, np.ndarray], dict]:
         """``(arrays, meta)`` of the team's tables, window and conditionals (the graph's own arrays
         are saved separately)."""
-        arrays = {"tables": self._tables[:, :, : self.steps_added], "bs": self.bs, "bm": self.bm, "oc": self.oc,
-                  "lm": self.lm}
+        arrays = {"tables": self._tables[:, :, : self.steps_added]}
+        arrays |= {attr: getattr(self, attr) for _, attr in self._STATIC_TABLES}
         if self.conditionals:
             k, x, kept, gain, offset, cov = zip(*self.conditionals)
             arrays |= {"cond_k": np.array(k, dtype=np.int64), "cond_x": np.stack(x), "cond_gain": np.stack(gain),
@@ -447,15 +561,15 @@ class TeamGraph:
                 raise bad(f"team table {name} is missing or misshapen")
             return a
 
-        tables = get("tables", (3, self.N, added), self._tables.dtype)
-        for j, store in enumerate(("T_WB", "T_WS", "t_WM")):
-            if len(tables[j]) and (tables[j].min(initial=-1) < -1 or tables[j].max(initial=-1) >= sizes[store]):
+        tables = get("tables", (len(self._tables), self.N, added), self._tables.dtype)
+        for j, store in enumerate(self._table_stores()):
+            if len(tables[j]) and (tables[j].min(initial=-1) < -1 or tables[j].max(initial=-1) >= sizes.get(store, 0)):
                 raise bad(f"team table of {store} refers to rows outside it")
         if (tables[0][self.mine, oldest:added] < 0).any():
             raise bad("a step in the window has no pose")
-        plan = [(self, "_tables", np.concatenate([tables, np.full((3, self.N, 16), -1)], axis=2)),
+        plan = [(self, "_tables", np.concatenate([tables, np.full((len(self._tables), self.N, 16), -1)], axis=2)),
                 (self, "steps_added", added), (self, "oldest", oldest)]
-        for name, store in (("bs", "T_BS"), ("bm", "t_BM"), ("oc", "odometry_calibration"), ("lm", "landmark")):
+        for store, name in self._STATIC_TABLES:
             a = get(name, getattr(self, name).shape, getattr(self, name).dtype)
             if len(a) and (a.min(initial=-1) < -1 or a.max(initial=-1) >= sizes.get(store, 0)):
                 raise bad(f"team table {name} refers to rows outside {store}")

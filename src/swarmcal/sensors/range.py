@@ -1,0 +1,151 @@
+"""Range between two antennas (UWB two-way ranging), or between an antenna and a landmark.
+
+Each antenna is a *tag* A of its robot with the calibration ``a_B = (t_BA, b)``: its lever arm in
+the base frame and a constant range offset (antenna delay, m), estimated online with a prior
+(:class:`~swarmcal.factors.TagCalibration` ties them to the tag's world point ``a_W(k)`` of each
+step). The factors, on the tags' world points:
+
+* :class:`Range` ``(a_W observer, a_W target)``: ``h = |t_WA_o - t_WA_g| + b_o + b_g``;
+* :class:`LandmarkRange` ``(a_W observer, landmark)``: ``h = |t_WA_o - t_WL| + b_o``.
+
+Only the target's ``a_W(k)`` crosses robot boundaries. Non-line-of-sight ranges are the outliers:
+the factors take the solver's robust kernel. A lever arm is observable only through the robot's
+rotation (a robot that never turns leaves it to its prior).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from swarmcal import io
+from swarmcal.factors import SINGULAR, Factor, _pose_group
+from swarmcal.lie import Group, Rn
+from swarmcal.sensors.base import Observations, Sensor, register
+
+
+def _distance(a: np.ndarray, b: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """``|a - b| (B,)`` and its derivative ``(B, n)`` w.r.t. ``a`` (that w.r.t. ``b`` is its negative); at
+    ``a = b``, where none exists, the derivative is 0."""
+    delta = a - b
+    rho = np.linalg.norm(delta, axis=-1)
+    return rho, (delta / np.maximum(rho, SINGULAR)[..., None] if jacobians else None)
+
+
+@dataclasses.dataclass(frozen=True)
+class Range(Factor):
+    """UWB range between two tags: slots ``(a_W, a_W)`` in R^(dim+1) (world point, offset); measurement
+    ``(B, 1)`` m; ``r = |t_o - t_g| + b_o + b_g - z``."""
+
+    dim: int
+
+    def __post_init__(self) -> None:
+        _pose_group(self.dim)
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return (Rn(self.dim + 1), Rn(self.dim + 1))
+
+    @property
+    def residual_dim(self) -> int:
+        return 1
+
+    @property
+    def measurement_shape(self) -> tuple[int, ...]:
+        return (1,)
+
+    def _evaluate(self, values, measurement, jacobians):
+        a, b = values
+        d = self.dim
+        rho, u = _distance(a[..., :d], b[..., :d], jacobians)
+        r = (rho + a[..., d] + b[..., d])[..., None] - measurement
+        if not jacobians:
+            return r, None
+        one = np.ones(rho.shape + (1,))
+        return r, [np.concatenate([u, one], -1)[..., None, :], np.concatenate([-u, one], -1)[..., None, :]]
+
+
+@dataclasses.dataclass(frozen=True)
+class LandmarkRange(Factor):
+    """UWB range from a tag to a landmark (an anchor): slots ``(a_W: R^(dim+1), t_WL: R^dim)``;
+    measurement ``(B, 1)`` m; ``r = |t_o - t_WL| + b_o - z``."""
+
+    dim: int
+
+    def __post_init__(self) -> None:
+        _pose_group(self.dim)
+
+    @property
+    def variable_groups(self) -> tuple[Group, ...]:
+        return (Rn(self.dim + 1), Rn(self.dim))
+
+    @property
+    def residual_dim(self) -> int:
+        return 1
+
+    @property
+    def measurement_shape(self) -> tuple[int, ...]:
+        return (1,)
+
+    def _evaluate(self, values, measurement, jacobians):
+        a, landmark = values
+        d = self.dim
+        rho, u = _distance(a[..., :d], landmark, jacobians)
+        r = (rho + a[..., d])[..., None] - measurement
+        if not jacobians:
+            return r, None
+        return r, [np.concatenate([u, np.ones(rho.shape + (1,))], -1)[..., None, :], -u[..., None, :]]
+
+
+@register
+class RangeSensor(Sensor):
+    """UWB ranges between tags (``ranges.csv``)."""
+
+    name = "range"
+    file = "ranges.csv"
+    uses_tags = True
+    columns = {"t": io.STEP, "observer": io.ROBOT, "observer_tag": io.TEXT, "target": io.TEXT, "target_tag": io.TEXT,
+               "range": io.NUMBER, "sigma_range": io.SIGMA}
+
+    def parse(self, table, ctx: io.Context) -> Observations:
+        target, landmark = ctx.targets(table)
+        obs_tag = ctx.tag_slots(table, table["observer"], "observer_tag")
+        tgt_tag = ctx.tag_slots(table, np.maximum(target, 0), "target_tag", empty=target < 0)
+        bad = np.flatnonzero((target == table["observer"]) & (tgt_tag == obs_tag))
+        if bad.size:
+            raise table.error(bad[0], "observer and target are the same tag, expected two different points")
+        io.unique_rows(table, [table["t"], table["observer"], obs_tag, target, landmark, tgt_tag],
+                       "this (t, observer, observer_tag, target, target_tag)")
+        return Observations(table["t"], table["observer"], target, table["range"][:, None],
+                            table["sigma_range"][:, None], landmark, obs_tag, tgt_tag)
+
+    def values(self, obs: Observations, ctx: io.Context) -> dict:
+        slots = ctx.tags.slots(len(ctx.robots))
+        name = {(int(r), int(k)): t for r, k, t in zip(ctx.tags.robot, slots, ctx.tags.ids)}
+        target = [ctx.robots[g] if g >= 0 else ctx.landmarks.ids[l] for g, l in zip(obs.target, obs.landmark)]
+        return {"t": obs.t, "observer": obs.observer,
+                "observer_tag": [name[(int(r), int(k))] for r, k in zip(obs.observer, obs.observer_tag)],
+                "target": target, "target_tag": [name[(int(g), int(k))] if g >= 0 else ""
+                                                 for g, k in zip(obs.target, obs.target_tag)],
+                "range": obs.z[:, 0], "sigma_range": obs.sigma[:, 0]}
+
+    def declare(self, team) -> None:
+        team.graph.add_batch("range", Range(team.d), ["t_WA", "t_WA"], robust=team.config.robust)
+        team.graph.add_batch("landmark_range", LandmarkRange(team.d), ["t_WA", "landmark"], robust=team.config.robust)
+
+    def add(self, team, k: int, obs: Observations) -> None:
+        obs = obs.at(team.local[obs.observer])
+        if not len(obs):
+            return
+        mine = team.tag_points(k, obs.observer, obs.observer_tag)
+        to_robot = obs.target >= 0
+        if to_robot.any():
+            r = obs.at(to_robot)
+            guess = team.graph.stores["t_WA"].values[mine[to_robot]]
+            team.graph.add_factors("range", [mine[to_robot], team.tag_points(k, r.target, r.target_tag, guess)],
+                                   r.z, r.sigma, team.robot[r.observer])
+        if (~to_robot).any():
+            r = obs.at(~to_robot)
+            team.graph.add_factors("landmark_range", [mine[~to_robot], team.landmark_of(r.observer, r.landmark)],
+                                   r.z, r.sigma, team.robot[r.observer])
