@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from swarmcal import sensors
 from swarmcal.factors import range_bearing
 from swarmcal.io import Dataset, GroundTruth
 from swarmcal.lie import SE3, SO3, wrap_angle
@@ -37,6 +38,15 @@ class SimConfig:
     t_BM is N(0, true_marker_sigma_t) per axis.
     Outliers: round(outlier_fraction * M) measurements, chosen at random, are replaced
     by range U(outlier_range), azimuth U(-pi, pi), elevation U(-pi/2, pi/2).
+
+    ``sensors``: the catalogue's sensors simulated (:mod:`swarmcal.sensors`); each draws from its
+    own random stream after the paper's, so the range-bearing data of a seed never changes.
+    UWB (``range``): one tag per robot, lever arm t_BA ~ N(0, true_tag_sigma_t) per axis, range
+    offset ~ N(0, true_tag_offset_sigma), factory guess t_BA + N(0, calib_tag_sigma_t); each robot
+    ranges to its ``observations_per_step`` nearest robots within ``uwb_max_range``, with noise
+    ``uwb_sigma``; a fraction ``nlos_fraction`` is non-line-of-sight: longer by U(nlos_excess) m.
+    Bearing: the range-bearing sensor's selection, without the range. Relative pose: the same
+    selection, ``T_{B_o B_g}`` through the factory ``T_BS`` with noise (relative_sigma_t, _r).
     """
 
     robots: int = 64
@@ -63,6 +73,17 @@ class SimConfig:
     outlier_fraction: float = 0.0
     outlier_range: tuple[float, float] = (0.1, 30.0)
     seed: int = 0
+    sensors: tuple[str, ...] = ("range_bearing",)
+    uwb_sigma: float = 0.1
+    uwb_max_range: float = 30.0
+    nlos_fraction: float = 0.05
+    nlos_excess: tuple[float, float] = (0.3, 3.0)
+    true_tag_sigma_t: float = 0.2
+    true_tag_offset_sigma: float = 0.1
+    calib_tag_sigma_t: float = 0.05
+    calib_tag_offset_sigma: float = 0.2
+    relative_sigma_t: float = 0.05
+    relative_sigma_r: float = float(np.deg2rad(2.0))
 
     def __post_init__(self) -> None:
         if self.robots < 1 or self.steps < 0:
@@ -72,6 +93,10 @@ class SimConfig:
             raise ValueError(f"observations (per step) must be at least 0, got {self.observations_per_step}")
         if not 0.0 <= self.outlier_fraction <= 1.0:
             raise ValueError(f"outliers must be a fraction in [0, 1], got {self.outlier_fraction}")
+        for name in self.sensors:
+            sensors.get(name)
+        if not self.sensors:
+            raise ValueError("a simulation needs at least one sensor")
         for name, value in vars(self).items():
             if isinstance(value, float) and not value >= 0:
                 raise ValueError(f"{name} must be at least 0, got {value}")
@@ -163,7 +188,7 @@ def simulate(config: SimConfig = SimConfig()) -> Dataset:
     # Priors: first pose and factory calibration.
     prior_sigma = np.tile([c.prior_sigma_t, c.prior_sigma_r], (N, 1))
     bs_sigma = np.tile([c.calib_sensor_sigma_t, c.calib_sensor_sigma_r], (N, 1))
-    return Dataset(
+    ds = Dataset(
         robots=[f"r{i:0{max(3, len(str(N - 1)))}d}" for i in range(N)],
         steps=T,
         description=f"swarmcal.sim.simulate({c!r})",
@@ -187,3 +212,21 @@ def simulate(config: SimConfig = SimConfig()) -> Dataset:
             outliers=np.column_stack([meas_t, meas_observer, meas_target])[replaced],
         ),
     )
+    if "range_bearing" not in c.sensors:
+        keep = np.zeros(M, dtype=bool)
+        ds.meas_t, ds.meas_observer, ds.meas_target = meas_t[keep], meas_observer[keep], meas_target[keep]
+        ds.meas_z, ds.meas_sigma, ds.groundtruth.outliers = meas_z[keep], meas_sigma[keep], np.zeros((0, 3), int)
+    for k, name in enumerate(c.sensors):
+        if name != "range_bearing":
+            sensors.get(name).simulate(c, ds, np.random.default_rng([c.seed, k + 1]))
+    return ds
+
+
+def observed(c: SimConfig, T_WS: np.ndarray, t_WM: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every step's (observer, target) pairs of the range-bearing sensor's selection and their noiseless
+    range-bearing ``(M, 3)``: ``T_WS (N, T+1, 4, 4)``, ``t_WM (N, T+1, 3)``; returns ``t``, ``observer``,
+    ``target`` (M,) and ``z``."""
+    rows = [_observe(c, T_WS[:, t], t_WM[:, t]) for t in range(T_WS.shape[1])]
+    t = np.concatenate([np.full(len(o), k) for k, (o, _, _) in enumerate(rows)]).astype(int)
+    return t, np.concatenate([o for o, _, _ in rows]).astype(int), np.concatenate([g for _, g, _ in rows]).astype(int), \
+        np.concatenate([z for _, _, z in rows]).reshape(-1, 3)

@@ -14,7 +14,7 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import Factor, _pose_group, _range_bearing, _to_local
-from swarmcal.lie import Group, Rn, wrap_angle
+from swarmcal.lie import SE3, Group, Rn, wrap_angle
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
@@ -70,6 +70,16 @@ class BearingSensor(Sensor):
         io.unique_rows(table, [table["t"], table["observer"], table["target"]], "this (t, observer, target)")
         return Observations(table["t"], table["observer"], table["target"], table.stack(("azimuth", "elevation")),
                             table.stack(("sigma_azimuth", "sigma_elevation")))
+
+    def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
+        """Bearings of the range-bearing sensor's selection (:func:`swarmcal.sim.observed`), with its noise."""
+        from swarmcal.sim import observed
+
+        gt = ds.groundtruth
+        t, o, g, z = observed(c, SE3.compose(gt.poses, gt.T_BS[:, None]), SE3.act(gt.poses, gt.t_BM[:, None]))
+        sigma = np.full((len(t), 2), c.bearing_sigma)
+        ds.observations[self.name] = Observations(t, o, g, wrap_angle(z[:, 1:] + rng.standard_normal(sigma.shape) * sigma),
+                                                  sigma)
 
     def values(self, obs: Observations, ctx: io.Context) -> dict:
         return {"t": obs.t, "observer": obs.observer, "target": obs.target, "azimuth": obs.z[:, 0],

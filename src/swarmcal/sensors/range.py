@@ -21,7 +21,7 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import SINGULAR, Factor, _pose_group
-from swarmcal.lie import Group, Rn
+from swarmcal.lie import SE3, Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
@@ -119,6 +119,31 @@ class RangeSensor(Sensor):
                        "this (t, observer, observer_tag, target, target_tag)")
         return Observations(table["t"], table["observer"], target, table["range"][:, None],
                             table["sigma_range"][:, None], landmark, obs_tag, tgt_tag)
+
+    def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
+        """Add one tag per robot (``ds.tags``, its truth) and the UWB ranges of :class:`~swarmcal.sim.SimConfig`."""
+        gt, N = ds.groundtruth, len(ds.robots)
+        lever = rng.normal(0.0, c.true_tag_sigma_t, (N, 3))
+        offset = rng.normal(0.0, c.true_tag_offset_sigma, N)
+        gt.tags = np.column_stack([lever, offset])
+        ds.tags = io.Tags(np.arange(N), [f"{r}_uwb" for r in ds.robots], lever + rng.normal(0.0, c.calib_tag_sigma_t, (N, 3)),
+                          np.full(N, c.calib_tag_sigma_t), np.full(N, c.calib_tag_offset_sigma))
+        p = SE3.act(gt.poses, lever[:, None])                       # (N, T+1, 3) the antennas in W
+        dist = np.linalg.norm(p[:, None] - p[None], axis=-1)          # (N, N, T+1)
+        dist[np.arange(N), np.arange(N)] = np.inf
+        dist[dist > c.uwb_max_range] = np.inf
+        k = min(c.observations_per_step, N - 1)
+        nearest = np.argsort(dist, axis=1, kind="stable")[:, :k]      # (N, k, T+1)
+        o, j, t = np.meshgrid(np.arange(N), np.arange(k), np.arange(ds.steps + 1), indexing="ij")
+        g = nearest[o, j, t]
+        ok = np.isfinite(dist[o, g, t])
+        o, g, t = o[ok], g[ok], t[ok]
+        z = dist[o, g, t] + offset[o] + offset[g] + rng.normal(0.0, c.uwb_sigma, len(t))
+        nlos = rng.random(len(t)) < c.nlos_fraction
+        z[nlos] += rng.uniform(*c.nlos_excess, int(nlos.sum()))
+        zero = np.zeros(len(t), dtype=np.int64)
+        ds.observations[self.name] = Observations(t, o, g, z[:, None], np.full((len(t), 1), c.uwb_sigma),
+                                                  np.full(len(t), -1), zero, zero)
 
     def values(self, obs: Observations, ctx: io.Context) -> dict:
         slots = ctx.tags.slots(len(ctx.robots))

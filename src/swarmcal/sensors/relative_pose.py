@@ -33,6 +33,18 @@ class RelativePoseSensor(Sensor):
         sigma = np.repeat(table.stack(("sigma_t", "sigma_r")), 3, axis=1)
         return Observations(table["t"], table["observer"], table["target"], io._poses(table), sigma)
 
+    def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
+        """Relative poses of the range-bearing sensor's selection (:func:`swarmcal.sim.observed`), measured in S
+        with noise ``(relative_sigma_t, relative_sigma_r)`` and moved to B with the factory ``ds.T_BS``."""
+        from swarmcal.sim import _corrupt, observed
+
+        gt = ds.groundtruth
+        T_WS = SE3.compose(gt.poses, gt.T_BS[:, None])
+        t, o, g, _ = observed(c, T_WS, SE3.act(gt.poses, gt.t_BM[:, None]))
+        T_SG = _corrupt(rng, SE3.compose(SE3.inverse(T_WS[o, t]), gt.poses[g, t]), c.relative_sigma_t, c.relative_sigma_r)
+        sigma = np.repeat([[c.relative_sigma_t, c.relative_sigma_r]], len(t), axis=0).repeat(3, axis=1)
+        ds.observations[self.name] = Observations(t, o, g, SE3.compose(ds.T_BS[o], T_SG), sigma)
+
     def values(self, obs: Observations, ctx: io.Context) -> dict:
         return {"t": obs.t, "observer": obs.observer, "target": obs.target, **io._pose_values(obs.z),
                 "sigma_t": obs.sigma[:, 0], "sigma_r": obs.sigma[:, 3]}
