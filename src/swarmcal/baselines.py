@@ -291,11 +291,14 @@ def solve_with(dataset: Dataset, solver: Solver, config: SolverConfig | None = N
     otherwise, and for GS / SOR, none. ``formulation``: the graph solved (see
     :class:`~swarmcal.team.Team`); the four-variable one has no ``T_WS`` / ``t_WM``
     variables and no soft calibration constraints, so it is smaller and better conditioned.
-    ``tol``: LM's relative cost decrease at which it stops.
+    A dataset with the catalogue's other sensors (``dataset.observations``) is solved in the restructured
+    formulation, on the same graph as GBP. ``tol``: LM's relative cost decrease at which it stops.
     """
     if solver not in ("lm", "gs", "sor"):
         raise ValueError(f"unknown solver {solver!r}; expected 'lm', 'gs' or 'sor'")
     config = config or SolverConfig()
+    if dataset.observations:   # the catalogue's other sensors are factors of the restructured graph
+        formulation = "restructured"
     team = Team(dataset, config, formulation=formulation)
     for t in range(dataset.steps + 1):
         team.add_step(t)

@@ -45,6 +45,26 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--calib-sensor-sigma-t", type=float, default=d.calib_sensor_sigma_t, help="T_BS factory error, m")
     g.add_argument("--calib-sensor-sigma-deg", type=float, default=np.rad2deg(d.calib_sensor_sigma_r), help="T_BS factory error, deg")
     g.add_argument("--calib-marker-sigma-t", type=float, default=d.calib_marker_sigma_t, help="t_BM factory error, m")
+    g.add_argument("--sensors", type=_sensor_list, default=d.sensors, metavar="S[,S...]", help=(
+        "the sensors simulated, from the catalogue: " + ", ".join(_catalogue()) + " (default %(default)s)"))
+    g.add_argument("--uwb-sigma", type=float, default=d.uwb_sigma, help="UWB range noise, m (default %(default)s)")
+    g.add_argument("--nlos", type=float, default=d.nlos_fraction, help=(
+        "fraction of non-line-of-sight UWB ranges, longer by 0.3-3 m (default %(default)s)"))
+
+
+def _catalogue() -> list[str]:
+    from swarmcal import sensors
+
+    return sensors.names()
+
+
+def _sensor_list(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in _catalogue()]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown sensor {', '.join(unknown) or text!r}; the catalogue has "
+                                         f"{', '.join(_catalogue())}")
+    return names
 
 
 def _sim_config(a: argparse.Namespace) -> SimConfig:
@@ -53,13 +73,16 @@ def _sim_config(a: argparse.Namespace) -> SimConfig:
                      bearing_sigma=np.deg2rad(a.bearing_sigma_deg), observations_per_step=a.observations,
                      calib_sensor_sigma_t=a.calib_sensor_sigma_t,
                      calib_sensor_sigma_r=np.deg2rad(a.calib_sensor_sigma_deg),
-                     calib_marker_sigma_t=a.calib_marker_sigma_t)
+                     calib_marker_sigma_t=a.calib_marker_sigma_t, sensors=a.sensors, uwb_sigma=a.uwb_sigma,
+                     nlos_fraction=a.nlos)
 
 
 def cmd_simulate(a: argparse.Namespace) -> int:
     ds = simulate(_sim_config(a))
     write_dataset(ds, Path(a.out), compress=a.gzip)
-    print(f"wrote {a.out}: {len(ds.robots)} robots, {ds.steps} steps, {len(ds.meas_t)} measurements")
+    counts = {"range_bearing": len(ds.meas_t)} | {name: len(obs) for name, obs in ds.observations.items()}
+    print(f"wrote {a.out}: {len(ds.robots)} robots, {ds.steps} steps, "
+          + ", ".join(f"{n} {name} measurements" for name, n in counts.items() if n or name in a.sensors))
     return 0
 
 
@@ -178,7 +201,7 @@ def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = N
         from swarmcal.baselines import solve_with
 
         result = solve_with(ds, solver, config, iterations=getattr(a, "batch", None) or 100)
-    write_estimate(result.estimate, out, result.stats)
+    write_estimate(result.estimate, out, result.stats, tags=ds.tags)
     from swarmcal.ros.commands import ros_outputs
 
     ros_outputs(a, out, result.estimate, times, ds.groundtruth)  # <id>.tum, estimate.mcap, --rerun
@@ -210,10 +233,13 @@ def _metrics(ds, est) -> dict:
 
 def _print_table(ds, est) -> dict:
     m = _metrics(ds, est)
-    print(f"{'':10} {'':6} {'T_WB [m]':>9} {'[deg]':>7} {'T_BS [m]':>9} {'[deg]':>7} {'t_BM [m]':>9}")
+    tags = "t_BA_ate_m" in m["estimate"]
+    print(f"{'':10} {'':6} {'T_WB [m]':>9} {'[deg]':>7} {'T_BS [m]':>9} {'[deg]':>7} {'t_BM [m]':>9}"
+          + (f" {'t_BA [m]':>9} {'offset [m]':>10}" if tags else ""))
     for row, vals in m.items():
         print(f"{row:10} N={len(ds.robots):<4} {vals['T_WB_ate_m']:9.4f} {vals['T_WB_are_deg']:7.3f} "
-              f"{vals['T_BS_ate_m']:9.4f} {vals['T_BS_are_deg']:7.3f} {vals['t_BM_ate_m']:9.4f}")
+              f"{vals['T_BS_ate_m']:9.4f} {vals['T_BS_are_deg']:7.3f} {vals['t_BM_ate_m']:9.4f}"
+              + (f" {vals['t_BA_ate_m']:9.4f} {vals['tag_offset_rmse_m']:10.4f}" if tags else ""))
     return m
 
 

@@ -14,8 +14,8 @@ from swarmcal.io import Estimate, GroundTruth
 from swarmcal.lie import SE3, SO3, wrap_angle
 
 
-class ErrorMetrics(TypedDict):
-    """RMSE translation errors (m) and rotation errors (deg)."""
+class ErrorMetrics(TypedDict, total=False):
+    """RMSE translation errors (m) and rotation errors (deg); the tags' with tags (:func:`tag_errors`)."""
 
     T_WB_ate_m: float
     T_WB_are_deg: float
@@ -47,7 +47,19 @@ def evaluate(estimate: Estimate, groundtruth: GroundTruth) -> ErrorMetrics:
         T_BS_ate_m=translation_rmse(SE3.translation(estimate.T_BS), SE3.translation(groundtruth.T_BS)),
         T_BS_are_deg=rotation_rmse_deg(SE3.rotation(estimate.T_BS), SE3.rotation(groundtruth.T_BS)),
         t_BM_ate_m=translation_rmse(estimate.t_BM, groundtruth.t_BM),
+        **tag_errors(estimate, groundtruth),
     )
+
+
+def tag_errors(estimate: Estimate, groundtruth: GroundTruth) -> dict:
+    """RMSE of the tags' lever arms ``t_BA`` (m, frame B) and range offsets (m), when both have tags."""
+    if groundtruth.tags is None or estimate.tags is None:
+        return {}
+    est, gt = np.asarray(estimate.tags), np.asarray(groundtruth.tags)
+    if est.shape != gt.shape:
+        raise ValueError(f"estimate.tags has shape {est.shape}, ground truth {gt.shape}")
+    return {"t_BA_ate_m": translation_rmse(est[:, :3], gt[:, :3]),
+            "tag_offset_rmse_m": float(np.sqrt(np.mean((est[:, 3] - gt[:, 3]) ** 2)))}
 
 
 def planar_errors(poses: np.ndarray, gt: np.ndarray) -> dict:

@@ -168,7 +168,8 @@ class Dataset:
         poses[:, 0] = self.prior
         for t in range(1, self.steps + 1):
             poses[:, t] = SE3.compose(poses[:, t - 1], self.odometry[:, t - 1])
-        return Estimate(list(self.robots), poses, self.T_BS.copy(), self.t_BM.copy())
+        tags = None if self.tags is None else np.column_stack([self.tags.position, np.zeros(len(self.tags.ids))])
+        return Estimate(list(self.robots), poses, self.T_BS.copy(), self.t_BM.copy(), tags=tags)
 
 
 # ------------------------------------------------------------------------ schemas
