@@ -171,13 +171,13 @@ CASES: dict[str, Case] = {
 }
 
 
-def _numerical_jacobians(factor: Factor, values: tuple, z, eps: float = 1e-6) -> list[np.ndarray]:
+def numerical_jacobians(factor: Factor, values: tuple, z, eps: float = 1e-6) -> list[np.ndarray]:
     """Central differences of the residual w.r.t. right perturbations of each slot."""
     out = []
     for i, G in enumerate(factor.variable_groups):
         cols = []
         for k in range(G.tangent_dim):
-            delta = np.zeros((B, G.tangent_dim))
+            delta = np.zeros((len(values[i]), G.tangent_dim))
             delta[:, k] = eps
             plus, minus = list(values), list(values)
             plus[i], minus[i] = G.plus(values[i], delta), G.plus(values[i], -delta)
@@ -193,7 +193,7 @@ def test_jacobians_match_finite_differences(case: str) -> None:
     assert len(values) == len(factor.variable_groups) == len(J)
     assert r.shape == (B, factor.residual_dim)
     np.testing.assert_array_equal(r, factor.residual(values, z))
-    for Ji, Ji_fd, G in zip(J, _numerical_jacobians(factor, values, z), factor.variable_groups):
+    for Ji, Ji_fd, G in zip(J, numerical_jacobians(factor, values, z), factor.variable_groups):
         assert Ji.shape == (B, factor.residual_dim, G.tangent_dim)
         np.testing.assert_allclose(Ji, Ji_fd, rtol=1e-5, atol=1e-6)
 
