@@ -630,6 +630,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_ros_args(s, topics=False)
     s.set_defaults(func=cmd_mrclam)
     add_convert_parser(sub)
+    from swarmcal.ros.play import add_play_parser
+
+    add_play_parser(sub)
 
     s = sub.add_parser("evaluate", help="RMSE ATE/ARE of an estimate against the dataset's ground truth")
     s.add_argument("dataset")
