@@ -152,6 +152,11 @@ class Subscriber:
             with self._lock:
                 self.bad_attachments += 1
             return
+        with self._lock:   # it arrived, decodable or not: rmw_zenoh counts the gaps before decoding
+            last = self._last_seq.get(gid)
+            if last is not None and abs(seq - last) > 1:
+                self.lost += abs(seq - last) - 1
+            self._last_seq[gid] = seq
         try:
             msg = self.decode(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - any decoder error means the same: not this type's CDR
@@ -159,10 +164,6 @@ class Subscriber:
                 self.undecodable += 1
             return
         with self._lock:
-            last = self._last_seq.get(gid)
-            if last is not None and abs(seq - last) > 1:
-                self.lost += abs(seq - last) - 1
-            self._last_seq[gid] = seq
             self.received += 1
         try:
             self.callback(Received(msg, now, source, seq, gid))
