@@ -99,7 +99,8 @@ def test_liveliness_tokens_parse_and_write_back(token):
 
 def test_parsed_publisher_token_fields():
     e = rmw.Entity.parse(JAZZY_TALKER_PUB)
-    assert (e.zid, e.node_id, e.entity_id, e.kind, e.node) == ("8b20917502ee955ac4476e0266340d5c", 0, 10, "MP", "talker")
+    assert (e.zid, e.node_id, e.entity_id, e.kind, e.node) == (
+        "8b20917502ee955ac4476e0266340d5c", 0, 10, "MP", "talker")
     assert (e.topic, e.msgtype, e.type_hash) == ("/chatter", "std_msgs/msg/String", STRING_HASH)
     assert e.qos == rmw.QoS(depth=7) and not e.qos.transient_local
     h = rmw.Entity.parse(HUMBLE_TALKER_PUB)

@@ -7,9 +7,13 @@
 * :mod:`~swarmcal.ros.convert`: ``swarmcal convert``: MR.CLAM logs and datasets as bags;
 * :mod:`~swarmcal.ros.write`: ``EST/estimate.mcap`` and ``EST/<id>.tum``;
 * :mod:`~swarmcal.ros.rerun`: a Rerun recording (the ``viz`` extra: ``rerun-sdk``);
-* :mod:`~swarmcal.ros.rmw`: ROS 2 topics over Zenoh as rmw_zenoh carries them (``zenoh`` extra).
+* :mod:`~swarmcal.ros.rmw`: rmw_zenoh's wire format (Humble and Jazzy): keys, attachments, liveliness
+  tokens, QoS, GIDs;
+* :mod:`~swarmcal.ros.live`: live ROS 2 topics on a Zenoh session in that format: publishers,
+  subscribers, the graph (``zenoh`` extra);
+* :mod:`~swarmcal.ros.play`: ``swarmcal play``: a bag's topics published live with its timing.
 
-``docs/ros2.md`` is the user's guide. Only ``topics`` and ``write`` import without rosbags.
+``docs/ros2.md`` is the user's guide. Only ``topics``, ``write``, ``rmw``, ``live`` and ``play`` import without rosbags.
 """
 
 from swarmcal.ros.topics import TopicMap, TopicsError, parse_topics, read_topics
