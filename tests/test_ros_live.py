@@ -97,7 +97,10 @@ def test_play_reaches_a_subscriber_with_payload_seq_and_source_times(bag, distro
         # source times: wall time at sending, paced by the record times divided by the rate
         src = np.array([m.source_time_ns for m in odom])
         assert before <= src[0] and src[-1] <= after and (np.diff(src) > 0).all()
-        assert (src[-1] - src[0]) * 1e-9 == pytest.approx((ODOM_T[-1] - ODOM_T[0]) / rate, abs=0.15)
+        span = (ODOM_T[-1] - ODOM_T[0]) / rate          # 0.5 s: never early, late by scheduling only
+        assert span - 0.01 <= (src[-1] - src[0]) * 1e-9 <= span + 0.5
+        gaps = np.diff(src) * 1e-9
+        assert gaps.min() > 0.1 / rate / 3               # paced message by message, not in bursts
         assert all(m.received_ns >= m.source_time_ns for m in odom)
         # the key carries the distro's type hash; the publisher's token and GID are rmw_zenoh's
         hash_ = rmw.type_hash(cdr.ODOMETRY, distro)

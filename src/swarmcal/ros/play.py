@@ -55,25 +55,26 @@ def play(bag: str | os.PathLike, node: Node, topics: Collection[str] | None = No
     path = Path(bag)
     if not path.exists():
         raise TopicsError(f"{path}: no such bag (expected a rosbag2 directory or a .mcap file)")
-    count, t_first, wall = 0, None, time.monotonic()
-    publishers: dict[str, Publisher] = {}
+    count, t_first, wall = 0, None, 0.0
     with AnyReader([path], default_typestore=type_store(node.distro)) as reader:
         present = {c.topic for c in reader.connections}
         missing = sorted(set(topics or ()) - present)
         if missing:
             raise TopicsError(f"{path}: topic {missing[0]} is not in the bag; it has {', '.join(sorted(present))}")
         conns = [c for c in reader.connections if topics is None or c.topic in topics or c.topic in also]
+        publishers: dict[str, Publisher] = {}
+        for c in conns:   # all announced before the first message, as ros2 bag play does
+            if c.topic not in publishers:
+                publishers[c.topic] = node.publisher(c.topic, c.msgtype, _qos(c))
         for conn, stamp, raw in reader.messages(connections=conns):
-            t_first = stamp if t_first is None else t_first
+            if t_first is None:
+                t_first, wall = stamp, time.monotonic()
             if duration is not None and stamp - t_first > duration * 1e9:
                 break
             delay = (stamp - t_first) * 1e-9 / rate - (time.monotonic() - wall)
             if delay > 0:
                 sleep(delay)
-            pub = publishers.get(conn.topic)
-            if pub is None:
-                pub = publishers[conn.topic] = node.publisher(conn.topic, conn.msgtype, _qos(conn))
-            pub.publish(raw)
+            publishers[conn.topic].publish(raw)
             count += 1
     return count
 
