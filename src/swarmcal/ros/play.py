@@ -1,7 +1,7 @@
 """``swarmcal play BAG``: a bag's topics published live on the rmw_zenoh wire, with the bag's
-timing, as ``ros2 bag play`` does: the messages in record-time order, the record-time gaps divided
-by ``--rate``, one publisher (and its liveliness token) per topic, stopping after ``--duration``
-seconds of bag time. ``--topics TOPICS.toml`` plays the topics it names (and ``/tf_static``);
+timing, as ``ros2 bag play`` does: one publisher (and its liveliness token) per topic, all
+announced before the first message, then the messages in record-time order, the record-time gaps
+divided by ``--rate``, stopping after ``--duration`` seconds of bag time. ``--topics TOPICS.toml`` plays the topics it names (and ``/tf_static``);
 without it, every topic (e.g. an ``EST/estimate.mcap``). The source time of each message is the
 wall time it is sent, as rmw_zenoh stamps it; the CDR bytes are the bag's, unchanged.
 """
