@@ -110,6 +110,7 @@ def test_play_reaches_a_subscriber_with_payload_seq_and_source_times(bag, distro
         assert {e.topic for e in pubs} == {"/alpha/odom", "/alpha/tags", "/tf_static"}
         e = next(e for e in pubs if e.topic == "/alpha/odom")
         assert (e.node, e.type_hash, e.msgtype) == ("swarmcal_player", hash_, cdr.ODOMETRY)
+        assert e.qos == rmw.QoS()                        # the bag offered it volatile
         assert {m.gid for m in odom} == {e.gid}
         assert next(e for e in pubs if e.topic == "/tf_static").qos.transient_local
         assert _wait(lambda: not graph.entities)
