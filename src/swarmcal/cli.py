@@ -7,8 +7,9 @@ import json
 import math
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 import numpy as np
 
@@ -26,6 +27,62 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the CLI's one-line errors: ``swarmcal: error: argument --x: ...``, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"swarmcal: error: {message} (see '{self.prog} --help')\n")
+
+
+@contextmanager
+def input_stage():
+    """Inside, a ValueError is the input's (a :class:`CliError`, exit 2); numpy's LinAlgError, a
+    ValueError too, stays a failed solve (exit 1)."""
+    try:
+        yield
+    except np.linalg.LinAlgError:
+        raise
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def number(kind: type = float, low: float | None = None, high: float | None = None, *,
+           above: bool = False, below: bool = False):
+    """An argparse ``type=``: a ``kind`` in [``low``, ``high``] (``above``: > ``low``, ``below``: < ``high``);
+    argparse names the option in its error."""
+    what = " and ".join(filter(None, (
+        None if low is None else f"{'>' if above else '>='} {low:g}",
+        None if high is None else f"{'<' if below else '<='} {high:g}")))
+    what = f"{'an integer' if kind is int else 'a number'}" + (f" {what}" if what else "")
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        ok = (low is None or (value > low if above else value >= low)) and (
+            high is None or (value < high if below else value <= high))
+        if not ok:   # NaN too
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
+positive_int, nonnegative_int = number(int, 1), number(int, 0)
+positive_float, nonnegative_float = number(float, 0, above=True), number(float, 0)
+fraction, open_fraction = number(float, 0, 1), number(float, 0, 1, below=True)   # [0, 1], [0, 1)
+
+
+def window_steps(text: str) -> int:
+    """``--window``: 0 (the whole log) or at least 2 steps."""
+    value = nonnegative_int(text)
+    if value == 1:
+        raise argparse.ArgumentTypeError("must be 0 (the whole log) or at least 2 steps, got '1'")
+    return value
+
+
 def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(json_safe(obj), indent=2) + "\n")
 
@@ -34,17 +91,17 @@ def write_json(path: Path, obj) -> None:
 def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("simulation (the paper's setup; angles in degrees here)")
     d = SimConfig()
-    g.add_argument("--robots", type=int, default=d.robots, help="number of robots N (default %(default)s)")
-    g.add_argument("--steps", type=int, default=d.steps, help="number of motions T (default %(default)s)")
-    g.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
-    g.add_argument("--world-size", type=float, default=d.world_size, help="side of the start cube, m")
-    g.add_argument("--outliers", type=float, default=0.0, help="fraction of range-bearing outliers (0..1)")
-    g.add_argument("--range-sigma", type=float, default=d.range_sigma, help="range noise, m")
-    g.add_argument("--bearing-sigma-deg", type=float, default=np.rad2deg(d.bearing_sigma), help="azimuth/elevation noise, deg")
-    g.add_argument("--observations", type=int, default=d.observations_per_step, help="robots observed per step")
-    g.add_argument("--calib-sensor-sigma-t", type=float, default=d.calib_sensor_sigma_t, help="T_BS factory error, m")
-    g.add_argument("--calib-sensor-sigma-deg", type=float, default=np.rad2deg(d.calib_sensor_sigma_r), help="T_BS factory error, deg")
-    g.add_argument("--calib-marker-sigma-t", type=float, default=d.calib_marker_sigma_t, help="t_BM factory error, m")
+    g.add_argument("--robots", type=positive_int, default=d.robots, help="number of robots N (default %(default)s)")
+    g.add_argument("--steps", type=nonnegative_int, default=d.steps, help="number of motions T (default %(default)s)")
+    g.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
+    g.add_argument("--world-size", type=nonnegative_float, default=d.world_size, help="side of the start cube, m")
+    g.add_argument("--outliers", type=fraction, default=0.0, help="fraction of range-bearing outliers (0..1)")
+    g.add_argument("--range-sigma", type=nonnegative_float, default=d.range_sigma, help="range noise, m")
+    g.add_argument("--bearing-sigma-deg", type=nonnegative_float, default=np.rad2deg(d.bearing_sigma), help="azimuth/elevation noise, deg")
+    g.add_argument("--observations", type=nonnegative_int, default=d.observations_per_step, help="robots observed per step")
+    g.add_argument("--calib-sensor-sigma-t", type=nonnegative_float, default=d.calib_sensor_sigma_t, help="T_BS factory error, m")
+    g.add_argument("--calib-sensor-sigma-deg", type=nonnegative_float, default=np.rad2deg(d.calib_sensor_sigma_r), help="T_BS factory error, deg")
+    g.add_argument("--calib-marker-sigma-t", type=nonnegative_float, default=d.calib_marker_sigma_t, help="t_BM factory error, m")
 
 
 def _sim_config(a: argparse.Namespace) -> SimConfig:
@@ -68,29 +125,29 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 #: Options not given keep the defaults of the input's settings (:class:`~swarmcal.team.SolverConfig`,
 #: the paper's; :class:`~swarmcal.mrclam.PlanarConfig` for MR.CLAM logs).
 SOLVER_OPTIONS = {
-    "--iters-per-step": ("iters_per_step", dict(type=int, metavar="K", help="GBP iterations after each step, at least")),
-    "--max-iters-per-step": ("max_iters_per_step", dict(type=int, metavar="K", help=(
+    "--iters-per-step": ("iters_per_step", dict(type=positive_int, metavar="K", help="GBP iterations after each step, at least")),
+    "--max-iters-per-step": ("max_iters_per_step", dict(type=nonnegative_int, metavar="K", help=(
         "... then more until converged (--converge-tol), at most this many in all (0: a fixed count)"))),
-    "--converge-tol": ("converge_tol", dict(type=float, metavar="X", help=(
+    "--converge-tol": ("converge_tol", dict(type=nonnegative_float, metavar="X", help=(
         "converged: no pose moved by X of its standard deviation or more in an iteration"))),
-    "--final-iters": ("final_iters", dict(type=int, metavar="K", help=(
+    "--final-iters": ("final_iters", dict(type=nonnegative_int, metavar="K", help=(
         "after the last step, iterate on until converged to the centralised fixed point (--final-tol), "
         "at most K more iterations (0: stop with the last step, the paper's protocol)"))),
-    "--final-tol": ("final_tol", dict(type=float, metavar="X", help=(
+    "--final-tol": ("final_tol", dict(type=nonnegative_float, metavar="X", help=(
         "converged: the poses' remaining move, extrapolated from the decay of their moves, is below X "
         "standard deviations"))),
     "--robust": ("robust", dict(choices=["dcs", "huber", "none"], help="robust kernel on range-bearing factors")),
-    "--dropout": (("dropout_internal", "dropout_external"), dict(type=float, metavar="P", help=(
+    "--dropout": (("dropout_internal", "dropout_external"), dict(type=open_fraction, metavar="P", help=(
         "fraction of messages not updated per iteration"))),
-    "--comm-failure": ("comm_failure", dict(type=float, metavar="P", help="probability an inter-robot message is lost")),
-    "--comm-range": ("comm_range", dict(type=float, metavar="M", help="communication radius, m")),
+    "--comm-failure": ("comm_failure", dict(type=fraction, metavar="P", help="probability an inter-robot message is lost")),
+    "--comm-range": ("comm_range", dict(type=positive_float, metavar="M", help="communication radius, m")),
     "--regulariser": ("regulariser", dict(choices=["bounded", "paper", "off"], help=(
         "adaptive regulariser schedule: 'paper' is the literal one (unbounded lambda)"))),
-    "--damping": ("damping", dict(type=float, metavar="D", help="factor message damping (0..1)")),
-    "--calib-sigma": ("calib_sigma", dict(type=float, metavar="S", help="sigma of the soft calibration constraints")),
-    "--dcs-phi": ("dcs_phi", dict(type=float, metavar="PHI", help="the DCS kernel's parameter")),
-    "--huber-k": ("huber_k", dict(type=float, metavar="K", help="the Huber kernel's threshold, in sigmas")),
-    "--window": ("window", dict(type=int, metavar="W", help=(
+    "--damping": ("damping", dict(type=open_fraction, metavar="D", help="factor message damping (0..1)")),
+    "--calib-sigma": ("calib_sigma", dict(type=nonnegative_float, metavar="S", help="sigma of the soft calibration constraints")),
+    "--dcs-phi": ("dcs_phi", dict(type=nonnegative_float, metavar="PHI", help="the DCS kernel's parameter")),
+    "--huber-k": ("huber_k", dict(type=nonnegative_float, metavar="K", help="the Huber kernel's threshold, in sigmas")),
+    "--window": ("window", dict(type=window_steps, metavar="W", help=(
         "sliding window in steps: memory and time per step stay flat however long the log (0: the whole log)"))),
     "--marginalisation": ("marginalisation", dict(choices=["joint", "messages"], help=(
         "the steps leaving the window: each robot's exact dense marginal on its oldest pose and calibration "
@@ -101,7 +158,7 @@ SOLVER_OPTIONS = {
         "conditional per step, a few hundred bytes)"))),
     "--backend": ("backend", dict(choices=["auto", "numba", "numpy"], help=(
         "GBP engine: compiled (numba, the 'fast' extra) or numpy; auto takes numba when installed"))),
-    "--threads": ("threads", dict(type=int, metavar="T", help=(
+    "--threads": ("threads", dict(type=nonnegative_int, metavar="T", help=(
         "threads of the compiled GBP iteration on graphs of 4,000+ factors (0: $SWARMCAL_THREADS, else one "
         "per core)"))),
     "--covariance": ("covariance", dict(choices=["pam", "local", "beliefs"], help=(
@@ -109,7 +166,7 @@ SOLVER_OPTIONS = {
         "carried past the window, solved at every step that leaves: robot processes then end every step "
         "together), each robot's exact local marginals (local) or the GBP beliefs (beliefs); "
         "docs/results.md has their consistency"))),
-    "--seed": ("seed", dict(type=int, help="random seed of the dropout and the communication failures")),
+    "--seed": ("seed", dict(type=nonnegative_int, help="random seed of the dropout and the communication failures")),
 }
 
 
@@ -121,7 +178,7 @@ def _add_solver_args(p: argparse.ArgumentParser, seed: bool = True) -> None:
     g = p.add_argument_group("solver (defaults: the paper's; MR.CLAM's where they differ)")
     g.add_argument("--no-calib", action="store_true", default=argparse.SUPPRESS,
                    help="hold the calibration at the factory guess")
-    g.add_argument("--batch", type=int, metavar="K", default=argparse.SUPPRESS,
+    g.add_argument("--batch", type=positive_int, metavar="K", default=argparse.SUPPRESS,
                    help="batch mode: the whole graph from the start, K iterations")
     for flag, (name, kw) in SOLVER_OPTIONS.items():
         if flag == "--seed" and not seed:
@@ -149,15 +206,9 @@ def _solver_config(a: argparse.Namespace, kind=None, **model):
     if getattr(a, "no_calib", False):
         given["calibrate"] = False
     if getattr(a, "batch", None) is not None:
-        if a.batch < 1:
-            raise CliError(f"--batch must be at least 1, got {a.batch}")
         given.update(batch=True, batch_iterations=a.batch)
-    if given.get("iters_per_step", 1) < 1:
-        raise CliError(f"--iters-per-step must be at least 1, got {given['iters_per_step']}")
-    if "comm_range" in given and not given["comm_range"] > 0:
-        raise CliError(f"--comm-range must be positive, got {given['comm_range']}")
     try:
-        return kind(**given)
+        config = kind(**given)
     except ValueError as exc:   # name the option, not the field
         text = str(exc)
         for flag, (name, _) in SOLVER_OPTIONS.items():
@@ -165,6 +216,10 @@ def _solver_config(a: argparse.Namespace, kind=None, **model):
                 if text.startswith(field + " "):
                     text = flag + text[len(field):]
         raise CliError(text) from None
+    if config.output == "smoothed" and config.window is not None and not config.keeps_conditionals:
+        raise CliError("--output smoothed needs --marginalisation joint: with messages the window keeps no "
+                       "conditionals, so there is no 'smoothed' trajectory")
+    return config
 
 
 def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = None) -> dict:
@@ -189,7 +244,10 @@ def cmd_solve(a: argparse.Namespace) -> int:
     if getattr(a, "topics", None):  # the input is a ROS 2 bag
         from swarmcal.ros.commands import solve_bag
 
-        return solve_bag(a, lambda ds, times, out: _solve_dataset(ds, a, times))
+        from swarmcal.mrclam.config import PlanarConfig
+
+        return solve_bag(a, lambda ds, times, out: _solve_dataset(ds, a, times),
+                         lambda: _solver_config(a, PlanarConfig))
     return _solve_dataset(read_dataset(Path(a.dataset)), a)
 
 
@@ -246,6 +304,12 @@ def _lm_marginals(ds, a: argparse.Namespace):
 
 
 def cmd_evaluate(a: argparse.Namespace) -> int:
+    with input_stage():   # e.g. --consistency of an estimate without sigmas
+        _evaluate(a)
+    return 0
+
+
+def _evaluate(a: argparse.Namespace) -> None:
     ds = read_dataset(Path(a.dataset))
     est = read_estimate(Path(a.estimate), ds)
     if a.json:
@@ -257,7 +321,6 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
         _print_table(ds, est)
         if a.consistency:
             _print_consistency(ds, {"estimate": est})
-    return 0
 
 
 # -- run -----------------------------------------------------------------------------------
@@ -291,15 +354,12 @@ def cmd_run(a: argparse.Namespace) -> int:
 def cmd_experiment(a: argparse.Namespace) -> int:
     from swarmcal import experiments
 
-    if a.seeds < 1:
-        raise CliError(f"--seeds must be at least 1, got {a.seeds}")
     opts = experiments.Options(out=Path(a.out), seeds=a.seeds, jobs=a.jobs, quick=a.quick, robots=a.robots,
                                steps=a.steps, show_progress=not a.quiet,
                                data=[Path(d) for d in a.data] if a.data else None, reference=a.reference)
-    try:
-        experiments.run(a.name, opts)
-    except ValueError as exc:
-        raise CliError(str(exc)) from exc
+    if a.name == "mrclam" and not a.data:
+        raise CliError("the mrclam experiment needs --data DIR [DIR ...] (MRCLAM_DatasetN folders)")
+    experiments.run(a.name, opts)
     print(f"wrote CSV and PNG into {a.out}")
     return 0
 
@@ -308,16 +368,16 @@ def cmd_experiment(a: argparse.Namespace) -> int:
 def _add_deploy_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("deployment")
     g.add_argument("--team", default="default", help="team name: the Zenoh key prefix swarmcal/<team>/")
-    g.add_argument("--rate", type=float, default=None,
+    g.add_argument("--rate", type=positive_float, default=None,
                    help="replay the log on the wall clock at this many steps per second (default: progress-driven, "
                         "the next step once the current one had its --iters-per-step iterations)")
-    g.add_argument("--settle", type=float, default=3.0,
+    g.add_argument("--settle", type=nonnegative_float, default=3.0,
                    help="seconds to keep iterating after the team is done (its replays and final iterations)")
-    g.add_argument("--final-threshold", type=float, default=None, metavar="X",
+    g.add_argument("--final-threshold", type=nonnegative_float, default=None, metavar="X",
                    help="the wire's change threshold in the final iterations (0: every record every iteration; "
                         "default: the wire's own, 0.03)")
-    g.add_argument("--period", type=float, default=0.002, help="pause between iterations, s")
-    g.add_argument("--drop", type=float, default=0.0, help="inject: probability a received batch is dropped")
+    g.add_argument("--period", type=nonnegative_float, default=0.002, help="pause between iterations, s")
+    g.add_argument("--drop", type=fraction, default=0.0, help="inject: probability a received batch is dropped")
     g.add_argument("--tls", metavar="DIR", help="mutual TLS on tls/ endpoints with the keys in DIR (swarmcal keys)")
     g.add_argument("--roster", metavar="FILE", help="team roster: batches from robots not on it are ignored")
 
@@ -326,9 +386,13 @@ def _duration_steps(duration: float | None, period: float) -> int | None:
     """The steps of the first ``duration`` seconds of a log stepped every ``period`` s."""
     if duration is None:
         return None
-    if not duration > 0:
-        raise CliError(f"--duration must be positive, got {duration}")
     return int(math.floor(duration / period + 1e-9)) + 1
+
+
+def _mrclam_only(a: argparse.Namespace, fmt: str) -> None:
+    """``--duration`` cuts a MR.CLAM log; a dataset has no such option."""
+    if a.duration is not None and fmt != "mrclam":
+        raise CliError("--duration applies to a MR.CLAM folder")
 
 
 def cmd_robot(a: argparse.Namespace) -> int:
@@ -336,14 +400,13 @@ def cmd_robot(a: argparse.Namespace) -> int:
 
     from swarmcal.deploy import source as source_io
 
-    try:
+    with input_stage():
         fmt = a.format or source_io.detect_format(a.dataset)
         if a.solver_config:
             solver = read_solver_config(Path(a.solver_config), source_io.config_class(fmt))
         else:
             solver = _planar_config(a) if fmt == "mrclam" else _solver_config(a)
-    except ValueError as exc:
-        raise CliError(str(exc)) from exc
+    _mrclam_only(a, fmt)
     steps = _duration_steps(a.duration, getattr(solver, "subsample", 1.0))
     cfg = RobotProcessConfig(dataset=Path(a.dataset), robot_id=a.id, out=Path(a.out), connect=a.connect or [],
                              listen=a.listen or [], team=a.team, steps_per_second=a.rate, settle_seconds=a.settle,
@@ -358,10 +421,8 @@ def cmd_robot(a: argparse.Namespace) -> int:
         if ep.startswith("tcp/") and host not in ("127.0.0.1", "localhost", "[::1]"):
             print(f"swarmcal: warning: plain TCP on non-loopback endpoint {ep}: the link is not authenticated "
                   "or encrypted", file=sys.stderr)
-    try:
+    with input_stage():   # its roster, keys, endpoints and share of the input
         stats = run_robot(cfg, solver)
-    except ValueError as exc:
-        raise CliError(str(exc)) from exc
     print(f"robot {a.id}: {stats['iterations']} iterations, {stats['steps_added']} steps, "
           f"{stats['batches_received']} batches in ({stats['invalid_batches']} invalid) -> {a.out}")
     return 0
@@ -376,10 +437,8 @@ def cmd_swarm(a: argparse.Namespace) -> int:
         ["--rate", str(a.rate)] if a.rate is not None else []) + (
         ["--final-threshold", str(a.final_threshold)] if a.final_threshold is not None else [])
     dataset, times, ds = Path(a.dataset), None, None
-    try:
+    with input_stage():
         fmt = "dataset" if getattr(a, "topics", None) else a.format or source_io.detect_format(dataset)
-    except ValueError as exc:
-        raise CliError(str(exc)) from exc
     if getattr(a, "topics", None):  # a 3D ROS 2 bag: its dataset goes to EST/input/
         from swarmcal.ros.commands import swarm_input
 
@@ -387,15 +446,12 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     elif fmt == "dataset":
         ds = read_dataset(dataset)
     solver = _planar_config(a) if fmt == "mrclam" else _solver_config(a)
-    if a.duration is not None and fmt != "mrclam":
-        raise CliError("--duration applies to a MR.CLAM folder")
-    try:
+    _mrclam_only(a, fmt)
+    with input_stage():   # the faults, keys and roster
         faults = [parse_fault(f) for f in a.fault or []]
         run = run_swarm(dataset, out, solver, extra, faults, timeout=a.timeout,
                         tls_dir=Path(a.tls) if a.tls else None, roster=Path(a.roster) if a.roster else None,
                         team=a.team, duration=a.duration, plot=not a.no_plot)
-    except ValueError as exc:
-        raise CliError(str(exc)) from exc
     stats = run.robots
     for r, spans in run.down.items():
         print(f"robot {r} down: " + ", ".join(f"{s['fault']} {s['from_s']:.1f} s -> "
@@ -436,16 +492,9 @@ def cmd_keys(a: argparse.Namespace) -> int:
 
 # -- MR.CLAM -------------------------------------------------------------------------------
 def _planar_config(a: argparse.Namespace) -> PlanarConfig:
-    """The :class:`~swarmcal.mrclam.PlanarConfig` of ``swarmcal mrclam``'s options (checked)."""
+    """The :class:`~swarmcal.mrclam.PlanarConfig` of ``swarmcal mrclam``'s options."""
     from swarmcal.mrclam.config import PlanarConfig
 
-    checks = (("subsample", a.subsample > 0, "positive"),
-              ("duration", a.duration is None or a.duration > 0, "positive"),
-              ("range-sigma", a.range_sigma is None or a.range_sigma > 0, "positive"),
-              ("bearing-sigma-deg", a.bearing_sigma_deg is None or a.bearing_sigma_deg > 0, "positive"))
-    for name, ok, what in checks:
-        if not ok:
-            raise CliError(f"--{name} must be {what}, got {getattr(a, name.replace('-', '_'))}")
     return _solver_config(a, PlanarConfig, subsample=a.subsample, odometry_calibration=a.odometry_calib,
                           calib_noise=a.calib_noise, noise=a.noise, landmarks=a.landmarks, start=a.start_prior,
                           range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg)
@@ -461,16 +510,10 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
     for w in log.warnings:
         print(f"swarmcal: note: {w}", file=sys.stderr)
     steps = _duration_steps(a.duration, a.subsample)
-    try:
-        result = solve_mrclam(log, cfg, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet),
-                              steps=steps)
-    except ValueError as exc:  # e.g. --start-prior groundtruth on a log without it
-        raise CliError(str(exc)) from exc
+    result = solve_mrclam(log, cfg, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet),
+                          steps=steps)
     trajectory = cfg.output
-    try:
-        paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, trajectory=trajectory)
-    except ValueError as exc:  # --output smoothed with --marginalisation messages
-        raise CliError(str(exc)) from exc
+    paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, trajectory=trajectory)
     stats = result.stats
     print(f"{log.name}: {stats.get('steps', '?')} steps in {stats['wall_time_s']:.1f} s -> {a.out}")
     from swarmcal.mrclam.output import summary
@@ -497,21 +540,21 @@ def _add_mrclam_model_args(s: argparse.ArgumentParser) -> None:
     g.add_argument("--noise", choices=["fitted", "paper"], default=d.noise,
                    help="noise model: fitted to the data by a pilot solve (the range-bearing sigmas and the "
                         "odometry's heading sigma; default) or the paper's (0.08 m / 2 deg; odometry 5 deg a step)")
-    g.add_argument("--range-sigma", type=float, metavar="M",
+    g.add_argument("--range-sigma", type=positive_float, metavar="M",
                    help="replace the paper's range sigma (m): the model with --noise paper, the pilot's with fitted")
-    g.add_argument("--bearing-sigma-deg", type=float, metavar="DEG",
+    g.add_argument("--bearing-sigma-deg", type=positive_float, metavar="DEG",
                    help="replace the paper's bearing sigma (deg), as --range-sigma")
     g.add_argument("--landmarks", choices=["anchors", "unknown"], default=d.landmarks,
                    help="landmarks as anchors at their surveyed positions (default) or as unknown variables")
     g.add_argument("--start-prior", choices=["auto", "groundtruth", "landmarks"], default=d.start,
                    help="first-pose prior: at the ground truth where the log has it (auto, default), or fitted "
                         "to the first landmark detections")
-    g.add_argument("--subsample", type=float, default=d.subsample, metavar="S",
+    g.add_argument("--subsample", type=positive_float, default=d.subsample, metavar="S",
                    help="solver step, s (default %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarmcal", description=(
+    p = Parser(prog="swarmcal", description=(
         "Distributed multi-robot localisation and extrinsic auto-calibration with Gaussian Belief "
         "Propagation on Lie groups (Murai et al., RA-L 2024)."))
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -549,11 +592,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "outliers: Fig. 6 left; comm-range: Fig. 6 right; mrclam: Table II")
     s.add_argument("name", choices=sorted(EXPERIMENTS))
     s.add_argument("--out", required=True, help="folder for the CSV files and plots")
-    s.add_argument("--seeds", type=int, default=10, help="runs per setting, averaged (default %(default)s, the paper's)")
-    s.add_argument("--jobs", type=int, default=1, help="parallel processes (0 = one per core)")
+    s.add_argument("--seeds", type=positive_int, default=10, help="runs per setting, averaged (default %(default)s, the paper's)")
+    s.add_argument("--jobs", type=nonnegative_int, default=1, help="parallel processes (0 = one per core)")
     s.add_argument("--quick", action="store_true", help="a tiny version that runs in seconds")
-    s.add_argument("--robots", type=int, help="override the number of robots")
-    s.add_argument("--steps", type=int, help="override the number of motions")
+    s.add_argument("--robots", type=positive_int, help="override the number of robots")
+    s.add_argument("--steps", type=positive_int, help="override the number of motions")
     s.add_argument("--data", nargs="+", metavar="DIR", help="mrclam: MRCLAM_DatasetN folders")
     s.add_argument("--reference", action="store_true",
                    help="mrclam: also solve every run by centralised batch LM and report the fixed-lag / batch ratio")
@@ -566,14 +609,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dataset", help="a dataset folder or a MR.CLAM folder (the robot reads only its own rows)")
     s.add_argument("--id", required=True, help="the robot id (as in meta.json; Robot<k> for MR.CLAM)")
     s.add_argument("--format", choices=["dataset", "mrclam"], help="the input's format (default: detected)")
-    s.add_argument("--duration", type=float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
+    s.add_argument("--duration", type=positive_float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
     _add_mrclam_model_args(s)
     s.add_argument("--out", required=True, help="folder for this robot's estimate and stats.json")
     s.add_argument("--connect", action="append", metavar="ENDPOINT", help="peer endpoint, e.g. tcp/10.0.0.2:7447")
     s.add_argument("--listen", action="append", metavar="ENDPOINT", help="own endpoint, e.g. tcp/0.0.0.0:7447")
-    s.add_argument("--start-delay", type=float, default=0.0, help="seconds to wait before starting the replay")
+    s.add_argument("--start-delay", type=nonnegative_float, default=0.0, help="seconds to wait before starting the replay")
     s.add_argument("--partition", help="inject: comma-separated peer ids whose messages are ignored ...")
-    s.add_argument("--partition-seconds", type=float, default=0.0,
+    s.add_argument("--partition-seconds", type=nonnegative_float, default=0.0,
                    help="... for this many seconds from the first one dropped (then it heals)")
     s.add_argument("--control", metavar="FILE", help='inject: peers to cut now, JSON {"cut": [ids]} '
                                                      "(re-read when it changes; swarm's partitions)")
@@ -581,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solver settings as JSON (every SolverConfig field; swarm writes it); replaces the solver flags")
     s.add_argument("--state", metavar="DIR", help="keep the robot's state in DIR (saved every --state-every steps "
                                                   "and at exit) and resume from it")
-    s.add_argument("--state-every", type=int, default=1, metavar="K", help="steps between state saves (default %(default)s)")
+    s.add_argument("--state-every", type=positive_int, default=1, metavar="K", help="steps between state saves (default %(default)s)")
     _add_deploy_args(s)
     _add_solver_args(s)
     s.set_defaults(func=cmd_robot)
@@ -591,9 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "then gather and evaluate their estimates")
     s.add_argument("dataset")
     s.add_argument("--out", required=True, help="estimate folder (robots/<id>/ holds each process's output)")
-    s.add_argument("--timeout", type=float, default=600.0, help="seconds before the processes are killed")
+    s.add_argument("--timeout", type=positive_float, default=600.0, help="seconds before the processes are killed")
     s.add_argument("--format", choices=["dataset", "mrclam"], help="the input's format (default: detected)")
-    s.add_argument("--duration", type=float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
+    s.add_argument("--duration", type=positive_float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
     s.add_argument("--no-plot", action="store_true", help="MR.CLAM: do not write trajectories.png")
     _add_mrclam_model_args(s)
     s.add_argument("--fault", action="append", metavar="SPEC",
@@ -621,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "GBP; writes EST/RobotK.tum, EST/calibration.csv, metrics and a plot")
     s.add_argument("directory", help="an MRCLAM_DatasetN folder")
     s.add_argument("--out", required=True, help="estimate folder")
-    s.add_argument("--duration", type=float, metavar="S",
+    s.add_argument("--duration", type=positive_float, metavar="S",
                    help="solve only the first S seconds of the log (default: all of it)")
     s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -651,14 +694,19 @@ def main(argv: list[str] | None = None) -> int:
     up), 2 bad usage or bad input (the message names the file, the row or the option), 130
     interrupted."""
     parser = build_parser()
-    a = parser.parse_args(argv)
+    try:
+        a = parser.parse_args(argv)
+    except SystemExit as exc:   # --help, --version, or a bad option (argparse printed why)
+        return exc.code
     try:
         return a.func(a)
-    except (DatasetError, MrclamError, CliError, ValueError, OSError, ImportError) as exc:
+    except (DatasetError, MrclamError, CliError, OSError, ImportError) as exc:   # the input
         print(f"swarmcal: error: {exc}", file=sys.stderr)
         return 2
-    except RuntimeError as exc:
-        print(f"swarmcal: failed: {exc}", file=sys.stderr)
+    except (RuntimeError, ValueError, ArithmeticError) as exc:   # the run (LinAlgError is a ValueError)
+        reason = " ".join(str(exc).split()) or "no reason given"
+        print(f"swarmcal: failed: {reason if isinstance(exc, RuntimeError) else f'{type(exc).__name__}: {reason}'}",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("swarmcal: interrupted", file=sys.stderr)

@@ -12,7 +12,7 @@ from swarmcal.factors import range_bearing, range_bearing_point
 from swarmcal.lie import SE2, wrap_angle
 from swarmcal.mrclam.config import (CALIBRATION_NOISE, ODOMETRY_GRADIENT_STEP, START_SIGMA_GROUNDTRUTH,
                                     START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN, PlanarConfig)
-from swarmcal.mrclam.reader import ROBOTS, MrclamLog, groundtruth_at, integrate_odometry, subsample_times
+from swarmcal.mrclam.reader import ROBOTS, MrclamError, MrclamLog, groundtruth_at, integrate_odometry, subsample_times
 
 @dataclass
 class Detections:
@@ -221,7 +221,7 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
             continue
         use_gt = config.start in ("auto", "groundtruth") and np.isfinite(gt[i, 0]).all()
         if config.start == "groundtruth" and not use_gt:
-            raise ValueError(f"{log.name}: Robot{robots[i]} has no ground truth at the first step")
+            raise MrclamError(f"{log.name}: Robot{robots[i]} has no ground truth at the first step")
         if use_gt:
             start[i], start_sigma[i] = gt[i, 0], START_SIGMA_GROUNDTRUTH
             source.append("groundtruth")

@@ -23,6 +23,8 @@ def need_rosbags() -> None:
 
 def add_convert_parser(sub) -> None:
     """``swarmcal convert {mrclam,dataset} SRC --out BAG``."""
+    from swarmcal.cli import positive_float
+
     s = sub.add_parser("convert", help="write a MR.CLAM log or a swarmcal dataset as a ROS 2 bag plus TOPICS.toml",
                        description="writes BAG (a rosbag2 directory, MCAP storage) and BAG/TOPICS.toml, the topic "
                                    "map that 'swarmcal solve BAG --topics BAG/TOPICS.toml' reads")
@@ -30,7 +32,7 @@ def add_convert_parser(sub) -> None:
                                                               "swarmcal (3D) dataset folder")
     s.add_argument("source", help="the folder to convert")
     s.add_argument("--out", required=True, help="bag directory to create (must not exist)")
-    s.add_argument("--step", type=float, default=1.0, help="graph step written into TOPICS.toml, s (default "
+    s.add_argument("--step", type=positive_float, default=1.0, help="graph step written into TOPICS.toml, s (default "
                                                           "%(default)s; dataset: also the seconds between its steps)")
     s.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default %(default)s)")
     s.set_defaults(func=cmd_convert)
@@ -41,8 +43,6 @@ def cmd_convert(a: argparse.Namespace) -> int:
     out = Path(a.out)
     if out.exists():
         raise TopicsError(f"{out}: exists; the bag writer creates a new directory")
-    if not a.step > 0:
-        raise TopicsError(f"--step must be positive, got {a.step}")
     if a.kind == "mrclam":
         from swarmcal.mrclam.reader import read_mrclam
         from swarmcal.ros.convert import mrclam_to_bag
@@ -120,9 +120,10 @@ def swarm_input(bag: str, topics_path: str, path: Path):
     return ds, times, path
 
 
-def solve_bag(a: argparse.Namespace, solve_3d) -> int:
-    """``swarmcal solve BAG --topics TOML --out EST``: 2D by the MR.CLAM model, 3D by
-    ``solve_3d(dataset, times, out)`` (the CLI's solve of a dataset)."""
+def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
+    """``swarmcal solve BAG --topics TOML --out EST``: 2D by the MR.CLAM model with the settings of
+    ``solver_2d()`` (the solver options given, as ``swarmcal mrclam``'s; the bag's step, noise and
+    start replace theirs), 3D by ``solve_3d(dataset, times, out)`` (the CLI's solve of a dataset)."""
     from swarmcal.progress import progress
 
     topics, data = load_bag(a.dataset, a.topics)
@@ -136,7 +137,10 @@ def solve_bag(a: argparse.Namespace, solve_3d) -> int:
     log = planar_log(data, topics)
     for w in log.warnings:
         print(f"swarmcal: note: {w}", file=sys.stderr)
-    config = planar_config(topics)
+    if getattr(a, "solver", "gbp") != "gbp":
+        raise TopicsError(f"--solver {a.solver}: a 2D bag is solved by GBP (the MR.CLAM model); the "
+                          "centralised solvers take 3D bags and datasets")
+    config = planar_config(topics, solver_2d())
     result = solve_planar(log, topics, config, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet))
     paths = write_mrclam_estimate(result, out, plot=importlib.util.find_spec("matplotlib") is not None)
     print(f"{log.name}: {result.stats['steps']} steps in {result.stats['wall_time_s']:.1f} s -> {out}")

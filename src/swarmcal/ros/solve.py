@@ -18,7 +18,7 @@ import numpy as np
 from swarmcal.mrclam.config import (START_SIGMA_GROUNDTRUTH, START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN,
                                     PlanarConfig)
 from swarmcal.mrclam.problem import landmark_start, prepare
-from swarmcal.mrclam.reader import MrclamLog
+from swarmcal.mrclam.reader import MrclamError, MrclamLog
 from swarmcal.mrclam.solve import PlanarResult, fit_and_solve, solve_mrclam
 from swarmcal.ros.topics import TopicMap, TopicsError
 
@@ -46,8 +46,8 @@ def solve_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig,
             result = solve_mrclam(log, config, progress=progress, steps=steps)
         else:
             result = _solve_custom(log, topics, config, progress, steps)
-    except ValueError as exc:
-        raise TopicsError(f"{log.name}: {exc}") from None
+    except MrclamError as exc:   # e.g. start = "groundtruth" without it
+        raise TopicsError(str(exc)) from None
     result.stats["robot_ids"] = [r.id for r in topics.robots]
     return result
 
