@@ -56,4 +56,4 @@ def test_mrclam_smoothed_trajectory(tmp_path, capsys):
                                   ["--range-sigma", "0"], ["--converge-tol", "-1"]])
 def test_mrclam_bad_options_are_clear_errors(tmp_path, capsys, args):
     assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "e"), *args]) == 2
-    assert f"{args[0]} must be" in capsys.readouterr().err
+    assert f"argument {args[0]}: must be" in capsys.readouterr().err

@@ -7,6 +7,7 @@ or the model's); the last ones run a slice of the real dataset 6 and are skipped
 from __future__ import annotations
 
 import json
+import importlib.metadata
 import importlib.util
 import math
 from dataclasses import replace
@@ -433,10 +434,13 @@ def test_write_estimate(tmp_path):
     np.testing.assert_allclose(row[1:3], res.poses_smoothed[1, 3, :2])   # the default output
     np.testing.assert_allclose(2 * math.atan2(row[6], row[7]), res.poses_smoothed[1, 3, 2], atol=1e-9)
     csv = (tmp_path / "EST" / "calibration.csv").read_text().splitlines()
-    assert csv[0] == "robot,bs_x,bs_y,bs_theta,bm_x,bm_y" and len(csv) == 4
+    assert csv[0] == "robot,bs_x,bs_y,bs_theta,bm_x,bm_y" and [r.split(",")[0] for r in csv[1:]] == [
+        "Robot1", "Robot2", "Robot3"]
+    assert [float(v) for v in csv[2].split(",")[1:]] == [*res.T_BS[1], *res.t_BM[1]]
     doc = json.loads((tmp_path / "EST" / "metrics.json").read_text())
     assert doc["metrics"]["T_WB_ate_m"] == pytest.approx(res.metrics["T_WB_ate_m"])
     assert doc["stats"]["noise_source"] == "fitted"
+    assert doc["swarmcal_version"] == importlib.metadata.version("swarmcal")
 
 
 # ----------------------------------------------------------------------------- real data

@@ -212,7 +212,8 @@ def test_bag_and_mrclam_files_give_the_same_result(mrclam_bag):
 def test_estimate_mcap_reads_back_with_anyreader(mrclam_bag):
     est = mrclam_bag / "est_bag"
     tum = {k: np.loadtxt(est / f"Robot{k}.tum") for k in range(1, 6)}
-    calib = np.loadtxt(est / "calibration.csv", delimiter=",", skiprows=1)
+    rows = [line.split(",") for line in (est / "calibration.csv").read_text().splitlines()[1:]]
+    calib = {rid: np.array(values, dtype=float) for rid, *values in rows}   # by robot id
     counts, tf_per_step, covs, paths, static = {}, [], [], {}, []
     with AnyReader([est / "estimate.mcap"]) as reader:
         for conn, stamp, raw in reader.messages():
@@ -248,13 +249,14 @@ def test_estimate_mcap_reads_back_with_anyreader(mrclam_bag):
                                    atol=1e-9)
     sensors = {t.child_frame_id: t for t in static}
     assert len(static) == 10
-    for row in calib:
-        s, mk = sensors[f"Robot{int(row[0])}/sensor"], sensors[f"Robot{int(row[0])}/marker"]
-        assert s.header.frame_id == f"Robot{int(row[0])}/base_link"
+    assert sorted(calib) == [f"Robot{k}" for k in range(1, 6)]
+    for rid, row in calib.items():
+        s, mk = sensors[f"{rid}/sensor"], sensors[f"{rid}/marker"]
+        assert s.header.frame_id == f"{rid}/base_link"
         np.testing.assert_allclose([s.transform.translation.x, s.transform.translation.y,
-                                    2 * math.atan2(s.transform.rotation.z, s.transform.rotation.w)], row[1:4],
+                                    2 * math.atan2(s.transform.rotation.z, s.transform.rotation.w)], row[0:3],
                                    atol=1e-9)
-        np.testing.assert_allclose([mk.transform.translation.x, mk.transform.translation.y], row[4:6], atol=1e-12)
+        np.testing.assert_allclose([mk.transform.translation.x, mk.transform.translation.y], row[3:5], atol=1e-12)
 
 
 @needs_mrclam
@@ -398,6 +400,28 @@ def test_explicit_starts_and_odometry_sigma_reach_the_planar_solve(tmp_path):
     np.testing.assert_allclose(result.noise.odometry, [0.05, 0.01, math.radians(5.0)])
     np.testing.assert_allclose(result.poses[:, 0], [[0, 0, 0], [0.5, -1.0, 0.25]], atol=0.05)
     assert len(result.times) == 12 and np.isfinite(result.poses).all()
+
+
+def test_2d_bag_solve_takes_the_solver_options(tmp_path, capsys):
+    import json
+
+    _synthetic_2d_bag(tmp_path / "bag")
+    (tmp_path / "TOPICS.toml").write_text(SYNTHETIC)
+    out = tmp_path / "est"
+    argv = ["solve", str(tmp_path / "bag"), "--topics", str(tmp_path / "TOPICS.toml"), "--out", str(out), "--quiet"]
+    assert main(argv + ["--iters-per-step", "4", "--max-iters-per-step", "0", "--robust", "huber", "--window", "4",
+                        "--output", "lagged", "--final-iters", "0", "--seed", "3"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    s = doc["settings"]
+    assert (s["iters_per_step"], s["robust"], s["window"], s["output"], s["final_iters"], s["seed"]) == (
+        4, "huber", 4, "lagged", 0, 3)
+    assert (s["subsample"], s["noise"]) == (0.5, "paper")   # the bag's own settings stay
+    assert doc["trajectory"] == "lagged" and doc["stats"]["iterations"] == 4 * 12
+    calibration = (out / "calibration.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in calibration[1:]] == ["alpha", "beta"]   # the ids, as the TUM files
+    assert (out / "alpha.tum").exists() and not (out / "Robot1.tum").exists()
+    capsys.readouterr()
+    assert main(argv + ["--solver", "lm"]) == 2 and "--solver lm" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- 3D

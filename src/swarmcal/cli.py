@@ -15,7 +15,8 @@ import numpy as np
 
 from swarmcal.evaluation import evaluate
 from swarmcal.mrclam.reader import MrclamError
-from swarmcal.io import DatasetError, json_safe, read_dataset, read_estimate, write_dataset, write_estimate
+from swarmcal.io import (DatasetError, json_safe, read_dataset, read_estimate, versioned, write_dataset,
+                         write_estimate)
 from swarmcal.progress import progress
 from swarmcal.sim import SimConfig, simulate
 
@@ -84,7 +85,7 @@ def window_steps(text: str) -> int:
 
 
 def write_json(path: Path, obj) -> None:
-    path.write_text(json.dumps(json_safe(obj), indent=2) + "\n")
+    path.write_text(json.dumps(json_safe(versioned(obj)), indent=2) + "\n")
 
 
 # -- simulate ------------------------------------------------------------------------------
@@ -516,9 +517,9 @@ def cmd_mrclam(a: argparse.Namespace) -> int:
     paths = write_mrclam_estimate(result, Path(a.out), plot=not a.no_plot, trajectory=trajectory)
     stats = result.stats
     print(f"{log.name}: {stats.get('steps', '?')} steps in {stats['wall_time_s']:.1f} s -> {a.out}")
-    from swarmcal.mrclam.output import summary
+    from swarmcal.mrclam.output import robot_ids, summary
 
-    print(summary(result.metrics, trajectory, [f"Robot{k}" for k in result.robots]))
+    print(summary(result.metrics, trajectory, robot_ids(result)))
     for p in paths:
         print(f"wrote {p}")
     from swarmcal.ros.commands import write_rerun_if_asked
@@ -557,6 +558,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="swarmcal", description=(
         "Distributed multi-robot localisation and extrinsic auto-calibration with Gaussian Belief "
         "Propagation on Lie groups (Murai et al., RA-L 2024)."))
+    from swarmcal import __version__
+
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     from swarmcal.ros.commands import add_convert_parser, add_ros_args
 

@@ -739,7 +739,7 @@ def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = 
     if solver_stats is None:
         stats.unlink(missing_ok=True)
     else:
-        stats.write_text(json.dumps(json_safe(solver_stats), indent=1, default=str) + "\n", encoding="utf-8")
+        stats.write_text(json.dumps(json_safe(versioned(solver_stats)), indent=1, default=str) + "\n", encoding="utf-8")
 
 
 def _sigmas_from_covariances(est: Estimate) -> Estimate:
@@ -750,6 +750,13 @@ def _sigmas_from_covariances(est: Estimate) -> Estimate:
         if C is not None:
             changes[sigma_attr] = np.sqrt(np.maximum(np.diagonal(C, axis1=-2, axis2=-1), 0.0))
     return replace(est, **changes) if changes else est
+
+
+def versioned(doc: dict) -> dict:
+    """``doc`` with the version of swarmcal that wrote it (``swarmcal_version``), for a run's JSON files."""
+    from swarmcal import __version__
+
+    return {"swarmcal_version": __version__, **doc}
 
 
 def json_safe(obj):

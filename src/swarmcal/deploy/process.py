@@ -48,6 +48,7 @@ from swarmcal.deploy import source as source_io
 from swarmcal.deploy import state as state_file
 from swarmcal.deploy.node import FinalPhase, RobotNode, four_variable_bytes
 
+from swarmcal.io import versioned
 from swarmcal.team import SolverConfig
 
 SAMPLE_PERIOD_S = 1.0
@@ -407,7 +408,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "samples": {"columns": ["t_s", "rss_mib", "receive_queue", "steps_added"], "rows": samples.rows,
                         "period_s": samples.period},
         }
-        (cfg.out / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
+        (cfg.out / "stats.json").write_text(json.dumps(versioned(stats), indent=2, default=str) + "\n")
         link.close()
     return stats
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmcal.io import json_safe
+from swarmcal.io import json_safe, versioned
 from swarmcal.lie import SE3
 from swarmcal.mrclam.solve import PlanarResult
 from swarmcal.team import OUTPUTS
@@ -25,13 +25,18 @@ def se3_of_xytheta(poses: np.ndarray) -> np.ndarray:
 
 
 
+def robot_ids(result: PlanarResult) -> list[str]:
+    """The robots' ids in the files: a bag's (``stats["robot_ids"]``), else MR.CLAM's ``Robot<k>``."""
+    return result.stats.get("robot_ids") or [f"Robot{k}" for k in result.robots]
+
+
 def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot: bool = True,
                           trajectory: str | None = None) -> list[Path]:
     """Write ``result`` into the estimate folder ``out_dir`` (created).
 
-    ``RobotK.tum`` (TUM lines ``timestamp tx ty tz qx qy qz qw``, dataset time in s, z = 0, one
+    ``<id>.tum`` (:func:`robot_ids`; TUM lines ``timestamp tx ty tz qx qy qz qw``, dataset time in s, z = 0, one
     line per step) of ``trajectory`` (default: the configured output): "filter" (``poses``), "lagged" (``poses_lagged``) or
-    "smoothed" (``poses_smoothed``); ``calibration.csv`` (``robot,bs_x,bs_y,bs_theta,bm_x,bm_y``),
+    "smoothed" (``poses_smoothed``); ``calibration.csv`` (``robot,bs_x,bs_y,bs_theta,bm_x,bm_y``, by id),
     ``metrics.json`` (metrics or ``"unscored"``, settings, noise, stats without per-step arrays
     plus per-step time / RSS summaries) and ``trajectories.png`` (with ``plot``). Returns the paths.
     """
@@ -45,15 +50,16 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
     if poses is None:
         raise ValueError(f"no {trajectory!r} trajectory in this result; expected one of "
                          f"{', '.join(t for t in OUTPUTS if t != 'smoothed' or result.poses_smoothed is not None)}")
-    for i, k in enumerate(result.robots):
+    names = robot_ids(result)
+    for i, name in enumerate(names):
         ok = np.isfinite(poses[i]).all(-1)
-        path = out / f"Robot{k}.tum"
+        path = out / f"{name}.tum"
         write_tum(path, result.times[ok], se3_of_xytheta(poses[i][ok]))
         paths.append(path)
     path = out / "calibration.csv"
     lines = ["robot,bs_x,bs_y,bs_theta,bm_x,bm_y"]
-    for i, k in enumerate(result.robots):
-        lines.append(",".join([str(k)] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i])]))
+    for i, name in enumerate(names):
+        lines.append(",".join([name] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i])]))
     path.write_text("\n".join(lines) + "\n")
     paths.append(path)
     stats = {k: v for k, v in result.stats.items() if k not in ("step_time_s", "rss_mib", "iterations_per_step")}
@@ -66,7 +72,7 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
            "settings": asdict(result.config), "range_bearing_sigma": result.noise.range_bearing,
            "odometry_sigma": result.noise.odometry, "noise_correlation_time": result.noise.tau, "stats": stats}
     path = out / "metrics.json"
-    path.write_text(json.dumps(json_safe(doc), indent=1) + "\n")
+    path.write_text(json.dumps(json_safe(versioned(doc)), indent=1) + "\n")
     paths.append(path)
     if plot:
         paths.append(plot_trajectories(result, out / "trajectories.png", trajectory))
@@ -87,8 +93,8 @@ def plot_trajectories(result: PlanarResult, path: str | os.PathLike, trajectory:
     fig = Figure(figsize=(9, 6))
     ax = fig.subplots()
     colours = colormaps["tab10"](np.arange(len(result.robots)))
-    for i, k in enumerate(result.robots):
-        ax.plot(poses[i, :, 0], poses[i, :, 1], "-", color=colours[i], lw=1.2, label=f"Robot{k}")
+    for i, name in enumerate(robot_ids(result)):
+        ax.plot(poses[i, :, 0], poses[i, :, 1], "-", color=colours[i], lw=1.2, label=name)
         if np.isfinite(result.groundtruth[i]).any():
             ax.plot(result.groundtruth[i, :, 0], result.groundtruth[i, :, 1], "--", color=colours[i], lw=0.8,
                     alpha=0.7)

@@ -152,6 +152,8 @@ def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
 
 
 def planar_ros_outputs(result, out: Path, trajectory: str) -> list[Path]:
-    """``<id>.tum`` and ``estimate.mcap`` of a planar result (ids from ``stats["robot_ids"]`` when a
-    bag gave them, else ``Robot<k>``); the hook of :func:`~swarmcal.mrclam.write_mrclam_estimate`."""
-    return write_ros_estimate(out, planar_trajectories(result, trajectory, result.stats.get("robot_ids")))
+    """``<id>.tum`` and ``estimate.mcap`` of a planar result (:func:`~swarmcal.mrclam.output.robot_ids`);
+    the hook of :func:`~swarmcal.mrclam.write_mrclam_estimate`."""
+    from swarmcal.mrclam.output import robot_ids
+
+    return write_ros_estimate(out, planar_trajectories(result, trajectory, robot_ids(result)))
