@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import math
 
@@ -94,7 +95,8 @@ def test_every_solver_option_reaches_the_robot(tiny, tmp_path):
     cfg = every_option_changed()
     cfg.comm_failure = 0.5
     run = run_swarm(path, tmp_path / "out", cfg, ["--settle", "1", "--final-threshold", "0"], timeout=120)
-    for stats in run.robots:
+    for stats in run.robots:   # each robot's stats.json, with the version that wrote it
+        assert stats["swarmcal_version"] == importlib.metadata.version("swarmcal")
         for f in dataclasses.fields(SolverConfig):
             assert stats["solver"][f.name] == getattr(cfg, f.name), f.name
     assert sum(s["comm_failures"] for s in run.robots) > 0
@@ -159,7 +161,7 @@ def test_bad_fault_and_solver_config_exit_2(tiny, tmp_path, capsys):
                  "--solver-config", str(tmp_path / "s.json")]) == 2
     assert "s.json" in capsys.readouterr().err
     assert main(["robot", str(path), "--id", "r000", "--out", str(tmp_path / "r"), "--final-threshold", "-1"]) == 2
-    assert "--final-threshold must be >= 0" in capsys.readouterr().err
+    assert "argument --final-threshold: must be a number >= 0" in capsys.readouterr().err
 
 
 def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
