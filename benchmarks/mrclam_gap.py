@@ -13,7 +13,7 @@ each scored by its fixed-lag RMSE ATE (a step's estimate when it leaves the wind
   their other variables, linearised there, kept as one dense Gaussian), the way GTSAM's batch
   fixed-lag smoother does it (a reference, not a bound: under calibration noise per-step LM can
   settle in a worse minimum than GBP, ``docs/results.md``);
-* ``batch``: :func:`swarmcal.planar.batch_reference` (LM on the whole graph, from ``gbp``);
+* ``batch``: :func:`swarmcal.mrclam.batch_reference` (LM on the whole graph, from ``gbp``);
 
 and ``gbp-smoothed``: ``gbp``'s whole log smoothed at the end by back-substituting the window's
 conditionals (joint marginalisation only; scored as a whole trajectory, not fixed-lag).

@@ -1,11 +1,16 @@
-"""The package layout: the module-level import graph of ``swarmcal`` has no cycle."""
+"""The package layout: the module-level import graph of ``swarmcal`` has no cycle, every dotted
+``swarmcal.`` name in the sources and docs exists, and docs/format.md is the shared spec."""
 
 import ast
+import re
 from pathlib import Path
+
+import pytest
 
 import swarmcal
 
 ROOT = Path(swarmcal.__file__).parent
+REPO = Path(__file__).resolve().parents[1]
 
 
 def module_name(path: Path) -> str:
@@ -48,3 +53,54 @@ def test_the_import_graph_is_acyclic():
     for m in graph:
         if m not in state:
             visit(m, [m])
+
+
+def _names(body: list) -> dict:
+    """The names a module or class body defines -> their node (None for imports and assignments)."""
+    out = {}
+    for node in body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out[node.name] = node
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            out |= {(a.asname or a.name).split(".")[0]: None for a in node.names}
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for t in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                out |= {n.id: None for n in ast.walk(t) if isinstance(n, ast.Name)}
+        elif isinstance(node, (ast.If, ast.Try)):
+            out |= _names(node.body + getattr(node, "orelse", []) + [n for h in getattr(node, "handlers", [])
+                                                                    for n in h.body])
+    return out
+
+
+def resolves(dotted: str) -> bool:
+    """Whether ``swarmcal.a.b.name`` names a module of the package, or something its source defines."""
+    modules = {module_name(p): p for p in ROOT.rglob("*.py")}
+    parts = dotted.split(".")
+    k = max(i for i in range(1, len(parts) + 1) if ".".join(parts[:i]) in modules)
+    body = ast.parse(modules[".".join(parts[:k])].read_text()).body
+    for part in parts[k:]:
+        names = _names(body)
+        if part not in names:
+            return False
+        if not isinstance(names[part], ast.ClassDef):
+            return True   # a function's or a value's attributes: not checked
+        body = names[part].body
+    return True
+
+
+def test_every_dotted_swarmcal_name_in_the_sources_and_docs_exists():
+    texts = list(ROOT.rglob("*.py")) + list((REPO / "docs").glob("*.md")) + [REPO / "README.md"]
+    stale = [f"{path.name}: {name}" for path in texts
+             for name in dict.fromkeys(re.findall(r"\bswarmcal(?:\.\w+)+", path.read_text()))
+             if not name.endswith((".py", ".md", ".json", ".csv")) and not resolves(name)]
+    assert not stale, stale
+
+
+def test_the_format_in_docs_is_the_specs():
+    """docs/format.md is the dataset format of the project's shared spec, verbatim."""
+    from conftest import SHARED
+
+    spec = SHARED / "spec" / "dataset-format.md"
+    if not spec.is_file():
+        pytest.skip(f"no shared spec at {spec} to compare docs/format.md with")
+    assert (REPO / "docs" / "format.md").read_text() == spec.read_text()

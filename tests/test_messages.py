@@ -1,4 +1,4 @@
-"""Tests of swarmcal.messages: round trips (exact in F8, float32 in F4), sizes, every rejection and drop,
+"""Tests of swarmcal.deploy.messages: round trips (exact in F8, float32 in F4), sizes, every rejection and drop,
 compression, fuzzing."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tests for swarmcal.planar: the 2D MR.CLAM team model and its sliding-window GBP solve.
+"""Tests for swarmcal.mrclam: the 2D MR.CLAM team model and its sliding-window GBP solve.
 
 Most tests use a small synthetic log with exact measurements (so any error is the solver's
 or the model's); the last ones run a slice of the real dataset 6 and are skipped without it.

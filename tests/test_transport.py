@@ -1,4 +1,4 @@
-"""Tests of swarmcal.transport: the in-process network and Zenoh on loopback (in-process and
+"""Tests of swarmcal.deploy.transport: the in-process network and Zenoh on loopback (in-process and
 across processes), queryables, vanished peers, TLS. Every wait has a deadline."""
 
 from __future__ import annotations

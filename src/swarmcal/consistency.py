@@ -1,7 +1,7 @@
 """Consistency of an estimate's marginal covariances against ground truth.
 
 For every estimated quantity the error ``e`` is taken in the frames of the spec's
-``covariance.csv`` (``shared/spec/dataset-format.md``, version 1.1): ``T_WB`` translation
+``covariance.csv`` (``docs/format.md``, version 1.1): ``T_WB`` translation
 ``t_gt - t_est`` in the world frame, ``T_WB`` rotation ``Log(R_est^T R_gt)`` in the body
 frame (so that ``R_gt = R_est Exp(e)``), ``T_BS`` the same in frames B / S, ``t_BM`` in B.
 With ``C`` the estimate's covariance of that block (full where the estimate has one,

@@ -301,7 +301,7 @@ class CalibratedBetween(Factor):
     (``d`` the tangent dimension); ``z(c) = z0 Exp(G c)`` and ``r = Log(z(c)^-1 T_WB(t-1)^-1 T_WB(t))``.
     For odometry integrated from velocity commands, ``c`` holds the commands' delay and the log of
     their turn-rate scale and ``G`` the derivative of the integrated motion
-    (:func:`swarmcal.planar.odometry_at`).
+    (:func:`swarmcal.mrclam.problem.odometry_at`).
     """
 
     group: Group

@@ -1,4 +1,4 @@
-"""The swarmcal dataset / estimate format (``shared/spec/dataset-format.md``, version 1, 3D).
+"""The swarmcal dataset / estimate format (``docs/format.md``, version 1, 3D).
 
 Robot ``i`` is ``robots[i]``; poses are ``(..., 4, 4)`` homogeneous matrices, ``T_AB``
 being the pose of frame B in frame A. Readers accept ``name.csv`` or ``name.csv.gz``,

@@ -66,7 +66,7 @@ class RobotProcessConfig:
     """How one robot process runs: replay, settling, faults to inject, where to write.
 
     ``steps_per_second``: None for the progress-driven replay, else a wall-clock replay rate.
-    ``tls_dir``: key folder (:mod:`swarmcal.security`): mutual TLS on ``tls/`` endpoints and
+    ``tls_dir``: key folder (:mod:`swarmcal.deploy.security`): mutual TLS on ``tls/`` endpoints and
     Zenoh access control from the roster; ``roster``: roster file (default: the dataset's robots).
     ``partition`` peers are cut for ``partition_seconds`` from the first of their batches dropped;
     ``control``: a JSON file ``{"cut": [ids]}`` re-read when it changes, the peers to cut now

@@ -1,6 +1,6 @@
 """How robots exchange message batches: a minimal transport interface, two implementations.
 
-:class:`Transport` moves opaque payloads (the bytes of :mod:`swarmcal.messages`) between
+:class:`Transport` moves opaque payloads (the bytes of :mod:`swarmcal.deploy.messages`) between
 robot ids. :class:`InProcessNetwork` hands out endpoints sharing in-memory queues (one
 process, optional seeded random loss; tests and simulated deployments).
 :class:`ZenohTransport` is one robot process on a Zenoh peer-to-peer network: peer mode,

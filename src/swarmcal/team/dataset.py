@@ -1,4 +1,4 @@
-"""The 3D team of a swarmcal dataset (``shared/spec/dataset-format.md``, the paper's simulator) and
+"""The 3D team of a swarmcal dataset (``docs/format.md``, the paper's simulator) and
 its distributed solve.
 
 Step ``t`` adds every local robot's ``T_WB(t)`` by dead reckoning from its previous estimate and
