@@ -67,7 +67,6 @@ def number(kind: type = float, low: float | None = None, high: float | None = No
             raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
         return value
 
-    parse.__name__ = what
     return parse
 
 
@@ -243,9 +242,8 @@ def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = N
 
 def cmd_solve(a: argparse.Namespace) -> int:
     if getattr(a, "topics", None):  # the input is a ROS 2 bag
-        from swarmcal.ros.commands import solve_bag
-
         from swarmcal.mrclam.config import PlanarConfig
+        from swarmcal.ros.commands import solve_bag
 
         return solve_bag(a, lambda ds, times, out: _solve_dataset(ds, a, times),
                          lambda: _solver_config(a, PlanarConfig))
@@ -390,7 +388,7 @@ def _duration_steps(duration: float | None, period: float) -> int | None:
     return int(math.floor(duration / period + 1e-9)) + 1
 
 
-def _mrclam_only(a: argparse.Namespace, fmt: str) -> None:
+def _check_duration(a: argparse.Namespace, fmt: str) -> None:
     """``--duration`` cuts a MR.CLAM log; a dataset has no such option."""
     if a.duration is not None and fmt != "mrclam":
         raise CliError("--duration applies to a MR.CLAM folder")
@@ -407,7 +405,7 @@ def cmd_robot(a: argparse.Namespace) -> int:
             solver = read_solver_config(Path(a.solver_config), source_io.config_class(fmt))
         else:
             solver = _planar_config(a) if fmt == "mrclam" else _solver_config(a)
-    _mrclam_only(a, fmt)
+    _check_duration(a, fmt)
     steps = _duration_steps(a.duration, getattr(solver, "subsample", 1.0))
     cfg = RobotProcessConfig(dataset=Path(a.dataset), robot_id=a.id, out=Path(a.out), connect=a.connect or [],
                              listen=a.listen or [], team=a.team, steps_per_second=a.rate, settle_seconds=a.settle,
@@ -447,7 +445,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     elif fmt == "dataset":
         ds = read_dataset(dataset)
     solver = _planar_config(a) if fmt == "mrclam" else _solver_config(a)
-    _mrclam_only(a, fmt)
+    _check_duration(a, fmt)
     with input_stage():   # the faults, keys and roster
         faults = [parse_fault(f) for f in a.fault or []]
         run = run_swarm(dataset, out, solver, extra, faults, timeout=a.timeout,
