@@ -57,3 +57,13 @@ def test_mrclam_smoothed_trajectory(tmp_path, capsys):
 def test_mrclam_bad_options_are_clear_errors(tmp_path, capsys, args):
     assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "e"), *args]) == 2
     assert f"argument {args[0]}: must be" in capsys.readouterr().err
+
+
+def test_a_failed_mrclam_solve_exits_1(tmp_path, capsys, monkeypatch):
+    def singular(*args, **kwargs):
+        np.linalg.cholesky(-np.eye(2))
+
+    monkeypatch.setattr("swarmcal.mrclam.solve.solve_mrclam", singular)
+    assert main(["mrclam", str(DATASET6), "--out", str(tmp_path / "e"), *FLAGS]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("swarmcal: failed: LinAlgError: ") and "Traceback" not in err, err
