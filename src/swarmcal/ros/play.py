@@ -91,19 +91,21 @@ def add_play_parser(sub) -> None:
     s.add_argument("bag", help="the bag to play")
     s.add_argument("--topics", metavar="TOML", help="play only the topics this topic map names, and /tf_static "
                                                      "(default: every topic of the bag)")
-    s.add_argument("--rate", type=float, default=1.0, metavar="R",
+    from swarmcal.cli import nonnegative_float, nonnegative_int, positive_float
+
+    s.add_argument("--rate", type=positive_float, default=1.0, metavar="R",
                    help="playback speed: record-time gaps are divided by R (default %(default)s)")
-    s.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of bag time (default: all)")
+    s.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds of bag time (default: all)")
     env = os.environ.get("ROS_DISTRO")
     s.add_argument("--ros-distro", choices=DISTROS, default=env if env in DISTROS else DEFAULT_DISTRO,
                    help="the ROS 2 side's distribution: jazzy writes RIHS01 type hashes, humble "
                         "'TypeHashNotSupported' (default: $ROS_DISTRO when it is one of these, else jazzy)")
-    s.add_argument("--domain", type=int, help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
+    s.add_argument("--domain", type=nonnegative_int, help="ROS domain id (default: $ROS_DOMAIN_ID, else 0)")
     s.add_argument("--node", default="swarmcal_player", help="the ROS 2 node name (default %(default)s)")
     s.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable; default tcp/localhost:7447 unless --listen)")
     s.add_argument("--listen", action="append", metavar="ENDPOINT", help="own Zenoh endpoint, e.g. tcp/0.0.0.0:7447")
-    s.add_argument("--delay", type=float, default=0.5, metavar="S",
+    s.add_argument("--delay", type=nonnegative_float, default=0.5, metavar="S",
                    help="seconds to wait once connected, for the subscribers to be discovered (default %(default)s)")
     s.set_defaults(func=cmd_play)
 
