@@ -37,8 +37,8 @@ from swarmcal.io import Dataset, GroundTruth
 from swarmcal.lie import SE3, SO3, wrap_angle
 from swarmcal.mrclam.reader import (GroundTruth as PlanarGroundTruth, Landmarks, Measurements, MrclamLog, Odometry,
                                     RobotLog)
-from swarmcal.ros.cdr import decode, decode_many
-from swarmcal.ros.topics import ROLE_TYPES, TF, TWIST, TopicMap, TopicsError
+from swarmcal.ros.cdr import decode, decode_many, decode_ranges
+from swarmcal.ros.topics import ROLE_TYPES, TF, TWIST, RangeTopic, Robot, TopicMap, TopicsError
 
 #: Sigmas used in 3D where ``[noise]`` and the bag give none (the simulator's defaults).
 DEFAULT_3D = {"range": 0.05, "bearing": math.radians(5.0), "odometry": (0.01, math.radians(1.0)),
@@ -62,14 +62,44 @@ class TopicData:
     child: np.ndarray | None = None
 
 
+#: Why a range message is skipped (the keys of :attr:`RangeData.skipped`).
+SKIP_REASONS = ("undecodable", "non-finite", "out of bounds")
+
+
+def _empty(dtype=float) -> np.ndarray:
+    return np.zeros(0, dtype=dtype)
+
+
+@dataclass
+class RangeData:
+    """The ranges of every ``[[range]]`` topic as one table sorted by stamp (M rows): ``t`` s (the
+    header stamp), ``source``/``target`` tag or landmark ids (object), ``range`` m, ``sigma`` m (NaN:
+    not given); ``skipped``: messages left out, by reason (:data:`SKIP_REASONS`)."""
+
+    t: np.ndarray = field(default_factory=_empty)
+    source: np.ndarray = field(default_factory=lambda: _empty(object))
+    target: np.ndarray = field(default_factory=lambda: _empty(object))
+    range: np.ndarray = field(default_factory=_empty)
+    sigma: np.ndarray = field(default_factory=_empty)
+    skipped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SKIP_REASONS, 0))
+
+
 @dataclass
 class BagData:
-    """The topics a TopicMap names (topic -> data) and ``/tf_static`` transforms
-    (``(parent, child) -> (4, 4)``)."""
+    """The topics a TopicMap names (topic -> data; range topics are in ``ranges``) and
+    ``/tf_static`` transforms (``(parent, child) -> (4, 4)``)."""
 
     path: Path
     topics: dict[str, TopicData]
     static: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    ranges: RangeData = field(default_factory=RangeData)
+
+    def detections(self, robot: Robot) -> TopicData:
+        """The detections of ``robot`` (none when it has no detections topic)."""
+        if robot.detections is None:
+            return TopicData(TF, _empty(), frame=_empty(object), child=_empty(object), position=np.zeros((0, 3)),
+                             quaternion=np.zeros((0, 4)))
+        return self.topics[robot.detections]
 
 
 def _collect(msgtype: str, msgs: list) -> TopicData:
@@ -92,13 +122,13 @@ def _collect(msgtype: str, msgs: list) -> TopicData:
 
 def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
     """Read the topics of ``topics`` (and ``/tf_static``) from the bag at ``path`` (rosbags reads the
-    storage, :mod:`swarmcal.ros.cdr` decodes the messages).
+    storage, :mod:`swarmcal.ros.cdr` decodes the messages). Only these connections are read, and no
+    message definition in the bag is parsed: topics of other types, known or not, are ignored.
 
     Raises TopicsError for a missing bag or topic, a topic of another message type, and a bag
-    that cannot be read to its end (truncated or corrupt), naming the bag and the topic.
+    that cannot be read to its end (truncated or corrupt), naming the bag, the key and the topic.
     """
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.rosbag2 import Reader
 
     path = Path(path)
     if not path.exists():
@@ -107,20 +137,20 @@ def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
     msgs: dict[str, list] = {t: [] for t in wanted}
     static: list = []
     try:
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with Reader(path) as reader:
             present = {c.topic: c.msgtype for c in reader.connections}
-            for topic, (rid, role) in wanted.items():
+            for topic, (key, role) in wanted.items():
                 if topic not in present:
-                    raise TopicsError(f"{path}: topic {topic} ({rid} {role}, {topics.source}) is not in the bag; "
+                    raise TopicsError(f"{path}: topic {topic} ({topics.source}: {key}) is not in the bag; "
                                       f"it has {', '.join(sorted(present)) or 'no topics'}")
                 if present[topic] not in ROLE_TYPES[role]:
-                    raise TopicsError(f"{path}: topic {topic} ({rid} {role}) has type {present[topic]}, "
+                    raise TopicsError(f"{path}: topic {topic} ({topics.source}: {key}) has type {present[topic]}, "
                                       f"expected {' or '.join(ROLE_TYPES[role])}")
             conns = [c for c in reader.connections if c.topic in wanted or (c.topic == "/tf_static"
                                                                             and c.msgtype == TF)]
             for conn, _, raw in reader.messages(connections=conns):
                 (static if conn.topic == "/tf_static" else msgs[conn.topic]).append(raw)
-            data = {t: _collect(present[t], m) for t, m in msgs.items()}
+            data = {t: _collect(present[t], m) for t, m in msgs.items() if wanted[t][1] != "range"}
             static = [decode(TF, raw) for raw in static]
     except TopicsError:
         raise
@@ -128,12 +158,38 @@ def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
         raise TopicsError(f"{path}: cannot read the bag (truncated or corrupt?): "
                           f"{type(exc).__name__}: {exc}") from None
     for topic, d in data.items():
-        rid, role = wanted[topic]
+        key, role = wanted[topic]
         if role == "odometry" and len(d.t) < 2:
-            raise TopicsError(f"{path}: topic {topic} ({rid} odometry) has {len(d.t)} messages, expected at least 2")
+            raise TopicsError(f"{path}: topic {topic} ({key}) has {len(d.t)} messages, expected at least 2")
     transforms = {(frame, child): _poses(np.array(p[:3]), np.array(p[3:])) for m in static
                   for _, frame, child, p in m}
-    return BagData(path=path, topics=data, static=transforms)
+    return BagData(path=path, topics=data, static=transforms,
+                   ranges=range_data([(rt, msgs[rt.topic]) for rt in topics.ranges]))
+
+
+def range_data(topics: list[tuple[RangeTopic, list]]) -> RangeData:
+    """The ranges of raw sensor_msgs/Range messages, one list per topic, as one table sorted by
+    stamp; undecodable, non-finite and out-of-bounds messages skipped and counted."""
+    skipped = dict.fromkeys(SKIP_REASONS, 0)
+    parts = []
+    for rt, raws in topics:
+        t, (lo, hi, r), ok = decode_ranges(raws)
+        finite = ok & np.isfinite(r) & np.isfinite(t)
+        bounded = finite & (lo < hi)           # min_range >= max_range (both 0, say): no bounds given
+        inside = ~bounded | ((r >= lo) & (r <= hi))
+        keep = finite & inside
+        skipped["undecodable"] += int((~ok).sum())
+        skipped["non-finite"] += int((ok & ~finite).sum())
+        skipped["out of bounds"] += int((finite & ~inside).sum())
+        n = int(keep.sum())
+        parts.append((t[keep], np.full(n, rt.source, dtype=object), np.full(n, rt.target, dtype=object), r[keep],
+                      np.full(n, np.nan if rt.sigma is None else rt.sigma)))
+    if not parts:
+        return RangeData(skipped=skipped)
+    t, source, target, r, sigma = (np.concatenate([q[j] for q in parts]) for j in range(5))
+    order = np.argsort(t, kind="stable")
+    return RangeData(t=t[order], source=source[order], target=target[order], range=r[order], sigma=sigma[order],
+                     skipped=skipped)
 
 
 # --------------------------------------------------------------------------- ids
@@ -208,7 +264,7 @@ def planar_log(data: BagData, topics: TopicMap) -> MrclamLog:
         else:
             keep = _strictly_increasing(od.t)
             odometry = unicycle_commands(od.t[keep], od.position[keep, :2], _yaw(od.quaternion[keep]))
-        det = data.topics[r.detections]
+        det = data.detections(r)
         known = np.array([c in subject for c in det.child], dtype=bool)
         for c in det.child[~known]:
             unknown[c] = unknown.get(c, 0) + 1
@@ -313,7 +369,7 @@ def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, di
             prior[i] = gt[i, 0]
         else:
             prior[i] = _poses(r.start[:3], r.start[3:] / np.linalg.norm(r.start[3:]))
-        det = data.topics[r.detections]
+        det = data.detections(r)
         sensor = next(iter(det.frame), None)
         if sensor is not None and (f"{r.id}/base_link", sensor) in data.static:
             T_BS[i] = data.static[(f"{r.id}/base_link", sensor)]

@@ -1,5 +1,5 @@
-"""A fast CDR codec for the four input message types (TwistStamped, PoseStamped, nav_msgs/Odometry,
-TFMessage), the fields swarmcal uses.
+"""A fast CDR codec for the input message types (TwistStamped, PoseStamped, nav_msgs/Odometry,
+TFMessage, sensor_msgs/Range), the fields swarmcal uses.
 
 rosbags' generic (de)serialiser builds one Python object per nested message (~50 us to read a
 TwistStamped, ~250 us to build and write one); MR.CLAM dataset 6 has 600,000 messages. These
@@ -21,6 +21,7 @@ TWIST = "geometry_msgs/msg/TwistStamped"
 POSE = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF = "tf2_msgs/msg/TFMessage"
+RANGE = "sensor_msgs/msg/Range"
 
 
 class CdrError(ValueError):
@@ -129,6 +130,42 @@ def decode_many(msgtype: str, raws: list) -> tuple[np.ndarray, np.ndarray]:
     nsec = np.ascontiguousarray(rows[:, 8:12]).view(e + "u4")[:, 0].astype(np.float64)
     values = np.ascontiguousarray(rows[:, start:start + 8 * k]).view(e + "f8").astype(np.float64)
     return sec + nsec * 1e-9, values
+
+
+def _range(m: _In) -> tuple[float, tuple[float, ...]]:
+    """Stamp and (field_of_view, min_range, max_range, range) of a sensor_msgs/Range; a trailing
+    field (``variance``, ROS 2 Jazzy on) is not read."""
+    t, _ = m.header()
+    m._take("B", 1, 1)   # radiation_type
+    return t, m._take("4f", 16, 4)
+
+
+def decode_ranges(raws: list) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """Stamps ``(n,)`` s, ``(min_range, max_range, range)`` each ``(n,)`` m, and ``ok (n,)`` (False:
+    the bytes are not a Range; its values are NaN) of sensor_msgs/Range messages.
+
+    Messages of one length, byte order and frame_id length share one layout: the first of each
+    such group is parsed and the whole group read as one array.
+    """
+    n = len(raws)
+    t, v, ok = np.full(n, np.nan), np.full((n, 3), np.nan), np.zeros(n, dtype=bool)
+    groups: dict[tuple, list[int]] = {}
+    for i, raw in enumerate(raws):
+        groups.setdefault((len(raw), bytes(raw[:2]), bytes(raw[12:16])), []).append(i)
+    for idx in groups.values():
+        try:
+            m = _In(raws[idx[0]])
+            _range(m)
+        except CdrError:
+            continue
+        rows = np.frombuffer(b"".join(bytes(raws[i]) for i in idx), dtype=np.uint8).reshape(len(idx), -1)
+        start = 4 + m.o - 12   # min_range, max_range, range: the last three float32
+        sec = np.ascontiguousarray(rows[:, 4:8]).view(m.e + "i4")[:, 0]
+        nsec = np.ascontiguousarray(rows[:, 8:12]).view(m.e + "u4")[:, 0]
+        t[idx] = sec + nsec * 1e-9
+        v[idx] = np.ascontiguousarray(rows[:, start:start + 12]).view(m.e + "f4")
+        ok[idx] = True
+    return t, (v[:, 0], v[:, 1], v[:, 2]), ok
 
 
 class _Out:

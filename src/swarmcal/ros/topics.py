@@ -8,16 +8,26 @@ The schema (``docs/ros2.md`` documents it for users and other tools)::
     range = 0.15             # m
     bearing_deg = 1.0
     odometry = [0.05, 0.01, 5.0]   # 2D: per step forward m, lateral m, heading deg; 3D: [m, deg]
-    [[landmark]]             # optional surveyed markers
+    [[landmark]]             # optional markers, surveyed or guessed
     id = "landmark6"
     position = [1.2, -0.5]   # [x, y] in 2D, [x, y, z] in 3D, world frame
-    std = [0.001, 0.001]     # optional (beyond the issue's schema): survey std per axis, m
+    std = [0.001, 0.001]     # optional: std per axis (or one for all axes), m; default 0.01
     [[robot]]
     id = "Robot1"
     odometry = "/Robot1/cmd_vel"         # TwistStamped or nav_msgs/Odometry
-    detections = "/Robot1/detections"    # tf2_msgs/TFMessage
+    detections = "/Robot1/detections"    # optional tf2_msgs/TFMessage
     groundtruth = "/Robot1/groundtruth"  # optional geometry_msgs/PoseStamped
     start = "groundtruth"                # | "landmarks" | [x, y, theta] | [x, y, z, qx, qy, qz, qw]
+    [[robot.tag]]            # optional point sensors on the robot (a UWB antenna)
+    id = "Robot1_uwb"        # unique among tags, landmarks and robots
+    position = [0.0, 0.0]    # prior t_BA in the base frame, m
+    std = 0.1                # prior std per axis, m
+    offset_std = 0.2         # optional: estimate a constant range offset, prior std m
+    [[range]]                # one table per sensor_msgs/Range topic
+    topic = "/uwb/Robot1_uwb/Robot2_uwb"
+    from = "Robot1_uwb"      # a tag or landmark id
+    to = "Robot2_uwb"        # another one (not both landmarks)
+    sigma = 0.1              # optional, m; absent: fitted
 
 Parsed with :mod:`tomllib`; every problem raises :class:`TopicsError` naming the file and the
 key (``robot[2].start``) or, for TOML syntax, the line.
@@ -29,7 +39,7 @@ import math
 import os
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +51,9 @@ TWIST = "geometry_msgs/msg/TwistStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF = "tf2_msgs/msg/TFMessage"
 POSE = "geometry_msgs/msg/PoseStamped"
-ROLE_TYPES: dict[str, tuple[str, ...]] = {"odometry": (TWIST, ODOMETRY), "detections": (TF,), "groundtruth": (POSE,)}
+RANGE = "sensor_msgs/msg/Range"
+ROLE_TYPES: dict[str, tuple[str, ...]] = {"odometry": (TWIST, ODOMETRY), "detections": (TF,), "groundtruth": (POSE,),
+                                          "range": (RANGE,)}
 
 #: Default landmark survey std (m) when ``std`` is absent.
 DEFAULT_LANDMARK_STD = 0.01
@@ -69,7 +81,8 @@ class Noise:
 
 @dataclass(frozen=True)
 class Landmark:
-    """A surveyed marker: ``position`` (2,) or (3,) in the world frame, ``std`` (same shape) m."""
+    """A marker, surveyed or guessed: ``position`` (2,) or (3,) in the world frame, ``std`` (same
+    shape) m."""
 
     id: str
     position: np.ndarray
@@ -82,9 +95,37 @@ class Robot:
 
     id: str
     odometry: str
-    detections: str
+    detections: str | None
     groundtruth: str | None
     start: str | np.ndarray
+
+
+@dataclass(frozen=True)
+class Tag:
+    """A point sensor (a UWB antenna) on ``robot``: prior ``position`` t_BA (2,) or (3,) in the base
+    frame, m, with ``std`` m per axis; ``offset_std`` (m): estimate a constant range offset of it
+    with this prior std, None: no offset."""
+
+    robot: str
+    id: str
+    position: np.ndarray
+    std: float
+    offset_std: float | None = None
+
+
+@dataclass(frozen=True)
+class RangeTopic:
+    """A sensor_msgs/Range ``topic`` of ranges from ``source`` to ``target`` (tag or landmark ids);
+    ``sigma`` m, None: fitted."""
+
+    topic: str
+    source: str
+    target: str
+    sigma: float | None = None
+
+
+#: The roles of a robot's topics, in TOML order.
+ROBOT_ROLES = ("odometry", "detections", "groundtruth")
 
 
 @dataclass(frozen=True)
@@ -97,15 +138,20 @@ class TopicMap:
     noise: Noise
     landmarks: list[Landmark]
     robots: list[Robot]
+    tags: list[Tag] = field(default_factory=list)
+    ranges: list[RangeTopic] = field(default_factory=list)
 
     def topics(self) -> dict[str, tuple[str, str]]:
-        """topic -> (robot id, role) of every topic the map names."""
-        out = {}
-        for r in self.robots:
-            for role in ("odometry", "detections", "groundtruth"):
+        """topic -> (TOML key, role) of every topic the map names, e.g. ``("robot[0].odometry",
+        "odometry")`` or ``("range[2].topic", "range")``; later duplicates are not listed."""
+        out: dict[str, tuple[str, str]] = {}
+        for j, r in enumerate(self.robots):
+            for role in ROBOT_ROLES:
                 topic = getattr(r, role)
                 if topic is not None:
-                    out[topic] = (r.id, role)
+                    out.setdefault(topic, (f"robot[{j}].{role}", role))
+        for j, rt in enumerate(self.ranges):
+            out.setdefault(rt.topic, (f"range[{j}].topic", "range"))
         return out
 
 
@@ -175,30 +221,22 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
     for j, lm in enumerate(_tables(source, doc, "landmark")):
         where = f"landmark[{j}]"
         _unknown(source, f"{where}.", lm, {"id", "position", "std"})
-        for key in ("id", "position"):
-            if key not in lm:
-                raise _fail(source, f"{where}.{key}", "missing key")
+        _required(source, where, lm, ("id", "position"))
         pos = _vector(source, f"{where}.position", lm["position"], (dim,))
-        std = (_vector(source, f"{where}.std", lm["std"], (dim,), positive=True) if "std" in lm
-               else np.full(dim, DEFAULT_LANDMARK_STD))
+        std = lm.get("std", DEFAULT_LANDMARK_STD)
+        std = (np.full(dim, _number(source, f"{where}.std", std, positive=True)) if not isinstance(std, list)
+               else _vector(source, f"{where}.std", std, (dim,), positive=True))
         landmarks.append(Landmark(id=_string(source, f"{where}.id", lm["id"]), position=pos, std=std))
 
-    robots = []
+    robots, tags, tag_keys = [], [], []
     for j, r in enumerate(_tables(source, doc, "robot")):
         where = f"robot[{j}]"
-        _unknown(source, f"{where}.", r, {"id", "odometry", "detections", "groundtruth", "start"})
-        for key in ("id", "odometry", "detections"):
-            if key not in r:
-                raise _fail(source, f"{where}.{key}", "missing key")
+        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "tag"})
+        _required(source, where, r, ("id", "odometry"))
         rid = _string(source, f"{where}.id", r["id"])
         if not ROBOT_ID.fullmatch(rid):
             raise _fail(source, f"{where}.id", f"robot id {rid!r} does not match [A-Za-z0-9_.-]+")
-        topics = {}
-        for key in ("odometry", "detections", "groundtruth"):
-            if key in r:
-                topics[key] = _string(source, f"{where}.{key}", r[key])
-                if not _TOPIC.fullmatch(topics[key]):
-                    raise _fail(source, f"{where}.{key}", f"{topics[key]!r} is not a ROS topic name")
+        topics = {key: _topic(source, f"{where}.{key}", r[key]) for key in ROBOT_ROLES if key in r}
         start = r.get("start", "groundtruth" if "groundtruth" in r else "landmarks")
         if isinstance(start, str):
             if start not in ("groundtruth", "landmarks"):
@@ -213,29 +251,92 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
                 q = start[3:]
                 if abs(np.linalg.norm(q) - 1.0) > 1e-3:
                     raise _fail(source, f"{where}.start", f"quaternion has norm {np.linalg.norm(q)!r}, expected 1")
-        robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics["detections"],
+        robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics.get("detections"),
                             groundtruth=topics.get("groundtruth"), start=start))
+        for k, tg in enumerate(_tables(source, r, "tag", f"{where}.tag")):
+            at = f"{where}.tag[{k}]"
+            _unknown(source, f"{at}.", tg, {"id", "position", "std", "offset_std"})
+            _required(source, at, tg, ("id", "position", "std"))
+            tag = Tag(robot=rid, id=_string(source, f"{at}.id", tg["id"]),
+                      position=_vector(source, f"{at}.position", tg["position"], (dim,)),
+                      std=_number(source, f"{at}.std", tg["std"], positive=True),
+                      offset_std=_number(source, f"{at}.offset_std", tg["offset_std"], positive=True)
+                      if "offset_std" in tg else None)
+            tags.append(tag)
+            tag_keys.append(f"{at}.id")
     if not robots:
         raise _fail(source, "robot", "no [[robot]] entries; expected at least one")
     ids = [r.id for r in robots] + [lm.id for lm in landmarks]
     dup = next((i for i in ids if ids.count(i) > 1), None)
     if dup is not None:
         raise _fail(source, "id", f"{dup!r} is used twice; robot and landmark ids must be distinct")
+    taken = set(ids)
+    for key, tag in zip(tag_keys, tags):
+        if tag.id in taken:
+            raise _fail(source, key, f"{tag.id!r} is used twice; a tag id must differ from the other tags' and the "
+                        "robots' and landmarks' ids")
+        taken.add(tag.id)
+
+    ranges = []
+    points = {t.id for t in tags} | {lm.id for lm in landmarks}
+    lm_ids, robot_ids = {lm.id for lm in landmarks}, {r.id for r in robots}
+    for j, rt in enumerate(_tables(source, doc, "range")):
+        where = f"range[{j}]"
+        _unknown(source, f"{where}.", rt, {"topic", "from", "to", "sigma"})
+        _required(source, where, rt, ("topic", "from", "to"))
+        ends = {}
+        for key in ("from", "to"):
+            ends[key] = _string(source, f"{where}.{key}", rt[key])
+            if ends[key] not in points:
+                raise _fail(source, f"{where}.{key}", f"{ends[key]!r} is neither a tag nor a landmark"
+                            + (" (a robot: name one of its [[robot.tag]] ids)" if ends[key] in robot_ids else ""))
+        if ends["from"] == ends["to"]:
+            raise _fail(source, f"{where}.to", f"{ends['to']!r} is also from; a range needs two ends")
+        if ends["from"] in lm_ids and ends["to"] in lm_ids:
+            raise _fail(source, where, f"a range between two landmarks ({ends['from']}, {ends['to']}) "
+                        "constrains no robot")
+        ranges.append(RangeTopic(topic=_topic(source, f"{where}.topic", rt["topic"]), source=ends["from"],
+                                 target=ends["to"],
+                                 sigma=_number(source, f"{where}.sigma", rt["sigma"], positive=True)
+                                 if "sigma" in rt else None))
+
+    out = TopicMap(source=source, dimension=int(dim), step=step, noise=noise, landmarks=landmarks, robots=robots,
+                   tags=tags, ranges=ranges)
     seen: dict[str, str] = {}
     for j, r in enumerate(robots):
-        for key in ("odometry", "detections", "groundtruth"):
-            topic = getattr(r, key)
-            if topic is not None and topic in seen:
-                raise _fail(source, f"robot[{j}].{key}", f"topic {topic} is already {seen[topic]}")
-            if topic is not None:
-                seen[topic] = f"robot[{j}].{key}"
-    return TopicMap(source=source, dimension=int(dim), step=step, noise=noise, landmarks=landmarks, robots=robots)
+        for key in ROBOT_ROLES:
+            _once(source, seen, getattr(r, key), f"robot[{j}].{key}")
+    for j, rt in enumerate(ranges):
+        _once(source, seen, rt.topic, f"range[{j}].topic")
+    return out
 
 
-def _tables(source: str, doc: dict, key: str) -> list[dict]:
+def _once(source: str, seen: dict[str, str], topic: str | None, key: str) -> None:
+    """Record that ``key`` names ``topic``; a topic named twice is an error."""
+    if topic is None:
+        return
+    if topic in seen:
+        raise _fail(source, key, f"topic {topic} is already {seen[topic]}")
+    seen[topic] = key
+
+
+def _required(source: str, where: str, table: dict, keys: tuple[str, ...]) -> None:
+    for key in keys:
+        if key not in table:
+            raise _fail(source, f"{where}.{key}", "missing key")
+
+
+def _topic(source: str, key: str, value) -> str:
+    topic = _string(source, key, value)
+    if not _TOPIC.fullmatch(topic):
+        raise _fail(source, key, f"{topic!r} is not a ROS topic name")
+    return topic
+
+
+def _tables(source: str, doc: dict, key: str, where: str | None = None) -> list[dict]:
     value = doc.get(key, [])
     if not isinstance(value, list) or not all(isinstance(t, dict) for t in value):
-        raise _fail(source, key, f"expected [[{key}]] tables")
+        raise _fail(source, where or key, f"expected [[{where or key}]] tables")
     return value
 
 
@@ -273,9 +374,17 @@ def format_topics(topics: TopicMap) -> str:
         lines += ["", "[[landmark]]", f"id = {_toml_value(lm.id)}", f"position = {_toml_value(lm.position)}",
                   f"std = {_toml_value(lm.std)}"]
     for r in topics.robots:
-        lines += ["", "[[robot]]", f"id = {_toml_value(r.id)}", f"odometry = {_toml_value(r.odometry)}",
-                  f"detections = {_toml_value(r.detections)}"]
-        if r.groundtruth is not None:
-            lines.append(f"groundtruth = {_toml_value(r.groundtruth)}")
+        lines += ["", "[[robot]]", f"id = {_toml_value(r.id)}"]
+        lines += [f"{role} = {_toml_value(getattr(r, role))}" for role in ROBOT_ROLES if getattr(r, role) is not None]
         lines.append(f"start = {_toml_value(r.start)}")
+        for tag in (t for t in topics.tags if t.robot == r.id):
+            lines += ["", "[[robot.tag]]", f"id = {_toml_value(tag.id)}", f"position = {_toml_value(tag.position)}",
+                      f"std = {_toml_value(tag.std)}"]
+            if tag.offset_std is not None:
+                lines.append(f"offset_std = {_toml_value(tag.offset_std)}")
+    for rt in topics.ranges:
+        lines += ["", "[[range]]", f"topic = {_toml_value(rt.topic)}", f"from = {_toml_value(rt.source)}",
+                  f"to = {_toml_value(rt.target)}"]
+        if rt.sigma is not None:
+            lines.append(f"sigma = {_toml_value(rt.sigma)}")
     return "\n".join(lines) + "\n"
