@@ -192,7 +192,7 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:  # its message ends "(at line L, column C)"
         raise TopicsError(f"{source}: malformed TOML: {exc}") from None
-    _unknown(source, "", doc, {"dimension", "step", "noise", "landmark", "robot"})
+    _unknown(source, "", doc, {"dimension", "step", "noise", "landmark", "robot", "range"})
     if "dimension" not in doc:
         raise _fail(source, "dimension", "missing key; expected 2 or 3")
     dim = doc["dimension"]
