@@ -91,7 +91,11 @@ def load_bag(bag: str, topics_path: str):
     from swarmcal.ros.bag import read_bag
 
     topics = read_topics(topics_path)
-    return topics, read_bag(bag, topics)
+    data = read_bag(bag, topics)
+    skipped = {reason: n for reason, n in data.ranges.skipped.items() if n}
+    if skipped:
+        print(f"swarmcal: note: range messages skipped: {skipped}", file=sys.stderr)
+    return topics, data
 
 
 def bag_dataset(topics, data):
