@@ -1,8 +1,9 @@
 """ROS 2 in and out, without a ROS installation (the ``ros`` extra: ``rosbags``).
 
 * :mod:`~swarmcal.ros.topics`: TOPICS.toml, the map from a bag's topics to each robot's odometry,
-  detections and ground truth;
-* :mod:`~swarmcal.ros.bag`: a bag read into a MR.CLAM log (2D) or a swarmcal dataset (3D);
+  detections, ground truth and point sensors (tags), and to the ranges between tags and landmarks;
+* :mod:`~swarmcal.ros.bag`: a bag read into a MR.CLAM log (2D) or a swarmcal dataset (3D), and its
+  ranges into one table;
 * :mod:`~swarmcal.ros.solve`: the 2D bag through the MR.CLAM model;
 * :mod:`~swarmcal.ros.convert`: ``swarmcal convert``: MR.CLAM logs and datasets as bags;
 * :mod:`~swarmcal.ros.write`: ``EST/estimate.mcap`` and ``EST/<id>.tum``;

@@ -17,6 +17,11 @@
   ``<id>/marker``) where the bag has it, else identity / zero. Landmark detections are skipped
   and counted (the 3D model has robots only).
 
+Ranges (``[[range]]`` topics, sensor_msgs/Range) are read, in both dimensions, into one table
+:class:`RangeData` sorted by stamp, for the range sensor's factors; a message that does not decode,
+is not finite or lies outside [min_range, max_range] (where min_range < max_range: many drivers
+leave both 0) is skipped and counted by reason.
+
 Times are the messages' ``header.stamp`` (s); the bag's record times are not used. The step
 grid runs every ``step`` s from the latest first odometry stamp over the robots to the earliest
 last one, as :func:`~swarmcal.mrclam.subsample_times` does.
