@@ -5,7 +5,6 @@ real TIERS bag through examples/tiers-shortbag/TOPICS.toml."""
 from __future__ import annotations
 
 import math
-import struct
 import time
 from pathlib import Path
 
@@ -149,7 +148,10 @@ def test_decode_ranges_reads_rosbags_messages(little):
     msgs = [_range(1700000000.25 + j, 0.5 * j, 0.1, 9.5, frame) for j, frame in
             enumerate(["", "uwb", "", "n_1/antenna", "uwb"])]
     raws = [_raw(m, little) for m in msgs]
-    raws.append(raws[1] + struct.pack("<f" if little else ">f", 0.01))  # a trailing variance (Jazzy's layout)
+    jazzy = get_typestore(Stores.ROS2_JAZZY)                                # Range has a trailing variance
+    raws.append(bytes(jazzy.serialize_cdr(jazzy.types[cdr.RANGE](
+        header=msgs[1].header, radiation_type=0, field_of_view=0.0, min_range=0.1, max_range=9.5, range=0.5,
+        variance=0.01), cdr.RANGE, little_endian=little)))
     raws += [b"\x00\x01\x00\x00\x01", b"junk", raws[0][:18]]               # short and not CDR
     t, (lo, hi, r), ok = cdr.decode_ranges(raws)
     assert ok.tolist() == [True] * 6 + [False] * 3
@@ -175,7 +177,8 @@ def test_decode_ranges_is_vectorised():
 
 def _odometry(bag: BagWriter, topic: str, t: np.ndarray) -> None:
     for s in t:
-        bag.write_raw(topic, cdr.ODOMETRY, s, cdr.encode_odometry(s, "odom", "base", (0.1 * (s - 100), 0, 0, 0, 0, 0, 1)))
+        pose = (0.1 * (s - 100), 0, 0, 0, 0, 0, 1)
+        bag.write_raw(topic, cdr.ODOMETRY, s, cdr.encode_odometry(s, "odom", "base", pose))
 
 
 def _uwb_bag(path: Path, storage: str = "mcap") -> None:
