@@ -282,3 +282,18 @@ def test_the_tiers_bag_reads_every_range_past_its_unknown_types():
     pair = (rd.source == "n_3") & (rd.target == "n_4")
     assert pair.sum() == 252 and 2.6 < rd.range[pair].min() < rd.range[pair].max() < 3.7
     assert len(data.topics["/cali/turtle01/odom"].t) == 338
+
+
+def test_a_3d_map_with_ranges_and_no_detections_reads_into_the_dataset(tmp_path):
+    from swarmcal.ros.bag import dataset_3d, read_bag
+
+    _uwb_bag(tmp_path / "bag")
+    text = (UWB.replace("dimension = 2", "dimension = 3").replace("[1.0, 2.0]", "[1.0, 2.0, 0.5]")
+            .replace("[4.0, 2.0]", "[4.0, 2.0, 0.5]").replace("[0.0, 0.0]", "[0.0, 0.0, 0.2]")
+            .replace("[0.1, -0.05]", "[0.1, -0.05, 0.2]").replace('detections = "/B/tags"\n', "")
+            .replace("[1.0, 0.0, 0.0]", "[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]"))
+    topics = parse_topics(text)
+    data = read_bag(tmp_path / "bag", topics)
+    ds, times, skipped = dataset_3d(data, topics)
+    assert len(ds.meas_t) == 0 and sum(skipped.values()) == 0 and len(times) == 12
+    assert len(data.ranges.t) == 5
