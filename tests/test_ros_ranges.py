@@ -297,3 +297,15 @@ def test_a_3d_map_with_ranges_and_no_detections_reads_into_the_dataset(tmp_path)
     ds, times, skipped = dataset_3d(data, topics)
     assert len(ds.meas_t) == 0 and sum(skipped.values()) == 0 and len(times) == 12
     assert len(data.ranges.t) == 5
+
+
+def test_odometry_with_one_stamp_is_refused(tmp_path):
+    """As /cali/turtle05/odom in the TIERS bag: every header.stamp 0."""
+    from swarmcal.ros.bag import read_bag
+
+    with BagWriter(tmp_path / "bag") as bag:
+        for k in range(3):
+            bag.write_raw("/A/odom", cdr.ODOMETRY, 100.0 + k, cdr.encode_odometry(0.0, "", "", (0, 0, 0, 0, 0, 0, 1)))
+    text = 'dimension = 2\nstep = 0.5\n[[robot]]\nid = "A"\nodometry = "/A/odom"\nstart = [0.0, 0.0, 0.0]\n'
+    with pytest.raises(TopicsError, match=r"/A/odom \(robot\[0\]\.odometry\) has 3 messages with 1 distinct"):
+        read_bag(tmp_path / "bag", parse_topics(text))

@@ -164,8 +164,10 @@ def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
                           f"{type(exc).__name__}: {exc}") from None
     for topic, d in data.items():
         key, role = wanted[topic]
-        if role == "odometry" and len(d.t) < 2:
-            raise TopicsError(f"{path}: topic {topic} ({key}) has {len(d.t)} messages, expected at least 2")
+        stamps = len(np.unique(d.t))
+        if role == "odometry" and stamps < 2:
+            raise TopicsError(f"{path}: topic {topic} ({key}) has {len(d.t)} messages with {stamps} distinct "
+                              "header.stamp, expected at least 2")
     transforms = {(frame, child): _poses(np.array(p[:3]), np.array(p[3:])) for m in static
                   for _, frame, child, p in m}
     return BagData(path=path, topics=data, static=transforms,
