@@ -281,7 +281,10 @@ def test_the_tiers_bag_reads_every_range_past_its_unknown_types():
     assert (np.diff(rd.t) >= 0).all() and np.isnan(rd.sigma).all()
     pair = (rd.source == "n_3") & (rd.target == "n_4")
     assert pair.sum() == 252 and 2.6 < rd.range[pair].min() < rd.range[pair].max() < 3.7
-    assert len(data.topics["/cali/turtle01/odom"].t) == 338
+    od = data.topics["/cali/turtle01/odom"]
+    assert len(od.t) == 338
+    assert len(np.unique(od.quaternion, axis=0)) == 1          # its orientation never turns ...
+    assert np.sum(od.angular[:-1, 2] * np.diff(od.t)) < -2.0   # ... while its twist turns by -140 deg
 
 
 def test_a_3d_map_with_ranges_and_no_detections_reads_into_the_dataset(tmp_path):
@@ -309,3 +312,24 @@ def test_odometry_with_one_stamp_is_refused(tmp_path):
     text = 'dimension = 2\nstep = 0.5\n[[robot]]\nid = "A"\nodometry = "/A/odom"\nstart = [0.0, 0.0, 0.0]\n'
     with pytest.raises(TopicsError, match=r"/A/odom \(robot\[0\]\.odometry\) has 3 messages with 1 distinct"):
         read_bag(tmp_path / "bag", parse_topics(text))
+
+
+def test_odometry_twist_is_read_beside_its_pose(tmp_path):
+    from swarmcal.ros.bag import read_bag
+
+    T = np.eye(4)
+    Twist, Vector3 = STORE.types["geometry_msgs/msg/Twist"], STORE.types["geometry_msgs/msg/Vector3"]
+    with BagWriter(tmp_path / "bag") as bag:
+        for k in range(3):
+            msg = STORE.types[cdr.ODOMETRY](
+                header=MSG.header(100.0 + k, "odom"), child_frame_id="base_link",
+                pose=STORE.types["geometry_msgs/msg/PoseWithCovariance"](pose=MSG.pose(T), covariance=np.arange(36.0)),
+                twist=STORE.types["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=Twist(linear=Vector3(x=0.1 * k, y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=-0.2)),
+                    covariance=np.ones(36)))
+            bag.write("/A/odom", cdr.ODOMETRY, 100.0 + k, msg)
+    text = 'dimension = 2\nstep = 0.5\n[[robot]]\nid = "A"\nodometry = "/A/odom"\nstart = [0.0, 0.0, 0.0]\n'
+    od = read_bag(tmp_path / "bag", parse_topics(text)).topics["/A/odom"]
+    np.testing.assert_array_equal(od.linear[:, 0], [0.0, 0.1, 0.2])
+    np.testing.assert_array_equal(od.angular[:, 2], -0.2)
+    np.testing.assert_array_equal(od.quaternion, [[0, 0, 0, 1]] * 3)

@@ -43,7 +43,7 @@ from swarmcal.lie import SE3, SO3, wrap_angle
 from swarmcal.mrclam.reader import (GroundTruth as PlanarGroundTruth, Landmarks, Measurements, MrclamLog, Odometry,
                                     RobotLog)
 from swarmcal.ros.cdr import decode, decode_many, decode_ranges
-from swarmcal.ros.topics import ROLE_TYPES, TF, TWIST, RangeTopic, Robot, TopicMap, TopicsError
+from swarmcal.ros.topics import ODOMETRY, ROLE_TYPES, TF, TWIST, RangeTopic, Robot, TopicMap, TopicsError
 
 #: Sigmas used in 3D where ``[noise]`` and the bag give none (the simulator's defaults).
 DEFAULT_3D = {"range": 0.05, "bearing": math.radians(5.0), "odometry": (0.01, math.radians(1.0)),
@@ -54,7 +54,8 @@ DEFAULT_3D = {"range": 0.05, "bearing": math.radians(5.0), "odometry": (0.01, ma
 class TopicData:
     """One topic's messages as arrays, sorted by stamp: ``t (n,)`` s; for TwistStamped
     ``linear``/``angular (n, 3)``; for Odometry and PoseStamped ``position (n, 3)``, ``quaternion
-    (n, 4)`` (x, y, z, w); for TFMessage one row per transform: ``frame``/``child`` (n,) str,
+    (n, 4)`` (x, y, z, w), for Odometry also its twist ``linear``/``angular (n, 3)`` (in the child
+    frame; not used by the models, which take the poses); for TFMessage one row per transform: ``frame``/``child`` (n,) str,
     ``position (n, 3)`` (the child in the frame)."""
 
     msgtype: str
@@ -122,7 +123,8 @@ def _collect(msgtype: str, msgs: list) -> TopicData:
     v = v[order]
     if msgtype == TWIST:
         return TopicData(msgtype, t[order], linear=v[:, :3], angular=v[:, 3:6])
-    return TopicData(msgtype, t[order], position=v[:, :3], quaternion=v[:, 3:7])
+    twist = {"linear": v[:, 43:46], "angular": v[:, 46:49]} if msgtype == ODOMETRY else {}
+    return TopicData(msgtype, t[order], position=v[:, :3], quaternion=v[:, 3:7], **twist)
 
 
 def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:

@@ -80,8 +80,10 @@ class _In:
 def decode(msgtype: str, raw: bytes | memoryview):
     """The used fields of one message.
 
-    TwistStamped: ``(t, frame, (vx, vy, vz, wx, wy, wz))``; PoseStamped and Odometry:
-    ``(t, frame, (x, y, z, qx, qy, qz, qw))``; TFMessage: a list of
+    TwistStamped: ``(t, frame, (vx, vy, vz, wx, wy, wz))``; PoseStamped:
+    ``(t, frame, (x, y, z, qx, qy, qz, qw))``; Odometry: ``(t, frame, values)`` with the 49 values
+    pose (7, as PoseStamped), its covariance (36), twist (vx, vy, vz, wx, wy, wz; in the child
+    frame); TFMessage: a list of
     ``(t, frame, child, (x, y, z, qx, qy, qz, qw))``, one per transform. ``t`` in s.
     """
     return _decode(_In(raw), msgtype)
@@ -100,7 +102,8 @@ def _decode(m: _In, msgtype: str):
         return t, frame, m.f64(6)
     if msgtype == ODOMETRY:
         m.string()   # child_frame_id
-    elif msgtype != POSE:
+        return t, frame, m.f64(7 + 36 + 6)
+    if msgtype != POSE:
         raise CdrError(f"no decoder for {msgtype}")
     return t, frame, m.f64(7)
 
@@ -110,7 +113,7 @@ def decode_many(msgtype: str, raws: list) -> tuple[np.ndarray, np.ndarray]:
     non-TF type. Messages of one length whose strings have the same lengths share one layout and
     are read as one array; others one by one."""
     if not raws:
-        return np.zeros(0), np.zeros((0, 6 if msgtype == TWIST else 7))
+        return np.zeros(0), np.zeros((0, {TWIST: 6, ODOMETRY: 49}.get(msgtype, 7)))
     first = _In(raws[0])
     decoded = _decode(first, msgtype)
     k = len(decoded[2])
