@@ -33,8 +33,8 @@ def _check(factor, values, z, rtol=1e-5, atol=1e-6, eps=1e-6) -> None:
 def test_range_jacobians(dim: int) -> None:
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(5, dim + 1)), rng.normal(size=(5, dim + 1))
-    _check(Range(dim), (a, b), rng.normal(size=(5, 1)))
-    _check(LandmarkRange(dim), (a, b[:, :dim]), rng.normal(size=(5, 1)))
+    _check(Range(dim), (a, b), rng.normal(size=(5, 1 + dim)))
+    _check(LandmarkRange(dim), (a, b[:, :dim]), rng.normal(size=(5, 1 + dim)))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -43,8 +43,8 @@ def test_range_near_and_at_zero_range(dim: int) -> None:
     a = rng.normal(size=(4, dim + 1))
     b = a.copy()
     b[:, :dim] += 1e-4 * rng.normal(size=(4, dim))   # 0.1 mm apart: differentiable, steep
-    _check(Range(dim), (a, b), np.zeros((4, 1)), rtol=1e-4, atol=1e-6, eps=1e-9)
-    r, J = Range(dim).linearize((a, a.copy()), np.zeros((4, 1)))   # coincident: no derivative exists
+    _check(Range(dim), (a, b), np.zeros((4, 1 + dim)), rtol=1e-4, atol=1e-6, eps=1e-9)
+    r, J = Range(dim).linearize((a, a.copy()), np.zeros((4, 1 + dim)))   # coincident: no derivative exists
     assert np.isfinite(r).all() and all(np.isfinite(j).all() for j in J)
     np.testing.assert_allclose(r[:, 0], 2 * a[:, dim])
 

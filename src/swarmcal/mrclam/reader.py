@@ -105,6 +105,12 @@ class MrclamLog:
     skipped_barcodes: dict[int, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     unread: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: point sensors on the robots (UWB antennas; :class:`swarmcal.io.Tags` with ``robot`` the
+    #: robots' subject numbers, positions (A, 2)), None without
+    tags: object = None
+    #: ranges at their own times (:class:`swarmcal.sensors.range.TimedRanges`; ``source`` a tag id,
+    #: ``target`` a tag id or a landmark's subject number as text), None without
+    ranges: object = None
 
     @property
     def team(self) -> list[int]:

@@ -23,8 +23,10 @@ class Observations:
 
     ``t (M,)`` step; ``observer (M,)`` robot index; ``target (M,)`` robot index, -1 for a landmark;
     ``landmark (M,)`` landmark index, -1 for a robot; ``observer_tag``, ``target_tag (M,)`` the
-    index of the tag among its robot's tags, -1 where none; ``z (M, *measurement_shape)``;
-    ``sigma (M, m)`` the residual's standard deviations.
+    index of the tag among its robot's tags, -1 where none; ``z (M, k)`` the measurements;
+    ``sigma (M, m)`` the residual's standard deviations; ``shift (M, d)``, for measurements taken
+    between steps, the motion of the measured relation from the step time to the measurement's
+    (world frame; None: taken at the step time).
     """
 
     t: np.ndarray
@@ -35,6 +37,9 @@ class Observations:
     landmark: np.ndarray = field(default=None)
     observer_tag: np.ndarray = field(default=None)
     target_tag: np.ndarray = field(default=None)
+    shift: np.ndarray | None = None
+
+    _FIELDS = ("t", "observer", "target", "z", "sigma", "landmark", "observer_tag", "target_tag", "shift")
 
     def __post_init__(self) -> None:
         M = len(self.t)
@@ -42,16 +47,16 @@ class Observations:
             if getattr(self, name) is None:
                 setattr(self, name, np.full(M, -1, dtype=np.int64))
         order = np.argsort(self.t, kind="stable")
-        for name in ("t", "observer", "target", "z", "sigma", "landmark", "observer_tag", "target_tag"):
-            setattr(self, name, np.asarray(getattr(self, name))[order])
+        for name in self._FIELDS:
+            if getattr(self, name) is not None:
+                setattr(self, name, np.asarray(getattr(self, name))[order])
 
     def __len__(self) -> int:
         return len(self.t)
 
     def at(self, rows: slice | np.ndarray) -> "Observations":
         """The rows ``rows`` (e.g. one step's)."""
-        return Observations(*(getattr(self, n)[rows] for n in ("t", "observer", "target", "z", "sigma", "landmark",
-                                                               "observer_tag", "target_tag")))
+        return Observations(*(None if getattr(self, n) is None else getattr(self, n)[rows] for n in self._FIELDS))
 
     def step_bounds(self, steps: int) -> np.ndarray:
         """``(steps + 1,)`` row bounds: step ``k``'s rows are ``bounds[k]:bounds[k + 1]``."""

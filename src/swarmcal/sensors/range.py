@@ -25,6 +25,33 @@ from swarmcal.lie import SE3, Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
+@dataclasses.dataclass
+class TimedRanges:
+    """Ranges at their own times, as a log or a bag holds them: ``t (M,)`` s, ``source``, ``target (M,)``
+    ids (a tag, or a landmark), ``range (M,)`` m, ``sigma (M,)`` m (NaN: not given, fitted)."""
+
+    t: np.ndarray
+    source: np.ndarray
+    target: np.ndarray
+    range: np.ndarray
+    sigma: np.ndarray
+
+
+def fitted_sigma(t: np.ndarray, r: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """The noise of each pair's ranges ``(P,)`` from the data alone: the robust spread (1.4826 MAD) of
+    their second differences in time order, ``r_{i+1} - 2 r_i + r_{i-1} ~ N(0, 6 sigma^2)`` where the
+    motion over three samples is smooth; ``pair (M,)`` the pair index of each range (NaN for a pair
+    with fewer than 5 ranges)."""
+    out = np.full(int(pair.max(initial=-1)) + 1, np.nan)
+    for p in range(len(out)):
+        rows = np.flatnonzero(pair == p)
+        rows = rows[np.argsort(t[rows], kind="stable")]
+        if len(rows) >= 5:
+            d2 = r[rows][2:] - 2 * r[rows][1:-1] + r[rows][:-2]
+            out[p] = 1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0)
+    return out
+
+
 def _distance(a: np.ndarray, b: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """``|a - b| (B,)`` and its derivative ``(B, n)`` w.r.t. ``a`` (that w.r.t. ``b`` is its negative); at
     ``a = b``, where none exists, the derivative is 0."""
@@ -36,7 +63,8 @@ def _distance(a: np.ndarray, b: np.ndarray, jacobians: bool) -> tuple[np.ndarray
 @dataclasses.dataclass(frozen=True)
 class Range(Factor):
     """UWB range between two tags: slots ``(a_W, a_W)`` in R^(dim+1) (world point, offset); measurement
-    ``(B, 1)`` m; ``r = |t_o - t_g| + b_o + b_g - z``."""
+    ``(B, 1 + dim)``: the range ``z`` (m) and ``w (dim,)``, the motion of ``t_o - t_g`` from the step
+    time to the measurement's (0 at the step time); ``r = |t_o - t_g + w| + b_o + b_g - z``."""
 
     dim: int
 
@@ -53,13 +81,13 @@ class Range(Factor):
 
     @property
     def measurement_shape(self) -> tuple[int, ...]:
-        return (1,)
+        return (1 + self.dim,)
 
     def _evaluate(self, values, measurement, jacobians):
         a, b = values
         d = self.dim
-        rho, u = _distance(a[..., :d], b[..., :d], jacobians)
-        r = (rho + a[..., d] + b[..., d])[..., None] - measurement
+        rho, u = _distance(a[..., :d] + measurement[..., 1:], b[..., :d], jacobians)
+        r = (rho + a[..., d] + b[..., d])[..., None] - measurement[..., :1]
         if not jacobians:
             return r, None
         one = np.ones(rho.shape + (1,))
@@ -69,7 +97,7 @@ class Range(Factor):
 @dataclasses.dataclass(frozen=True)
 class LandmarkRange(Factor):
     """UWB range from a tag to a landmark (an anchor): slots ``(a_W: R^(dim+1), t_WL: R^dim)``;
-    measurement ``(B, 1)`` m; ``r = |t_o - t_WL| + b_o - z``."""
+    measurement ``(B, 1 + dim)`` as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
 
     dim: int
 
@@ -86,13 +114,13 @@ class LandmarkRange(Factor):
 
     @property
     def measurement_shape(self) -> tuple[int, ...]:
-        return (1,)
+        return (1 + self.dim,)
 
     def _evaluate(self, values, measurement, jacobians):
         a, landmark = values
         d = self.dim
-        rho, u = _distance(a[..., :d], landmark, jacobians)
-        r = (rho + a[..., d])[..., None] - measurement
+        rho, u = _distance(a[..., :d] + measurement[..., 1:], landmark, jacobians)
+        r = (rho + a[..., d])[..., None] - measurement[..., :1]
         if not jacobians:
             return r, None
         return r, [np.concatenate([u, np.ones(rho.shape + (1,))], -1)[..., None, :], -u[..., None, :]]
@@ -164,13 +192,15 @@ class RangeSensor(Sensor):
         if not len(obs):
             return
         mine = team.tag_points(k, obs.observer, obs.observer_tag)
+        shift = np.zeros((len(obs), team.d)) if obs.shift is None else obs.shift
+        z = np.concatenate([obs.z[:, :1], shift], axis=1)
         to_robot = obs.target >= 0
         if to_robot.any():
             r = obs.at(to_robot)
             guess = team.graph.stores["t_WA"].values[mine[to_robot]]
             team.graph.add_factors("range", [mine[to_robot], team.tag_points(k, r.target, r.target_tag, guess)],
-                                   r.z, r.sigma, team.robot[r.observer])
+                                   z[to_robot], r.sigma, team.robot[r.observer])
         if (~to_robot).any():
             r = obs.at(~to_robot)
             team.graph.add_factors("landmark_range", [mine[~to_robot], team.landmark_of(r.observer, r.landmark)],
-                                   r.z, r.sigma, team.robot[r.observer])
+                                   z[~to_robot], r.sigma, team.robot[r.observer])
