@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import SHARED
+
 from swarmcal.ros.topics import RangeTopic, Tag, TopicsError, format_topics, parse_topics, read_topics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -258,7 +260,7 @@ def test_a_bad_range_topic_exits_2_naming_key_and_topic(tmp_path, capsys, case):
 
 # --------------------------------------------------------------------------- the TIERS bag
 
-TIERS = Path("/work/shared/data/uwb/tiers-shortbag")
+TIERS = SHARED / "data" / "uwb" / "tiers-shortbag"
 EXAMPLE = ROOT / "examples" / "tiers-shortbag" / "TOPICS.toml"
 
 

@@ -57,6 +57,12 @@ class PlanarProblem:
     start_source: list[str]           # per robot: "groundtruth" or "landmarks" (or "origin")
     detections: Detections
     skipped: dict[str, int]
+    #: UWB: the tags (:class:`swarmcal.io.Tags`, robot indices, positions (A, 2)) and the ranges attached to
+    #: steps (:class:`swarmcal.sensors.Observations`, ``t`` the step) with ``range_motion (M, 2, 3)``, the
+    #: observer's and the target's base motion from the step time to the range's (dx, dy, dtheta)
+    tags: object = None
+    ranges: object = None
+    range_motion: np.ndarray | None = None
 
     @property
     def has_groundtruth(self) -> bool:
@@ -231,12 +237,66 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
             start[i] = fit[0][i]
             start_sigma[i] = START_SIGMA_LANDMARKS if config.landmarks == "anchors" else START_SIGMA_LANDMARKS_UNKNOWN
             source.append(fit[1][i])
+    tags, ranges, range_motion = attach_ranges(log, robots, times, lm_index, config, skipped)
     return PlanarProblem(name=log.name, robots=robots, times=times, odometry=odo,
                          commands=[log.robots[s].odometry if s in log.robots else None for s in robots],
                          groundtruth=gt,
                          landmark_subjects=lm.subject.copy(), landmark_positions=lm.position.copy(),
                          landmark_std=lm.std.copy(), T_BS0=T_BS0, t_BM0=t_BM0, start=start,
-                         start_sigma=start_sigma, start_source=source, detections=det, skipped=skipped)
+                         start_sigma=start_sigma, start_source=source, detections=det, skipped=skipped,
+                         tags=tags, ranges=ranges, range_motion=range_motion)
+
+
+#: Range noise (m) where neither the input nor the data's own fit gives one (a pair of too few ranges).
+DEFAULT_RANGE_SIGMA = 0.1
+
+
+def attach_ranges(log: MrclamLog, robots: list[int], times: np.ndarray, lm_index: dict[int, int],
+                  config: PlanarConfig, skipped: dict[str, int]):
+    """``(tags, ranges, range_motion)`` of :class:`PlanarProblem` from the log's UWB tags and timed ranges
+    (None each without): each range attached to the step at or before it (as detections are), its ends
+    resolved to (robot index, tag slot) or a landmark, its sigma given or fitted per pair from the data
+    (:func:`~swarmcal.sensors.range.fitted_sigma`); ranges outside the steps are counted in ``skipped``."""
+    from swarmcal.io import Tags
+    from swarmcal.sensors import Observations
+    from swarmcal.sensors.range import fitted_sigma
+
+    if log.tags is None or log.ranges is None:
+        return None, None, None
+    index = {s: i for i, s in enumerate(robots)}
+    t = log.tags
+    tags = Tags(np.array([index[int(s)] for s in t.robot], dtype=np.int64), list(t.ids), np.asarray(t.position)[:, :2],
+                np.asarray(t.sigma, float), np.asarray(t.offset_sigma, float))
+    slots = tags.slots(len(robots))
+    tag_of = {tid: (int(r), int(k)) for tid, r, k in zip(tags.ids, tags.robot, slots)}
+    r = log.ranges
+    step = np.searchsorted(times, r.t, side="right") - 1
+    inside = (step >= 0) & (r.t <= times[-1] + config.subsample)
+    skipped["range_outside_steps"] = int((~inside).sum())
+    step, rt = step[inside], r.t[inside]
+    source, target = r.source[inside].copy(), r.target[inside].copy()
+    flip = np.array([a not in tag_of for a in source], dtype=bool)   # from a landmark to a tag: the tag observes
+    source[flip], target[flip] = target[flip], r.source[inside][flip]
+    observer, observer_tag = (np.array([tag_of[s][j] for s in source], dtype=np.int64) for j in (0, 1))
+    is_tag = np.array([g in tag_of for g in target], dtype=bool)
+    tgt = np.array([tag_of[g][0] if ok else -1 for g, ok in zip(target, is_tag)], dtype=np.int64)
+    tgt_tag = np.array([tag_of[g][1] if ok else -1 for g, ok in zip(target, is_tag)], dtype=np.int64)
+    landmark = np.array([-1 if ok else lm_index[int(log.landmark_names[g])] for g, ok in zip(target, is_tag)],
+                        dtype=np.int64)
+    z, sigma = r.range[inside], r.sigma[inside].copy()
+    pairs, pair = np.unique(np.stack([source, target]).astype(str), axis=1, return_inverse=True)
+    fit = fitted_sigma(rt, z, pair.ravel())
+    sigma = np.where(np.isfinite(sigma), sigma, fit[pair.ravel()])
+    sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, DEFAULT_RANGE_SIGMA)
+    motion = np.zeros((len(z), 2, 3))
+    for end, who in ((0, observer), (1, tgt)):
+        for i in np.unique(who[who >= 0]):
+            sel = who == i
+            if robots[i] in log.robots:
+                motion[sel, end] = motion_between(log.robots[robots[i]].odometry, times[step[sel]], rt[sel])
+    ranges = Observations(step, observer, tgt, z[:, None], sigma[:, None], landmark, observer_tag, tgt_tag)
+    order = np.argsort(step, kind="stable")   # Observations sorts by step the same way
+    return tags, ranges, motion[order]
 
 
 def merge_detections(det: Detections, n_robots: int) -> Detections:

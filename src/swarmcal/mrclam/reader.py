@@ -108,9 +108,11 @@ class MrclamLog:
     #: point sensors on the robots (UWB antennas; :class:`swarmcal.io.Tags` with ``robot`` the
     #: robots' subject numbers, positions (A, 2)), None without
     tags: object = None
-    #: ranges at their own times (:class:`swarmcal.sensors.range.TimedRanges`; ``source`` a tag id,
-    #: ``target`` a tag id or a landmark's subject number as text), None without
+    #: ranges at their own times (``t``, ``source``, ``target`` ids of tags or landmarks, ``range``,
+    #: ``sigma`` (NaN: fitted), as :class:`swarmcal.ros.bag.RangeData`), None without
     ranges: object = None
+    #: the landmarks' ids as ranges name them -> their subject numbers
+    landmark_names: dict[str, int] = field(default_factory=dict)
 
     @property
     def team(self) -> list[int]:

@@ -59,6 +59,8 @@ class PlanarResult:
     odometry_calibration: np.ndarray | None = None
     poses_smoothed: np.ndarray | None = None
     pose_covariance: dict[str, np.ndarray] | None = None
+    #: UWB: the tags' calibration ``(A, 3)`` [t_BA x, y, range offset] in ``problem.tags``' order
+    tags: np.ndarray | None = None
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """``(times (K,), x y theta (K, 3))`` of robot subject ``robot``."""
@@ -131,6 +133,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
         "variables_final": int(sum(s.n for s in team.graph.stores.values())),
         "factors_final": int(sum(b.n for b in team.graph.batches.values())),
         "detections_used": dict(team.used), "detections_skipped": dict(p.skipped),
+        "ranges": None if p.ranges is None else {"used": team.used.get("range", 0), "sigma_m_median":
+                                                 float(np.median(p.ranges.sigma)) if len(p.ranges) else None},
         "inter_robot_edges_final": team.inter_robot_edges(),
         "inter_robot_messages_sent": team.comm.sent, "inter_robot_messages_delivered": team.comm.delivered,
         "start_source": list(p.start_source),
@@ -145,7 +149,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         metrics=mrclam_metrics(sub, poses, lagged, T_BS, t_BM, dr, smoothed),
                         odometry_calibration=_scatter(team.odometry_calibration(), team.mine, N),
                         pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov}
-                        | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}))
+                        | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}),
+                        tags=None if p.tags is None else team.tag_values(p.tags))
 
 
 def covariance_outputs(config: PlanarConfig) -> tuple[str, ...]:

@@ -15,7 +15,9 @@ from swarmcal.mrclam.config import (CALIBRATION_NOISE, ODOMETRY_CALIBRATION_SIGM
 from swarmcal.mrclam.noise import NoiseModel
 from swarmcal.mrclam.problem import (PlanarProblem, _act, calibrated_commands, motion_between,
                                      odometry_at, shift_to_step)
+from swarmcal import sensors
 from swarmcal.team import TeamGraph, edge_id
+from swarmcal.team.graph import tag_priors
 
 
 class PlanarTeam(TeamGraph):
@@ -41,8 +43,11 @@ class PlanarTeam(TeamGraph):
             c0 = np.zeros((N, 2)) if odometry_calibration is None else np.column_stack(
                 [odometry_calibration[:, 0], np.log(odometry_calibration[:, 1])])
             odo = (c0, ODOMETRY_CALIBRATION_SIGMA)
+        ranging = problem.ranges is not None
         super().__init__(SE2, N, config, SE2.from_xytheta(bs0), bm0, prior, local=local,
-                         odometry_calibration=odo, landmarks=L)
+                         odometry_calibration=odo, landmarks=L, tags=tag_priors(problem.tags, N, 2),
+                         sensors=[sensors.get("range")] if ranging else [])
+        self._range_bounds = problem.ranges.step_bounds(len(problem.times)) if ranging else None
         if config.landmarks == "anchors":   # every robot its own copy of the surveyed map
             owner = np.repeat(self.mine, L)
             pos = np.tile(problem.landmark_positions, (len(self.mine), 1))
@@ -81,7 +86,38 @@ class PlanarTeam(TeamGraph):
         else:
             self.add_odometry(k, SE2.from_xytheta(p.odometry[m, k - 1]), self.noise.odometry)
         self._add_detections(k)
+        if self._range_bounds is not None:
+            self._add_ranges(k)
         self.comm.positions = self._positions(k)
+
+    def _add_ranges(self, k: int) -> None:
+        """Step ``k``'s UWB ranges, each with the motion of its two antennas from the step time to the
+        range's (:class:`~swarmcal.sensors.range.Range`'s ``w``): the bases' motions moved to the world by
+        the current headings (a target held in another process: the observer's), the lever arms at their
+        priors."""
+        rows = slice(self._range_bounds[k], self._range_bounds[k + 1])
+        obs = self.p.ranges.at(rows)
+        if not len(obs):
+            return
+        motion = self.p.range_motion[rows]
+        lever = np.zeros((self.N, self.A, 2))
+        lever[self.p.tags.robot, self.p.tags.slots(self.N)] = self.p.tags.position
+        heading = SE2.as_xytheta(self.graph.stores["T_WB"].values[self.wb[obs.observer, k]])[:, 2]
+
+        def moved(end: int, robot: np.ndarray, tag: np.ndarray, theta: np.ndarray) -> np.ndarray:
+            a = lever[robot, np.maximum(tag, 0)]
+            c = _act(motion[:, end], a) - a                     # in B(k): the antenna's motion
+            return _act(np.column_stack([np.zeros((len(c), 2)), theta]), c)
+
+        to_robot = obs.target >= 0
+        theta_g = heading.copy()
+        held = to_robot & (self.wb[np.maximum(obs.target, 0), k] >= 0)
+        theta_g[held] = SE2.as_xytheta(self.graph.stores["T_WB"].values[self.wb[obs.target[held], k]])[:, 2]
+        shift = moved(0, obs.observer, obs.observer_tag, heading)
+        shift[to_robot] -= moved(1, obs.target, obs.target_tag, theta_g)[to_robot]
+        obs.shift = shift
+        sensors.get("range").add(self, k, obs)
+        self.used["range"] = self.used.get("range", 0) + int(self.local[obs.observer].sum())
 
     def motion(self, k: int) -> np.ndarray:
         """The local robots' odometry from step ``k`` to ``k + 1`` ``(n_local, 3, 3)``, at the current

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmcal.factors import range_bearing
-from swarmcal.io import Dataset, GroundTruth
+from swarmcal.io import Dataset, GroundTruth, Tags
 from swarmcal.lie import SE3, SO3, wrap_angle
 from swarmcal.mrclam.reader import (GroundTruth as PlanarGroundTruth, Landmarks, Measurements, MrclamLog, Odometry,
                                     RobotLog)
@@ -268,8 +268,11 @@ def planar_log(data: BagData, topics: TopicMap) -> MrclamLog:
     robots, unknown = {}, {}
     for r, k in zip(topics.robots, robot_subjects):
         od = data.topics[r.odometry]
-        if od.msgtype == TWIST:
-            odometry = Odometry(t=od.t, v=od.linear[:, 0].copy(), w=od.angular[:, 2].copy())
+        if od.msgtype == TWIST or (od.linear is not None and (od.linear[:, 0].any() or od.angular[:, 2].any())):
+            # the measured velocities where the message has them (an Odometry pose may be the driver's own
+            # dead reckoning, or not turn at all), else the poses' differences
+            keep = _strictly_increasing(od.t)
+            odometry = Odometry(t=od.t[keep], v=od.linear[keep, 0].copy(), w=od.angular[keep, 2].copy())
         else:
             keep = _strictly_increasing(od.t)
             odometry = unicycle_commands(od.t[keep], od.position[keep, :2], _yaw(od.quaternion[keep]))
@@ -293,9 +296,15 @@ def planar_log(data: BagData, topics: TopicMap) -> MrclamLog:
         unknown = dict(sorted(unknown.items()))
         notes.append(f"skipped {sum(unknown.values())} detections of frames that are neither a robot nor a "
                      f"landmark of {topics.source}: {unknown}")
+    tags = None
+    if topics.tags:
+        tags = Tags(np.array([subject[t.robot] for t in topics.tags], dtype=np.int64), [t.id for t in topics.tags],
+                    np.array([t.position[:2] for t in topics.tags], dtype=float), np.array([t.std for t in topics.tags]),
+                    np.array([t.offset_std or 0.0 for t in topics.tags]))
     return MrclamLog(name=data.path.name, barcodes={s: s for s in subject.values()}, landmarks=landmarks,
                      robots=robots, skipped_barcodes={j: n for j, n in enumerate(unknown.values())},
-                     warnings=notes)
+                     warnings=notes, tags=tags, ranges=data.ranges if topics.ranges else None,
+                     landmark_names={lm.id: s for lm, s in zip(topics.landmarks, lm_subjects)})
 
 
 # --------------------------------------------------------------------------- 3D

@@ -25,30 +25,24 @@ from swarmcal.lie import SE3, Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
-@dataclasses.dataclass
-class TimedRanges:
-    """Ranges at their own times, as a log or a bag holds them: ``t (M,)`` s, ``source``, ``target (M,)``
-    ids (a tag, or a landmark), ``range (M,)`` m, ``sigma (M,)`` m (NaN: not given, fitted)."""
-
-    t: np.ndarray
-    source: np.ndarray
-    target: np.ndarray
-    range: np.ndarray
-    sigma: np.ndarray
-
-
 def fitted_sigma(t: np.ndarray, r: np.ndarray, pair: np.ndarray) -> np.ndarray:
-    """The noise of each pair's ranges ``(P,)`` from the data alone: the robust spread (1.4826 MAD) of
-    their second differences in time order, ``r_{i+1} - 2 r_i + r_{i-1} ~ N(0, 6 sigma^2)`` where the
-    motion over three samples is smooth; ``pair (M,)`` the pair index of each range (NaN for a pair
-    with fewer than 5 ranges)."""
+    """The noise of each pair's ranges ``(P,)`` from the data alone: each range against the line through
+    its two neighbours in time, ``e_i = r_i - (b r_(i-1) + a r_(i+1))`` with the interpolation weights
+    ``a + b = 1`` (unbiased where the motion is smooth over three ranges), ``Var e_i = sigma^2 (1 + a^2 +
+    b^2)``, and its robust spread (1.4826 MAD) over the pair; ``pair (M,)`` each range's pair index (NaN
+    for a pair of fewer than 5 ranges)."""
     out = np.full(int(pair.max(initial=-1)) + 1, np.nan)
     for p in range(len(out)):
         rows = np.flatnonzero(pair == p)
         rows = rows[np.argsort(t[rows], kind="stable")]
-        if len(rows) >= 5:
-            d2 = r[rows][2:] - 2 * r[rows][1:-1] + r[rows][:-2]
-            out[p] = 1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0)
+        tt, rr = t[rows], r[rows]
+        span = tt[2:] - tt[:-2]
+        ok = span > 0
+        if ok.sum() < 3:
+            continue
+        a = (tt[1:-1] - tt[:-2])[ok] / span[ok]
+        e = (rr[1:-1][ok] - ((1 - a) * rr[:-2][ok] + a * rr[2:][ok])) / np.sqrt(1 + a * a + (1 - a) ** 2)
+        out[p] = 1.4826 * np.median(np.abs(e - np.median(e)))
     return out
 
 

@@ -68,13 +68,8 @@ class Team(TeamGraph):
             bounds = self._bounds[sensor.name]
             sensor.add(self, t, self.observations[sensor.name].at(slice(bounds[t], bounds[t + 1])))
 
-    def tag_values(self) -> np.ndarray | None:
-        """``(A, 4)`` the dataset's tags' current calibration [t_BA, offset] (all robots local), None without tags."""
-        tags = self.ds.tags
-        if tags is None or not self.local.all():
-            return None
-        idx = self.ba[tags.robot, tags.slots(self.N)]
-        return self.graph.stores["t_BA"].values[idx].copy()
+    def _tags(self) -> np.ndarray | None:
+        return None if self.ds.tags is None or not self.local.all() else self.tag_values(self.ds.tags)
 
     def _positions(self, t: int) -> np.ndarray:
         """Robot positions ``(N, 3)`` for the radio range: the truth where known, else the estimate."""
@@ -91,7 +86,7 @@ class Team(TeamGraph):
         for t in range(done, ds.steps + 1):
             poses[:, t] = SE3.compose(poses[:, t - 1], ds.odometry[m, t - 1])
         T_BS, t_BM = self.calibration()
-        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self.tag_values())
+        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self._tags())
         if with_sigma and done == ds.steps + 1:
             cov = self.graph.stores["T_WB"].covariance()[self.wb[m, :done]]
             add_sigmas(est, cov, self, self.config.calibrate)
@@ -101,7 +96,7 @@ class Team(TeamGraph):
         """The estimate of a solve ``result`` (:func:`~swarmcal.team.solve.run`) for ``output``."""
         T_BS, t_BM = self.calibration()
         est = Estimate(robots=[self.ds.robots[i] for i in self.mine], poses=result.poses(output).copy(),
-                       T_BS=T_BS, t_BM=t_BM, tags=self.tag_values())
+                       T_BS=T_BS, t_BM=t_BM, tags=self._tags())
         self.covariance_cost = team_covariance(est, self, result.covariance(output), self.config.covariance,
                                                self.config.seed, output, result.marginals)
         return est

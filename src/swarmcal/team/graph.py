@@ -511,6 +511,14 @@ class TeamGraph:
         s, m = self.graph.stores, self.mine
         return s["T_BS"].values[self.bs[m]].copy(), s["t_BM"].values[self.bm[m]].copy()
 
+    def tag_values(self, tags) -> np.ndarray:
+        """``(A, d+1)`` the current calibration [t_BA, range offset] of the tags of
+        :class:`~swarmcal.io.Tags` ``tags`` (NaN for tags of robots not held here)."""
+        idx = self.ba[tags.robot, tags.slots(self.N)]
+        out = np.full((len(idx), self.d + 1), np.nan)
+        out[idx >= 0] = self.graph.stores["t_BA"].values[idx[idx >= 0]]
+        return out
+
     def calibration_covariance(self) -> tuple[np.ndarray, np.ndarray]:
         """Belief covariances of ``T_BS`` ``(n_local, dof, dof)`` and ``t_BM`` ``(n_local, d, d)``."""
         s, m = self.graph.stores, self.mine
