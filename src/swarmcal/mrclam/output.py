@@ -62,6 +62,12 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
         lines.append(",".join([name] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i])]))
     path.write_text("\n".join(lines) + "\n")
     paths.append(path)
+    if result.tags is not None:   # the format's tags.csv in 2D: the lever arm (x, y) and the range offset
+        path = out / "tags.csv"
+        rows = [f"{names[r]},{tag}," + ",".join(repr(float(v)) for v in value)
+                for r, tag, value in zip(result.tag_list.robot, result.tag_list.ids, result.tags)]
+        path.write_text("\n".join(["robot,tag,x,y,offset"] + rows) + "\n")
+        paths.append(path)
     stats = {k: v for k, v in result.stats.items() if k not in ("step_time_s", "rss_mib", "iterations_per_step")}
     if "rss_mib" in result.stats:
         rss = np.asarray(result.stats["rss_mib"])

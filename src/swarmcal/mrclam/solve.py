@@ -59,8 +59,10 @@ class PlanarResult:
     odometry_calibration: np.ndarray | None = None
     poses_smoothed: np.ndarray | None = None
     pose_covariance: dict[str, np.ndarray] | None = None
-    #: UWB: the tags' calibration ``(A, 3)`` [t_BA x, y, range offset] in ``problem.tags``' order
+    #: UWB: the tags' calibration ``(A, 3)`` [t_BA x, y, range offset] of ``tag_list`` (the problem's
+    #: :class:`~swarmcal.io.Tags`, robot indices)
     tags: np.ndarray | None = None
+    tag_list: object = None
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """``(times (K,), x y theta (K, 3))`` of robot subject ``robot``."""
@@ -150,7 +152,7 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         odometry_calibration=_scatter(team.odometry_calibration(), team.mine, N),
                         pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov}
                         | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}),
-                        tags=None if p.tags is None else team.tag_values(p.tags))
+                        tags=None if p.tags is None else team.tag_values(p.tags), tag_list=p.tags)
 
 
 def covariance_outputs(config: PlanarConfig) -> tuple[str, ...]:
