@@ -192,3 +192,24 @@ def test_landmark_ranges(tmp_path) -> None:
     np.testing.assert_array_equal(back.observations["range"].landmark, ds.observations["range"].landmark)
     est = solve(back, SolverConfig()).estimate
     assert evaluate(est, gt)["T_WB_ate_m"] < evaluate(back.initial_guess(), gt)["T_WB_ate_m"]
+
+
+def test_dcs_threshold_is_the_same_quantile_at_every_dimension() -> None:
+    from scipy.stats import chi2
+
+    from swarmcal.gbp import dcs_threshold, robust_weight
+
+    assert dcs_threshold(10.0, 3) == 10.0
+    for dim in (1, 2, 6):
+        assert chi2.sf(dcs_threshold(10.0, dim), dim) == pytest.approx(chi2.sf(10.0, 3), rel=1e-9)
+    phi6 = dcs_threshold(10.0, 6)
+    assert robust_weight(np.array([phi6]), "dcs", 10.0, dim=6)[0] == 1.0
+
+
+def test_gbp_equals_lm_with_dcs_on_six_dof_relative_poses() -> None:
+    """The case that met the 6-dof residuals with the 3-dof threshold: GBP (with dropout) and LM settled in
+    different modes of the robust cost (1.09x); at the same chi-square quantile they agree."""
+    ds = simulate(SimConfig(robots=6, steps=5, seed=1, sensors=("relative_pose",)))
+    gbp = evaluate(solve(ds, SolverConfig()).estimate, ds.groundtruth)
+    lm = evaluate(solve_with(ds, "lm", SolverConfig()).estimate, ds.groundtruth)
+    assert gbp["T_WB_ate_m"] == pytest.approx(lm["T_WB_ate_m"], rel=1e-3)

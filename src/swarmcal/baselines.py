@@ -101,7 +101,7 @@ def linearise(graph: FactorGraph, layout: Layout, robust: bool = True) -> Linear
         if not n:
             continue
         r, J, energy = batch.linearise([e.store.values[e.var[:n]] for e in batch.edges])
-        weight = robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k) if robust else np.ones(n)
+        weight = robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k, m) if robust else np.ones(n)
         s = np.sqrt(weight)
         r, J = r * s[:, None], J * s[:, None, None]
         row = row0 + np.arange(n * m).reshape(n, m)

@@ -103,17 +103,34 @@ class Regulariser:
         return np.where(np.isnan(previous), lam, new)
 
 
-def robust_weight(energy: np.ndarray, kernel: RobustKernel, dcs_phi: float = 10.0,
-                  huber_k: float = 1.345) -> np.ndarray:
-    """Information scale ``(n,)`` of a robust kernel for whitened energies ``E = r^T Lambda r``.
+#: The residual dimension at which DCS's ``Phi`` is given (the paper's 3-dof range-bearing).
+DCS_REFERENCE_DIM = 3
 
-    DCS (paper): ``s = min(1, 2 Phi / (Phi + E))``, information scaled by ``s^2``.
+
+@functools.cache
+def dcs_threshold(phi: float, dim: int) -> float:
+    """DCS's ``Phi`` for a ``dim``-dof residual: the energy at the same chi-square quantile as ``phi`` at
+    :data:`DCS_REFERENCE_DIM` dof (10 at 3 dof: 5.54 at 1, 7.97 at 2, 15.2 at 6), so that every factor
+    type down-weights the same share of its inliers (1.9 % at the paper's 10)."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(chi2.cdf(phi, DCS_REFERENCE_DIM), dim)) if dim != DCS_REFERENCE_DIM else float(phi)
+
+
+def robust_weight(energy: np.ndarray, kernel: RobustKernel, dcs_phi: float = 10.0,
+                  huber_k: float = 1.345, dim: int = DCS_REFERENCE_DIM) -> np.ndarray:
+    """Information scale ``(n,)`` of a robust kernel for whitened energies ``E = r^T Lambda r`` of
+    ``dim``-dof residuals.
+
+    DCS (paper): ``s = min(1, 2 Phi / (Phi + E))``, information scaled by ``s^2``, ``Phi`` =
+    :func:`dcs_threshold` ``(dcs_phi, dim)``.
     Huber on the Mahalanobis distance ``|r| = sqrt(E)``: weight ``min(1, k / |r|)``.
     """
     if kernel == "none":
         return np.ones_like(energy)
     if kernel == "dcs":
-        s = np.minimum(1.0, 2.0 * dcs_phi / (dcs_phi + energy))
+        phi = dcs_threshold(dcs_phi, dim)
+        s = np.minimum(1.0, 2.0 * phi / (phi + energy))
         return s * s
     if kernel == "huber":
         norm = np.sqrt(energy)
@@ -1147,7 +1164,7 @@ class FactorGraph:
             JR = batch._linearise_into(ws, rows)
             r = JR[..., batch.offsets[-1]]
             energy = np.sum(np.square(r, out=ws("r2", r.shape)), axis=-1)
-            weight = robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k)
+            weight = robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k, batch.factor.residual_dim)
             if cfg.regulariser.enabled:
                 batch.lam[rows] = cfg.regulariser.update(batch.lam[rows], energy, batch.energy[rows])
             batch.energy[rows] = energy
@@ -1188,7 +1205,7 @@ class FactorGraph:
             b.compiled_linearisation(c.points, c.meas, c.sigma, JR)
         else:
             JR = b._linearise_into(self._ws, c.rows)
-        weights = (JR, c.lo, f.robust, cfg.dcs_phi, cfg.huber_k, reg.enabled, reg.up, reg.down, reg.threshold,
+        weights = (JR, c.lo, f.robust, dcs_threshold(cfg.dcs_phi, b.factor.residual_dim), cfg.huber_k, reg.enabled, reg.up, reg.down, reg.threshold,
                    reg.minimum, reg.maximum, b.lam, b.energy, b.weight, c.scale)
         if b.kinds is not None:  # one call: weights, moves, messages
             return kernels.factor_update(*weights, b.kinds, f.values, f.var, f.v2f_x, delivered, b.offsets,

@@ -260,7 +260,8 @@ def local_system(graph: FactorGraph, robust: bool = True, noise: tuple | None = 
         if not batch.remote:   # this owner's factors, exactly
             r, J, energy = batch.linearise([e.store.values[e.var[:n]] for e in batch.edges], compiled=graph.compiled)
             if robust and batch.robust != "none":
-                J = J * np.sqrt(robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k))[:, None, None]
+                J = J * np.sqrt(robust_weight(energy, batch.robust, cfg.dcs_phi, cfg.huber_k,
+                                                   batch.factor.residual_dim))[:, None, None]
             o = batch.offsets
             c = [cols.col(owner, names.index(e.store.name), e.var[:n]) for e in batch.edges]
             rows = np.concatenate([np.where(ca[:, None] >= 0, ca[:, None] + np.arange(o[a + 1] - o[a]), -1)
