@@ -213,3 +213,25 @@ def test_gbp_equals_lm_with_dcs_on_six_dof_relative_poses() -> None:
     gbp = evaluate(solve(ds, SolverConfig()).estimate, ds.groundtruth)
     lm = evaluate(solve_with(ds, "lm", SolverConfig()).estimate, ds.groundtruth)
     assert gbp["T_WB_ate_m"] == pytest.approx(lm["T_WB_ate_m"], rel=1e-3)
+
+
+def test_estimate_mcap_has_a_frame_per_antenna(tmp_path) -> None:
+    """``swarmcal solve`` on a UWB dataset: every antenna is a ``/tf_static`` frame ``<id>/<tag>`` at its
+    estimated lever arm, and ``tags.csv`` holds the same."""
+    pytest.importorskip("rosbags")
+    from rosbags.highlevel import AnyReader
+
+    from swarmcal.cli import main
+
+    write_dataset(simulate(SimConfig(robots=3, steps=3, seed=0, sensors=("range",))), tmp_path / "ds")
+    assert main(["solve", str(tmp_path / "ds"), "--out", str(tmp_path / "est"), "--quiet"]) == 0
+    ds = read_dataset(tmp_path / "ds")
+    est = read_estimate(tmp_path / "est", ds)
+    frames = {}
+    with AnyReader([tmp_path / "est" / "estimate.mcap"]) as reader:
+        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == "/tf_static"]):
+            for tf in reader.deserialize(raw, conn.msgtype).transforms:
+                frames[(tf.header.frame_id, tf.child_frame_id)] = tf.transform.translation
+    for k, (robot, tag) in enumerate(zip(ds.tags.robot, ds.tags.ids)):
+        p = frames[(f"{ds.robots[robot]}/base_link", f"{ds.robots[robot]}/{tag}")]
+        np.testing.assert_allclose([p.x, p.y, p.z], est.tags[k, :3], atol=1e-12)

@@ -259,7 +259,7 @@ def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = N
     write_estimate(result.estimate, out, result.stats, tags=ds.tags)
     from swarmcal.ros.commands import ros_outputs
 
-    ros_outputs(a, out, result.estimate, times, ds.groundtruth)  # <id>.tum, estimate.mcap, --rerun
+    ros_outputs(a, out, result.estimate, times, ds.groundtruth, ds.tags)  # <id>.tum, estimate.mcap, --rerun
     return result.stats
 
 

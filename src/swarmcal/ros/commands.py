@@ -78,9 +78,11 @@ def write_rerun_if_asked(a: argparse.Namespace, traj: Trajectories) -> None:
         print(f"wrote {write_rerun(a.rerun, traj)}")
 
 
-def ros_outputs(a: argparse.Namespace, out: Path, est, times: np.ndarray | None = None, groundtruth=None) -> None:
-    """``EST/<id>.tum``, ``EST/estimate.mcap`` (with rosbags) and ``--rerun`` of a 3D estimate."""
-    traj = estimate_trajectories(est, times, groundtruth)
+def ros_outputs(a: argparse.Namespace, out: Path, est, times: np.ndarray | None = None, groundtruth=None,
+                tags=None) -> None:
+    """``EST/<id>.tum``, ``EST/estimate.mcap`` (with rosbags) and ``--rerun`` of a 3D estimate (``tags``: the
+    dataset's :class:`~swarmcal.io.Tags`, whose antennas become frames)."""
+    traj = estimate_trajectories(est, times, groundtruth, tags)
     write_ros_estimate(out, traj)
     write_rerun_if_asked(a, traj)
 

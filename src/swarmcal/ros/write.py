@@ -47,7 +47,8 @@ class Trajectories:
     trajectory, NaN where a step has none; ``covariance (N, K, 6, 6)`` in ROS order about the world
     axes, or None; ``T_BS (N, 4, 4)``, ``t_BM (N, 3)``; ``online (N, K, 4, 4)``: each step's pose
     as the robots knew it at that step (None: unknown); ``groundtruth (N, K, 4, 4)`` NaN where
-    unknown, or None; ``landmarks (L, 3)`` surveyed markers or None; ``dimension`` 2 or 3.
+    unknown, or None; ``landmarks (L, 3)`` surveyed markers or None; ``dimension`` 2 or 3;
+    ``tags``: each antenna's ``(robot index, tag id, t_BA (3,))``, or None.
     """
 
     names: list[str]
@@ -60,6 +61,17 @@ class Trajectories:
     groundtruth: np.ndarray | None = None
     landmarks: np.ndarray | None = None
     dimension: int = 3
+    tags: list[tuple[int, str, np.ndarray]] | None = None
+
+
+def tag_frames(tags, values: np.ndarray | None) -> list[tuple[int, str, np.ndarray]] | None:
+    """:attr:`Trajectories.tags` from :class:`~swarmcal.io.Tags` and their estimated calibration ``values
+    (A, d+1)`` [t_BA, offset] (None: the priors' positions); None without tags."""
+    if tags is None:
+        return None
+    lever = np.asarray(tags.position if values is None else np.asarray(values)[:, :-1], dtype=float)
+    lever = np.concatenate([lever, np.zeros((len(lever), 3 - lever.shape[1]))], axis=1)
+    return [(int(r), tid, p) for r, tid, p in zip(tags.robot, tags.ids, lever)]
 
 
 def planar_se3(xytheta: np.ndarray) -> np.ndarray:
@@ -110,13 +122,15 @@ def planar_trajectories(result, trajectory: str | None = None, names: list[str] 
         t_BM=np.concatenate([np.asarray(result.t_BM), np.zeros((len(result.robots), 1))], axis=1),
         covariance=None if cov is None else planar_covariance_ros(poses, cov),
         online=planar_se3(result.poses), groundtruth=planar_se3(gt) if np.isfinite(gt).any() else None,
-        landmarks=np.concatenate([lm, np.zeros((len(lm), 1))], axis=1) if len(lm) else None, dimension=2)
+        landmarks=np.concatenate([lm, np.zeros((len(lm), 1))], axis=1) if len(lm) else None, dimension=2,
+        tags=tag_frames(getattr(result, "tag_list", None), getattr(result, "tags", None)))
 
 
-def estimate_trajectories(est, times: np.ndarray | None = None, groundtruth=None) -> Trajectories:
+def estimate_trajectories(est, times: np.ndarray | None = None, groundtruth=None, tags=None) -> Trajectories:
     """:class:`Trajectories` of a 3D :class:`~swarmcal.io.Estimate` (``times`` default: the step
     index in s), with its full pose covariances (``pose_cov``), else the diagonal ones of its
-    ``pose_sigma``, and the poses of a :class:`~swarmcal.io.GroundTruth`."""
+    ``pose_sigma``, the poses of a :class:`~swarmcal.io.GroundTruth`, and the frames of the antennas of
+    :class:`~swarmcal.io.Tags` ``tags`` at ``est.tags``."""
     K = est.poses.shape[1]
     times = np.arange(K, dtype=float) if times is None else np.asarray(times, dtype=float)
     cov = getattr(est, "pose_cov", None)
@@ -124,7 +138,8 @@ def estimate_trajectories(est, times: np.ndarray | None = None, groundtruth=None
         cov = np.eye(6) * est.pose_sigma[..., None, :] ** 2
     return Trajectories(names=list(est.robots), times=times, T_WB=est.poses, T_BS=est.T_BS, t_BM=est.t_BM,
                         covariance=None if cov is None else se3_covariance_ros(est.poses, cov),
-                        groundtruth=None if groundtruth is None else groundtruth.poses, dimension=3)
+                        groundtruth=None if groundtruth is None else groundtruth.poses, dimension=3,
+                        tags=tag_frames(tags, est.tags))
 
 
 # --------------------------------------------------------------------------- messages
@@ -231,15 +246,23 @@ class BagWriter:
             self.connections[topic] = conn
         self.writer.write(conn, int(round(t * 1e9)), data)
 
-    def write_calibration(self, t: float, names: list[str], T_BS: np.ndarray, t_BM: np.ndarray) -> None:
-        """``/tf_static`` at ``t``: ``<id>/base_link`` to ``<id>/sensor`` (``T_BS (N, 4, 4)``) and to
-        ``<id>/marker`` (``t_BM (N, 3)``) of every robot."""
+    def write_calibration(self, t: float, names: list[str], T_BS: np.ndarray, t_BM: np.ndarray,
+                          tags: list[tuple[int, str, np.ndarray]] | None = None) -> None:
+        """``/tf_static`` at ``t``: ``<id>/base_link`` to ``<id>/sensor`` (``T_BS (N, 4, 4)``), to
+        ``<id>/marker`` (``t_BM (N, 3)``) of every robot, and to ``<id>/<tag>`` for each antenna of
+        ``tags`` (:attr:`Trajectories.tags`)."""
         m, static = self.msgs, []
+
+        def point(p: np.ndarray) -> np.ndarray:
+            T = np.eye(4)
+            T[:3, 3] = p
+            return T
+
         for i, rid in enumerate(names):
-            marker = np.eye(4)
-            marker[:3, 3] = t_BM[i]
             static += [m.transform(t, f"{rid}/base_link", f"{rid}/sensor", T_BS[i]),
-                       m.transform(t, f"{rid}/base_link", f"{rid}/marker", marker)]
+                       m.transform(t, f"{rid}/base_link", f"{rid}/marker", point(t_BM[i]))]
+        for i, tag, lever in tags or []:
+            static.append(m.transform(t, f"{names[i]}/base_link", f"{names[i]}/{tag}", point(lever)))
         self.write(TF_STATIC_TOPIC, "tf2_msgs/msg/TFMessage", t, m.tf(static), latched=True)
 
     def __exit__(self, kind, value, tb) -> None:
@@ -267,7 +290,7 @@ def write_estimate_mcap(path: str | os.PathLike, traj: Trajectories) -> Path:
     with BagWriter(path, single_file=True) as bag:
         m = bag.msgs
         t0 = float(traj.times[steps[0]])
-        bag.write_calibration(t0, traj.names, traj.T_BS, traj.t_BM)
+        bag.write_calibration(t0, traj.names, traj.T_BS, traj.t_BM, traj.tags)
         for k in steps:
             t = float(traj.times[k])
             bag.write(TF_TOPIC, "tf2_msgs/msg/TFMessage", t,
