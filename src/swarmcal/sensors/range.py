@@ -81,43 +81,22 @@ class Range(Factor):
         a, b = values
         d = self.dim
         rho, u = _distance(a[..., :d] + measurement[..., 1:], b[..., :d], jacobians)
-        r = (rho + a[..., d] + b[..., d])[..., None] - measurement[..., :1]
+        r = (rho + a[..., d] + np.sum(b[..., d:], axis=-1))[..., None] - measurement[..., :1]
         if not jacobians:
             return r, None
         one = np.ones(rho.shape + (1,))
-        return r, [np.concatenate([u, one], -1)[..., None, :], np.concatenate([-u, one], -1)[..., None, :]]
+        J_b = np.concatenate([-u, one], -1) if b.shape[-1] > d else -u
+        return r, [np.concatenate([u, one], -1)[..., None, :], J_b[..., None, :]]
 
 
 @dataclasses.dataclass(frozen=True)
-class LandmarkRange(Factor):
+class LandmarkRange(Range):
     """UWB range from a tag to a landmark (an anchor): slots ``(a_W: R^(dim+1), t_WL: R^dim)``;
-    measurement ``(B, 1 + dim)`` as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
-
-    dim: int
-
-    def __post_init__(self) -> None:
-        _pose_group(self.dim)
+    measurement as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
 
     @property
     def variable_groups(self) -> tuple[Group, ...]:
         return (Rn(self.dim + 1), Rn(self.dim))
-
-    @property
-    def residual_dim(self) -> int:
-        return 1
-
-    @property
-    def measurement_shape(self) -> tuple[int, ...]:
-        return (1 + self.dim,)
-
-    def _evaluate(self, values, measurement, jacobians):
-        a, landmark = values
-        d = self.dim
-        rho, u = _distance(a[..., :d] + measurement[..., 1:], landmark, jacobians)
-        r = (rho + a[..., d])[..., None] - measurement[..., :1]
-        if not jacobians:
-            return r, None
-        return r, [np.concatenate([u, np.ones(rho.shape + (1,))], -1)[..., None, :], -u[..., None, :]]
 
 
 @register
