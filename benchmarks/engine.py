@@ -19,7 +19,7 @@ import resource
 import time
 from collections import defaultdict
 
-from swarmcal import kernels
+from swarmcal.gbp import compiled as kernels
 from swarmcal.gbp import FactorBatch, FactorGraph
 from swarmcal.team import SolverConfig, Team
 from swarmcal.sim import SimConfig, simulate

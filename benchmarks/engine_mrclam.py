@@ -32,14 +32,14 @@ from swarmcal.mrclam.reader import read_mrclam
 #: parts of the profile: label -> (file suffix, function name); cumulative seconds
 PARTS = {
     "noise fit (pilot solve)": ("mrclam/solve.py", "noise_model"),
-    "GBP iterations (FactorGraph.iterate)": ("swarmcal/gbp.py", "iterate"),
-    "  kernels: weights, moves, factor messages": ("swarmcal/kernels.py", "factor_update"),
-    "  kernels: variable updates": ("swarmcal/kernels.py", "store_update"),
-    "  kernels: variable-to-factor messages": ("swarmcal/kernels.py", "outgoing_all"),
+    "GBP iterations (FactorGraph.iterate)": ("swarmcal/gbp/graph.py", "iterate"),
+    "  kernels: weights, moves, factor messages": ("swarmcal/gbp/compiled.py", "factor_update"),
+    "  kernels: variable updates": ("swarmcal/gbp/compiled.py", "store_update"),
+    "  kernels: variable-to-factor messages": ("swarmcal/gbp/compiled.py", "outgoing_all"),
     "  network masks (CommunicationModel)": ("team/comm.py", "__call__"),
     "convergence checks and iterations (TeamGraph.iterate)": ("team/graph.py", "iterate"),
-    "marginalisation (FactorGraph.marginalise)": ("swarmcal/gbp.py", "marginalise"),
-    "adding factors and variables (FactorBatch.add, VariableStore.add)": ("swarmcal/gbp.py", "add"),
+    "marginalisation (FactorGraph.marginalise)": ("swarmcal/gbp/graph.py", "marginalise"),
+    "adding factors and variables (FactorBatch.add, VariableStore.add)": ("swarmcal/gbp/storage.py", "add"),
 }
 
 
@@ -53,7 +53,7 @@ def profile_parts(prof: cProfile.Profile) -> dict[str, float]:
         for name, (suffix, f) in PARTS.items():
             if path.endswith(suffix) and func == f:
                 out[name] += cum
-        if path.endswith("swarmcal/kernels.py") and (func.startswith("linearise_") or func == "kernel"):
+        if "swarmcal/factors/" in path and (func.startswith("linearise_") or func == "kernel"):
             out["  kernels: linearisation"] += cum
     return out
 

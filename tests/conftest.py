@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmcal import kernels
+from swarmcal.gbp import compiled as kernels
 
 #: ``shared/`` beside the checkout (as CI lays it out), else the development machine's copy.
 SHARED = next((p for p in (Path(__file__).resolve().parents[2] / "shared", Path("/work/shared")) if p.is_dir()),

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from swarmcal import kernels
+from swarmcal.gbp import compiled as kernels
 from swarmcal.gbp import FactorGraph, GBPConfig
 from swarmcal.team import SolverConfig, Team
 from swarmcal.sim import SimConfig, simulate
@@ -45,7 +45,7 @@ def test_numba_backend_equals_numpy_backend(cfg, monkeypatch):
 
 def test_threads_give_the_serial_results_bit_for_bit(monkeypatch):
     """The passes on two threads, in chunks of 16 rows, write what one thread writes in one chunk."""
-    from swarmcal import gbp
+    from swarmcal.gbp import plan
 
     ds = simulate(SimConfig(robots=4, steps=6, seed=3))
 
@@ -58,8 +58,8 @@ def test_threads_give_the_serial_results_bit_for_bit(monkeypatch):
         return team
 
     serial = solve(1)
-    monkeypatch.setattr(gbp, "PARALLEL_ROWS", 0)
-    monkeypatch.setattr(gbp, "PARALLEL_CHUNK", 16)
+    monkeypatch.setattr(plan, "PARALLEL_ROWS", 0)
+    monkeypatch.setattr(plan, "PARALLEL_CHUNK", 16)
     threaded = solve(2)
     assert threaded.graph._plan().workers is not None and serial.graph._plan().workers is None
     assert max(len(f.chunks) for f in threaded.graph._plan().factors.values()) > 1

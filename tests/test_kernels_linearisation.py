@@ -1,4 +1,4 @@
-"""The compiled linearisation, moves and shifts of swarmcal.kernels against the numpy factors
+"""The factors' compiled linearisations and the engine's compiled moves and shifts (swarmcal.gbp.compiled) against the numpy factors
 and groups, 3D and planar, on every branch of the Lie code: rotation angles from 0 through the
 series thresholds (1e-7, 1e-4, 0.5, 2 pi / 3) to within 1e-8 of pi. Without numba the kernels run
 as plain Python."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmcal import kernels
+from swarmcal.gbp import compiled as kernels
 from swarmcal.factors import (
     Between,
     CalibratedBetween,
@@ -20,7 +20,9 @@ from swarmcal.factors import (
     Remote,
     SensorCalibration,
 )
-from swarmcal.gbp import VariableStore, _Scratch
+from swarmcal.gbp import VariableStore
+from swarmcal.gbp.linalg import _Scratch
+from swarmcal.lie import compiled as lie_compiled
 from swarmcal.lie import SE2, SE3, SO3, Rn, wrap_angle
 from swarmcal.team import SolverConfig, Team
 from swarmcal.sim import SimConfig, simulate
@@ -199,9 +201,10 @@ def test_types_without_compiled_code_fall_back_to_numpy() -> None:
     for factor in (Prior(SO3), Between(SO3), CalibratedBetween(SE3, 2), Marginal((SE2, SO3)),
                    RangeBearingFourVariable(3), RangeBearingFourVariable(2), Remote(SE3)):
         assert kernels.linearisation(factor) is None
-    assert kernels.group_kind(SO3) is None
-    assert kernels.group_kind(SE3) == kernels.GROUP_SE3 and kernels.group_kind(Rn(2)) == kernels.GROUP_RN
-    assert kernels.group_kind(SE2) == kernels.GROUP_SE2
+    assert lie_compiled.group_kind(SO3) is None
+    assert lie_compiled.group_kind(SE3) == lie_compiled.GROUP_SE3
+    assert lie_compiled.group_kind(Rn(2)) == lie_compiled.GROUP_RN
+    assert lie_compiled.group_kind(SE2) == lie_compiled.GROUP_SE2
 
 
 def _elements(group, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +231,7 @@ def test_compiled_moves_equal_group_minus(group) -> None:
     v2f_x = np.concatenate([np.zeros((lo,) + x_f.shape[1:]), x_f])
     upd = np.concatenate([np.ones(lo, dtype=bool), np.arange(B) % 3 != 1])
     step = np.full((B, group.tangent_dim), np.nan)
-    kernels.moves(kernels.group_kind(group), values.reshape(B, -1), var, v2f_x.reshape(len(v2f_x), -1), lo, upd,
+    kernels.moves(lie_compiled.group_kind(group), values.reshape(B, -1), var, v2f_x.reshape(len(v2f_x), -1), lo, upd,
                   step)
     moved = upd[lo:] & ~unmoved
     assert np.all(step[~moved] == 0.0)

@@ -8,8 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmcal import factors, kernels
-from swarmcal.gbp import FactorGraph, GBPConfig, JointMarginal, _Scratch
+from swarmcal import factors
+from swarmcal.gbp import FactorGraph, GBPConfig, JointMarginal
+from swarmcal.gbp import compiled as kernels
+from swarmcal.gbp.linalg import _Scratch
 from swarmcal.lie import SE2, Rn
 
 pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")

@@ -26,7 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from swarmcal.gbp import FactorGraph, robust_weight
+from swarmcal.gbp.graph import FactorGraph
+from swarmcal.gbp.robust import robust_weight
 from swarmcal.io import Dataset
 from swarmcal.team import Formulation, SolveResult, SolverConfig, Team, se3_sigma
 

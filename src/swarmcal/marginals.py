@@ -45,7 +45,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from swarmcal.gbp import FactorBatch, FactorGraph, Links, links_down, robust_weight
+from swarmcal.gbp.elimination import Links, links_down
+from swarmcal.gbp.graph import FactorGraph
+from swarmcal.gbp.robust import robust_weight
+from swarmcal.gbp.storage import FactorBatch
 
 CovarianceMethod = Literal["local", "beliefs", "pam"]
 

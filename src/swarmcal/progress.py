@@ -35,7 +35,7 @@ def run_jobs(task: Callable[[T], R], jobs: list[T], processes: int = 1, desc: st
     the cores: each runs its GBP on ``cores // processes`` threads unless ``$SWARMCAL_THREADS`` says."""
     if processes <= 1:
         return [task(j) for j in progress(jobs, len(jobs), desc, show)]
-    from swarmcal.gbp import default_threads
+    from swarmcal.gbp.graph import default_threads
 
     threads = str(max(1, default_threads() // processes))
     with ProcessPoolExecutor(max_workers=processes, initializer=_share_cores, initargs=(threads,)) as pool:

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from swarmcal import kernels
+from swarmcal.gbp import compiled as kernels
 from swarmcal.deploy.messages import check_robot_id
 from swarmcal.deploy import source as source_io
 from swarmcal.deploy.node import InProcessTeam, gather

@@ -8,7 +8,7 @@ from typing import Literal
 
 import numpy as np
 
-from swarmcal.gbp import RobustKernel
+from swarmcal.gbp.robust import RobustKernel
 from swarmcal.team import SolverConfig
 
 NoiseMode = Literal["paper", "fitted", "given"]

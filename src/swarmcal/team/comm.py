@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarmcal.gbp import FactorBatch
+from swarmcal.gbp.storage import FactorBatch
 
 
 @dataclass

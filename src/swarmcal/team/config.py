@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from swarmcal.gbp import Backend, GBPConfig, Regulariser, RobustKernel
+from swarmcal.gbp.graph import Backend, GBPConfig
+from swarmcal.gbp.robust import Regulariser, RobustKernel
 
 RegulariserSchedule = Literal["bounded", "paper", "off"]
 Formulation = Literal["restructured", "four_variable"]

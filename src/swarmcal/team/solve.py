@@ -10,7 +10,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from swarmcal.gbp import spd_inverse
+from swarmcal.gbp.linalg import spd_inverse
 from swarmcal.marginals import Marginals, WindowLanes, lane_covariance, local_joint, method_marginals
 from swarmcal.team.config import OUTPUTS, Output, SolverConfig
 from swarmcal.team.graph import TeamGraph
