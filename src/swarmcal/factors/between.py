@@ -11,23 +11,8 @@ import numpy as np
 
 from swarmcal.factors.base import Array, Factor, _MeasuredOnGroup, _put, _put_residual
 from swarmcal.lie import SE2, Group, Rn
-from swarmcal.lie.compiled import (
-    GROUP_SE2,
-    GROUP_SE3,
-    group_kind,
-    jit_exact,
-    jit_inline,
-    matmul,
-    pose_inverse,
-    se2_exp,
-    se2_inverse_adjoint,
-    se2_jr,
-    se2_jr_inv,
-    se2_minus,
-    se3_inverse_adjoint,
-    se3_inverse_jacobians,
-    se3_minus,
-)
+from swarmcal.lie.compiled import (GROUP_SE2, GROUP_SE3, group_kind, jit_exact, jit_inline, matmul, pose_inverse,
+    se2_exp, se2_inverse_adjoint, se2_jr, se2_jr_inv, se2_minus, se3_inverse_adjoint, se3_inverse_jacobians, se3_minus)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,21 +11,8 @@ import numpy as np
 
 from swarmcal.factors.base import Factor, _eye, _pose_group, _put, _put_residual, _to_world
 from swarmcal.lie import Group, Rn
-from swarmcal.lie.compiled import (
-    GROUP_SE2,
-    GROUP_SE3,
-    group_kind,
-    jit_exact,
-    matmul,
-    se2_inverse_adjoint,
-    se2_jr_inv,
-    se2_minus,
-    se2_point_jacobian,
-    se3_inverse_adjoint,
-    se3_inverse_jacobians,
-    se3_minus,
-    se3_point_jacobian,
-)
+from swarmcal.lie.compiled import (GROUP_SE2, GROUP_SE3, group_kind, jit_exact, matmul, se2_inverse_adjoint, se2_jr_inv,
+    se2_minus, se2_point_jacobian, se3_inverse_adjoint, se3_inverse_jacobians, se3_minus, se3_point_jacobian)
 
 
 @dataclasses.dataclass(frozen=True)

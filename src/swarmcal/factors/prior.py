@@ -9,17 +9,8 @@ import numpy as np
 
 from swarmcal.factors.base import _MeasuredOnGroup, _put, _put_residual
 from swarmcal.lie import Group
-from swarmcal.lie.compiled import (
-    GROUP_RN,
-    GROUP_SE2,
-    GROUP_SE3,
-    group_kind,
-    jit_exact,
-    se2_jr_inv,
-    se2_minus,
-    se3_inverse_jacobians,
-    se3_minus,
-)
+from swarmcal.lie.compiled import (GROUP_RN, GROUP_SE2, GROUP_SE3, group_kind, jit_exact, se2_jr_inv, se2_minus,
+    se3_inverse_jacobians, se3_minus)
 
 
 @dataclasses.dataclass(frozen=True)

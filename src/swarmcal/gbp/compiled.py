@@ -31,18 +31,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from swarmcal.lie.compiled import (
-    AVAILABLE,
-    GROUP_SE2,
-    GROUP_SE3,
-    jit,
-    jit_exact,
-    matmul,
-    se2_exp,
-    se2_minus,
-    se3_exp,
-    se3_minus,
-)
+from swarmcal.lie.compiled import (AVAILABLE, GROUP_SE2, GROUP_SE3, jit, jit_exact, matmul, se2_exp, se2_minus, se3_exp,
+    se3_minus)
 
 #: factor rows processed together, one per SIMD lane (one AVX-512 register of doubles, two AVX2 ones)
 LANES = 8

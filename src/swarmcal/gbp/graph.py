@@ -53,7 +53,7 @@ class GBPConfig:
     robot / between robots that are not updated in an iteration (the stale message
     stands). ``damping``: ``new <- (1 - damping) new + damping old`` for factor messages.
     ``backend``: ``"numba"`` runs the hot path in the compiled kernels of
-    :mod:`swarmcal.kernels` (the ``fast`` extra), ``"numpy"`` in batched numpy; ``"auto"``
+    :mod:`swarmcal.gbp.compiled` (the ``fast`` extra), ``"numpy"`` in batched numpy; ``"auto"``
     takes numba when it is installed. Both give the same results to rounding. ``threads``: how many
     threads the compiled iteration uses on graphs of at least :data:`PARALLEL_ROWS` factor rows (the
     same results: the calls of a pass write disjoint rows); 0 takes ``$SWARMCAL_THREADS``, else one
@@ -281,7 +281,7 @@ class FactorGraph:
 
     def _jittered(self, a: np.ndarray, diag: np.ndarray, mean_diag: np.ndarray) -> np.ndarray:
         """``a (n, d, d)`` plus the relative jitter of a joint block with diagonal ``diag (n, d)`` of a
-        joint with mean diagonal ``mean_diag (n,)`` (see :func:`spd_inverse`)."""
+        joint with mean diagonal ``mean_diag (n,)`` (see :func:`~swarmcal.gbp.linalg.spd_inverse`)."""
         _add_jitter(a, diag, mean_diag, self.config.jitter)
         return a
 

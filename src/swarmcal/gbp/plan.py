@@ -82,11 +82,12 @@ class _Plan:
 
     Views and tuples of the batches' and stores' arrays, the chunks' own work arrays and the
     dropout draws' layout, so that an iteration is a short loop of kernel calls: per factor batch
-    and chunk the linearisation and :func:`kernels.factor_update` (weights, regulariser, moves,
-    messages); per store :func:`kernels.store_update`; per batch :func:`kernels.outgoing_all`; and
-    one draw of every dropout decision. It stays valid until an
-    attribute of a store, batch or edge is assigned (a factor or variable added or removed, an
-    array replaced: :class:`_Tracked`), or a batch, a store or the dropout rates change.
+    and chunk the linearisation and :func:`~swarmcal.gbp.compiled.factor_update` (weights,
+    regulariser, moves, messages); per store :func:`~swarmcal.gbp.compiled.store_update`; per batch
+    :func:`~swarmcal.gbp.compiled.outgoing_all`; and one draw of every dropout decision. It stays
+    valid until an attribute of a store, batch or edge is assigned (a factor or variable added or
+    removed, an array replaced: :class:`~swarmcal.gbp.storage._Tracked`), or a batch, a store or the
+    dropout rates change.
     """
 
     def __init__(self, graph: "FactorGraph", key: tuple) -> None:
@@ -157,7 +158,7 @@ class _Plan:
             f2v_lam=tuple(e.f2v_lam for e in E))
 
     def _store(self, graph: "FactorGraph", st: VariableStore) -> tuple | None:
-        """The arguments of :func:`kernels.store_update` but the jitter (None: the generic update)."""
+        """The arguments of :func:`~swarmcal.gbp.compiled.store_update` but the jitter (None: the generic update)."""
         edges = [(b, e) for b in graph.batches.values() for e in b.edges if e.store is st and b.n]
         kind = group_kind(st.group)
         if kind is None or not edges:

@@ -121,7 +121,7 @@ class VariableStore(_Tracked):
 
     def shift(self, idx: np.ndarray, delta: np.ndarray, compiled: bool = False) -> None:
         """Move variables ``idx`` by ``delta (k, d)``: values ``X <- X (+) delta``; priors and beliefs follow.
-        ``compiled``: by :func:`kernels.shift` where the group has a compiled ``plus``."""
+        ``compiled``: by :func:`swarmcal.gbp.compiled.shift` where the group has a compiled ``plus``."""
         kind = group_kind(self.group) if compiled else None
         if kind is not None:
             kernels.shift(kind, self.values.reshape(len(self.values), -1), idx, delta, self.prior_eta,
@@ -191,10 +191,10 @@ class FactorBatch(_Tracked):
                 v2f_eta=np.zeros((capacity, d)), v2f_lam=np.zeros((capacity, d, d)),
                 f2v_eta=np.zeros((capacity, d)), f2v_lam=np.zeros((capacity, d, d))))
         self.offsets = np.cumsum([0] + [s.dim for s in stores])
-        #: the factor type's compiled linearisation (:func:`kernels.linearisation`), if it has one
+        #: the factor type's compiled linearisation (:func:`swarmcal.gbp.compiled.linearisation`), if it has one
         self.compiled_linearisation = kernels.linearisation(factor)
         kinds = [group_kind(st.group) for st in stores]
-        #: the slots' groups for the compiled moves (:func:`kernels.group_kind`), None if one has none
+        #: the slots' groups for the compiled moves (:func:`swarmcal.lie.compiled.group_kind`), None if one has none
         self.kinds = None if None in kinds else np.array(kinds, dtype=np.int64)
 
     def add(self, variables: list[np.ndarray], measurement: np.ndarray | None, sigma: np.ndarray,

@@ -87,7 +87,7 @@ def series_or_closed(
 
 
 #: ``(threshold, coefficients)`` of the Taylor branch of each coefficient function below (shared
-#: with the compiled linearisation of :mod:`swarmcal.kernels`, which must branch the same way)
+#: with the compiled Lie maths of :mod:`swarmcal.lie.compiled`, which must branch the same way)
 SINC_SERIES = (1e-4, (1.0, -1.0 / 6.0, 1.0 / 120.0))
 SINC_C_SERIES = (
     0.5,
