@@ -48,3 +48,32 @@ def test_the_import_graph_is_acyclic():
     for m in graph:
         if m not in state:
             visit(m, [m])
+
+
+def all_imports(module: str) -> set[str]:
+    """The swarmcal modules a module imports anywhere (at module level or in a function)."""
+    path = ROOT.parent / (module.replace(".", "/") + ".py")
+    if not path.exists():
+        path = path.with_suffix("") / "__init__.py"
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("swarmcal"):
+            out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("swarmcal")}
+    return out
+
+
+def test_the_engine_and_the_factors_stay_apart():
+    """The engine (``gbp``) never imports the catalogue of factors (each factor carries its compiled
+    linearisation), and ``lie`` and ``factors`` know nothing of graphs."""
+
+    def within(name: str, package: str) -> bool:
+        return name == package or name.startswith(package + ".")
+
+    for module in imports():
+        deps = all_imports(module)
+        if within(module, "swarmcal.gbp"):
+            assert not [d for d in deps if within(d, "swarmcal.factors")], module
+        if within(module, "swarmcal.lie") or within(module, "swarmcal.factors"):
+            assert not [d for d in deps if within(d, "swarmcal.gbp") or within(d, "swarmcal.team")], module
