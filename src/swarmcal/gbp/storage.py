@@ -43,7 +43,7 @@ _CHANGES = [0]
 class _Tracked:
     """Base of the engine's containers (stores, batches, edges): assigning any attribute (a size, a
     replaced array) counts as a change of structure, which rebuilds the compiled iteration's
-    :class:`_Plan`; writing into their arrays does not."""
+    :class:`~swarmcal.gbp.plan._Plan`; writing into their arrays does not."""
 
     def __setattr__(self, name: str, value) -> None:
         super().__setattr__(name, value)
