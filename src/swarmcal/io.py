@@ -1,7 +1,9 @@
-"""The swarmcal dataset / estimate format (``docs/format.md``, version 1, 3D).
+"""The swarmcal dataset / estimate format (``docs/format.md``, versions 1 and 2, 3D and 2D).
 
-Robot ``i`` is ``robots[i]``; poses are ``(..., 4, 4)`` homogeneous matrices, ``T_AB``
-being the pose of frame B in frame A. Readers accept ``name.csv`` or ``name.csv.gz``,
+Robot ``i`` is ``robots[i]``; poses are ``(..., 4, 4)`` homogeneous matrices in 3D and ``(..., 3, 3)``
+SE(2) matrices in 2D (``dim: 2``, version 2), ``T_AB`` being the pose of frame B in frame A; points
+are ``(..., dim)``. A 2D file is the 3D one with the columns the plane lacks absent or zero and the
+heading ``theta`` for the quaternion (:func:`planar`). Readers accept ``name.csv`` or ``name.csv.gz``,
 find columns by header name, ignore extra columns, unknown meta keys and unknown
 files, and raise :class:`DatasetError` on every case of the spec's Validity section.
 Error messages name the file, the *line* of the file (the header is line 1, the
@@ -26,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmcal.lie import SE3, SO3
+from swarmcal.lie import SE2, SE3, SO3, wrap_angle
 
 FORMAT = "swarmcal-dataset"
 VERSION = 1
@@ -34,6 +36,8 @@ VERSION = 1
 VERSIONS = (1, 2)
 QUATERNION_TOLERANCE = 1e-3
 ROBOT_ID = re.compile(r"[A-Za-z0-9_.-]+")
+#: The pose group of each ``dim`` (meta.json); version 1 is 3D only.
+POSE_GROUPS = {2: SE2, 3: SE3}
 
 
 class DatasetError(ValueError):
@@ -47,8 +51,8 @@ class DatasetError(ValueError):
 class GroundTruth:
     """Ground truth of a dataset with N robots and T steps.
 
-    poses: (N, T+1, 4, 4) T_WB at t = 0..T; T_BS: (N, 4, 4); t_BM: (N, 3);
-    outliers: (K, 3) int rows [t, observer, target] of the measurements replaced by
+    poses: (N, T+1, 4, 4) T_WB at t = 0..T; T_BS: (N, 4, 4); t_BM: (N, 3) (2D: SE(2) poses, points
+    (N, 2)); outliers: (K, 3) int rows [t, observer, target] of the measurements replaced by
     outliers, or None when groundtruth/outliers.csv is absent.
     """
 
@@ -56,18 +60,19 @@ class GroundTruth:
     T_BS: np.ndarray
     t_BM: np.ndarray
     outliers: np.ndarray | None = None
-    #: version 2: the tags' calibration ``(A, 4)`` [t_BA (3,), range offset (m)] in the order of
+    #: version 2: the tags' calibration ``(A, dim + 1)`` [t_BA (dim,), range offset (m)] in the order of
     #: :attr:`Dataset.tags` (``groundtruth/tags.csv``), None when absent
     tags: np.ndarray | None = None
 
 
 @dataclass
 class Estimate:
-    """A solver's estimate: poses (N, T+1, 4, 4) T_WB, T_BS (N, 4, 4), t_BM (N, 3).
+    """A solver's estimate: poses (N, T+1, 4, 4) T_WB, T_BS (N, 4, 4), t_BM (N, 3) (2D: SE(2), (N, 2)).
 
     Optional marginal standard deviations: pose_sigma (N, T+1, 6)
     [sigma_x, sigma_y, sigma_z (world, m), sigma_rx, sigma_ry, sigma_rz (body, rad)],
-    bs_sigma (N, 6) [translation (m), rotation tangent (rad)], bm_sigma (N, 3) (m).
+    bs_sigma (N, 6) [translation (m), rotation tangent (rad)], bm_sigma (N, 3) (m); in 2D
+    (N, T+1, 3) [sigma_x, sigma_y, sigma_rz], (N, 3), (N, 2).
     Optional full covariances (``covariance.csv``, spec version 1.1), in the same frames:
     pose_cov (N, T+1, 6, 6), bs_cov (N, 6, 6), bm_cov (N, 3, 3); the sigmas are the square
     roots of their diagonals.
@@ -83,15 +88,15 @@ class Estimate:
     pose_cov: np.ndarray | None = None
     bs_cov: np.ndarray | None = None
     bm_cov: np.ndarray | None = None
-    #: version 2: the tags' calibration ``(A, 4)`` [t_BA, range offset (m)] (``tags.csv``) and its
-    #: marginal sigmas ``(A, 4)``, in the order of :attr:`Dataset.tags`
+    #: version 2: the tags' calibration ``(A, dim + 1)`` [t_BA, range offset (m)] (``tags.csv``) and its
+    #: marginal sigmas ``(A, dim + 1)``, in the order of :attr:`Dataset.tags`
     tags: np.ndarray | None = None
     tag_sigma: np.ndarray | None = None
 
 
 @dataclass
 class Landmarks:
-    """Surveyed or guessed points of the world (``landmarks.csv``): ``ids`` (L,), ``position (L, 3)``
+    """Surveyed or guessed points of the world (``landmarks.csv``): ``ids`` (L,), ``position (L, dim)``
     m, ``sigma (L,)`` m per axis (the prior's)."""
 
     ids: list[str]
@@ -102,7 +107,7 @@ class Landmarks:
 @dataclass
 class Tags:
     """Point sensors on the robots (``tags.csv``, UWB antennas): ``robot (A,)`` robot index, ``ids``
-    (A,), the prior of their lever arm ``position (A, 3)`` (t_BA, m) with ``sigma (A,)`` per axis, and
+    (A,), the prior of their lever arm ``position (A, dim)`` (t_BA, m) with ``sigma (A,)`` per axis, and
     of their constant range offset (antenna delay), mean 0 with ``offset_sigma (A,)`` (the optional
     column ``sigma_offset``; 0: not estimated)."""
 
@@ -132,6 +137,7 @@ class Dataset:
     meas_t, meas_observer, meas_target: (M,) int, sorted by (t, observer, target);
     meas_z: (M, 3) [range (m), azimuth, elevation (rad)] of the target's marker in the
     observer's sensor frame S; meas_sigma: (M, 3).
+    2D (``dim`` 2): SE(2) poses (..., 3, 3), points (N, 2), meas_z and meas_sigma (M, 2) [range, azimuth].
     """
 
     robots: list[str]
@@ -158,16 +164,27 @@ class Dataset:
     observations: dict = field(default_factory=dict)
 
     @property
+    def dim(self) -> int:
+        """2 (SE(2) poses) or 3 (SE(3))."""
+        return self.prior.shape[-1] - 1
+
+    @property
+    def group(self):
+        """The pose group, SE(2) or SE(3)."""
+        return POSE_GROUPS[self.dim]
+
+    @property
     def version(self) -> int:
-        """The format version the dataset needs: 2 when it has any file of version 2."""
-        return 2 if self.landmarks is not None or self.tags is not None or self.observations else 1
+        """The format version the dataset needs: 2 when it is 2D or has any file of version 2."""
+        v2 = self.dim == 2 or self.landmarks is not None or self.tags is not None or self.observations
+        return 2 if v2 else 1
 
     def initial_guess(self) -> Estimate:
         """The spec's initial guess: T_WB(0) = prior, T_WB(t) = T_WB(t-1) odometry(t), factory calibration."""
-        poses = np.empty((len(self.robots), self.steps + 1, 4, 4))
+        poses = np.empty((len(self.robots), self.steps + 1) + self.prior.shape[1:])
         poses[:, 0] = self.prior
         for t in range(1, self.steps + 1):
-            poses[:, t] = SE3.compose(poses[:, t - 1], self.odometry[:, t - 1])
+            poses[:, t] = self.group.compose(poses[:, t - 1], self.odometry[:, t - 1])
         tags = None if self.tags is None else np.column_stack([self.tags.position, np.zeros(len(self.tags.ids))])
         return Estimate(list(self.robots), poses, self.T_BS.copy(), self.t_BM.copy(), tags=tags)
 
@@ -212,6 +229,30 @@ POSE_SIGMA = _sigma_columns(f"sigma_{a}" for a in ("x", "y", "z", "rx", "ry", "r
 BS_SIGMA = _sigma_columns(f"bs_sigma_{a}" for a in ("x", "y", "z", "rx", "ry", "rz"))
 BM_SIGMA = _sigma_columns(f"bm_sigma_{a}" for a in ("x", "y", "z"))
 
+#: 2D (``dim: 2``): the last parts of the 3D column names the plane lacks (absent, or present and zero within
+#: :data:`PLANAR_TOLERANCE`): heights, elevations, the quaternion's tilt and the rotation tangents about x, y
+PLANAR_ABSENT = frozenset({"z", "elevation", "qx", "qy", "rx", "ry"})
+PLANAR_TOLERANCE = 1e-9
+#: 2D: names a reader also accepts for a column (the spec's "range-bearing ``range,bearing``")
+PLANAR_ALIASES = {"bearing": "azimuth", "sigma_bearing": "sigma_azimuth"}
+#: 2D: largest disagreement (rad) between a ``theta`` column and a quaternion given beside it
+HEADING_TOLERANCE = 1e-6
+
+
+def planar(name: str) -> str | None:
+    """The 2D column of the 3D column ``name``: None where the plane has none (:data:`PLANAR_ABSENT`, and
+    the quaternion's ``qw``), the heading ``theta`` for its ``qz`` (``bs_qz`` -> ``bs_theta``), else ``name``."""
+    last = name.rpartition("_")[2]
+    if last in PLANAR_ABSENT or last == "qw":
+        return None
+    return name[: len(name) - 2] + "theta" if last == "qz" else name
+
+
+def schema_for(schema: dict[str, str], dim: int) -> dict[str, str]:
+    """A 3D schema's columns in a ``dim``-dimensional file (:func:`planar` in 2D), in its order."""
+    return dict(schema) if dim == 3 else {planar(c): k for c, k in schema.items() if planar(c)}
+
+
 _EXPECTED = {
     ROBOT: "a robot id listed in meta.json",
     NUMBER: "a finite number",
@@ -225,8 +266,8 @@ _EXPECTED = {
 class _Table:
     """A parsed CSV table: typed columns, the file line of each row, and its key ranges."""
 
-    def __init__(self, file: Path, robots: Sequence[str], steps: tuple[int, int]):
-        self.file, self.robots, self.steps = file, robots, steps
+    def __init__(self, file: Path, robots: Sequence[str], steps: tuple[int, int], dim: int = 3):
+        self.file, self.robots, self.steps, self.dim = file, robots, steps, dim
         self.lines = np.zeros(0, dtype=int)
         self.columns: dict[str, np.ndarray] = {}
         self.kinds: dict[str, str] = {}
@@ -242,7 +283,8 @@ class _Table:
         return DatasetError(f"{where}: {message}")
 
     def stack(self, names: Iterable[str]) -> np.ndarray:
-        """(K, len(names)) float array of the named columns."""
+        """(K, n) float array of the named columns (3D names: in 2D those the plane has, :func:`planar`)."""
+        names = [n for n in names if self.dim == 3 or planar(n)]
         return np.stack([self.columns[n] for n in names], axis=-1).astype(float)
 
     def key_size(self, name: str) -> int:
@@ -328,12 +370,14 @@ def _read_table(
     steps: tuple[int, int] = (0, 0),
     optional: Sequence[dict[str, str]] = (),
     required: bool = True,
+    dim: int = 3,
 ) -> _Table | None:
     """Read ``root/name[.gz]`` with the columns of ``schema`` (plus each ``optional`` group
     that has any column in the header, then all of them), validating every value.
 
     ``steps = (lo, hi)`` is the valid range of STEP columns. Returns None for an absent
-    file when not ``required``.
+    file when not ``required``. ``dim`` 2: the schema's 2D columns (:func:`planar`, 3D names in
+    ``schema``), read by :func:`_read_planar`.
     """
     path = _locate(root, name)
     if path is None:
@@ -341,25 +385,68 @@ def _read_table(
             raise DatasetError(f"{root / name}: missing file (expected {name} or {name}.gz)")
         return None
     header, rows, lines = _read_rows(path)
-    table = _Table(path, robots, steps)
+    table = _Table(path, robots, steps, dim)
     table.lines = np.array(lines, dtype=int)
-    wanted = dict(schema)
+    if dim == 2:
+        header = [PLANAR_ALIASES[h] if PLANAR_ALIASES.get(h, h) not in header else h for h in header]
+    full = dict(schema)
     for group in optional:
         if any(c in header for c in group):
-            wanted.update(group)
+            full.update(group)
+    wanted = schema_for(full, dim)
     for column in wanted:
-        if column not in header:
-            raise DatasetError(f"{path}, line 1: missing column '{column}' in the header")
+        if column not in header and not (column.endswith("theta") and {column[:-5] + "qz", column[:-5] + "qw"} <= set(header)):
+            also = f" (or a quaternion {column[:-5]}qz, {column[:-5]}qw)" if column.endswith("theta") else ""
+            raise DatasetError(f"{path}, line 1: missing column '{column}'{also} in the header")
         if header.count(column) > 1:
             raise DatasetError(f"{path}, line 1: column '{column}' appears more than once in the header")
     for k, row in enumerate(rows):
         if len(row) < len(header):
             raise table.error(k, f"short row with {len(row)} fields, expected {len(header)} (one per header column)")
     for column, kind in wanted.items():
-        j = header.index(column)
-        table.columns[column] = _convert(table, column, kind, [row[j] for row in rows])
-        table.kinds[column] = kind
+        if column in header:
+            j = header.index(column)
+            table.columns[column] = _convert(table, column, kind, [row[j] for row in rows])
+            table.kinds[column] = kind
+    if dim == 2:
+        _read_planar(table, header, rows, full)
     return table
+
+
+def _read_planar(table: _Table, header: list[str], rows: list[list[str]], schema: dict[str, str]) -> None:
+    """The 2D rules of a table read with the 3D ``schema``: a column the plane lacks (:data:`PLANAR_ABSENT`) is
+    zero where present; a quaternion ``{p}qx..qw`` (``qx``, ``qy`` absent or zero) is a unit yaw rotation
+    whose heading fills an absent ``{p}theta`` and agrees with a present one."""
+
+    def numbers(name: str) -> np.ndarray:
+        return _convert(table, name, NUMBER, [row[header.index(name)] for row in rows])
+
+    for name in schema:
+        if name in header and planar(name) is None and not name.endswith("qw"):
+            bad = np.flatnonzero(np.abs(numbers(name)) > PLANAR_TOLERANCE)
+            if bad.size:
+                raise table.error(bad[0], f"column '{name}' is '{rows[bad[0]][header.index(name)]}', expected 0 "
+                                          f"(or the column absent) in a 2D dataset (dim 2)")
+    for name in schema:
+        prefix, theta = name[:-2], name[:-2] + "theta"
+        if not name.endswith("qz") or not {prefix + "qz", prefix + "qw"} <= set(header):
+            continue
+        qz, qw = numbers(prefix + "qz"), numbers(prefix + "qw")
+        norm = np.hypot(qz, qw)
+        bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_TOLERANCE)
+        if bad.size:
+            raise table.error(bad[0], f"quaternion ({prefix}qz,{prefix}qw) has norm {float(norm[bad[0]])!r}, "
+                                      f"expected 1 within {QUATERNION_TOLERANCE}")
+        heading = 2.0 * np.arctan2(qz, qw)
+        if theta not in table:
+            table.columns[theta], table.kinds[theta] = wrap_angle(heading), NUMBER
+            continue
+        off = np.abs(wrap_angle(table[theta] - heading))
+        bad = np.flatnonzero(off > HEADING_TOLERANCE)
+        if bad.size:
+            raise table.error(bad[0], f"column '{theta}' is {float(table[theta][bad[0]])!r}, the quaternion "
+                                      f"({prefix}qz,{prefix}qw) gives {float(wrap_angle(heading[bad[0]]))!r}, "
+                                      f"expected the same heading within {HEADING_TOLERANCE} rad")
 
 
 # --------------------------------------------------------------- row-level checks
@@ -381,7 +468,9 @@ def _rotations(table: _Table, prefix: str = "") -> np.ndarray:
 
 
 def _poses(table: _Table, prefix: str = "") -> np.ndarray:
-    """(K, 4, 4) poses of the ``{prefix}x..qw`` columns."""
+    """(K, 4, 4) poses of the ``{prefix}x..qw`` columns; in 2D (K, 3, 3) of ``{prefix}x,y,theta``."""
+    if table.dim == 2:
+        return SE2.from_xytheta(table.stack(prefix + c for c in ("x", "y", "theta")))
     t = table.stack(prefix + c for c in ("x", "y", "z"))
     return SE3.from_rotation_translation(_rotations(table, prefix), t)
 
@@ -454,8 +543,11 @@ def _read_meta(root: Path) -> dict:
         raise fail(f"unknown format {meta['format']!r}, expected '{FORMAT}'")
     if type(meta["version"]) is not int or meta["version"] not in VERSIONS:
         raise fail(f"unsupported version {meta['version']!r}, expected one of {', '.join(map(str, VERSIONS))}")
-    if meta.get("dim", 3) != 3:
-        raise fail(f"unsupported dim {meta['dim']!r}, expected 3")
+    dim = meta.get("dim", 3)
+    if type(dim) is not int or dim not in POSE_GROUPS:
+        raise fail(f"unsupported dim {dim!r}, expected 2 or 3")
+    if dim == 2 and meta["version"] == 1:
+        raise fail("unsupported dim 2 in version 1 (version 1 is 3D only), expected version 2 for a 2D dataset")
     robots = meta["robots"]
     if not isinstance(robots, list) or not robots:
         raise fail("key 'robots' must be a non-empty list of robot ids")
@@ -496,11 +588,12 @@ TAG_OFFSET_SIGMA = {"sigma_offset": SIGMA}
 @dataclass
 class Context:
     """What a sensor's rows refer to (:meth:`swarmcal.sensors.Sensor.parse`): the dataset's robots,
-    tags and landmarks."""
+    tags and landmarks, and its ``dim`` (2 or 3)."""
 
     robots: list[str]
     tags: Tags | None
     landmarks: Landmarks | None
+    dim: int = 3
 
     def tag_slots(self, table: "_Table", robot: np.ndarray, column: str, empty: np.ndarray | None = None) -> np.ndarray:
         """``(M,)`` the slot of tag ``table[column]`` among robot ``robot (M,)``'s tags; -1 where ``empty``
@@ -543,8 +636,8 @@ def unique_rows(table: "_Table", keys: Sequence[np.ndarray], what: str) -> None:
         seen[key] = row
 
 
-def _read_landmarks(root: Path, robots: list[str]) -> Landmarks | None:
-    table = _read_table(root, "landmarks.csv", LANDMARKS, robots, required=False)
+def _read_landmarks(root: Path, robots: list[str], dim: int) -> Landmarks | None:
+    table = _read_table(root, "landmarks.csv", LANDMARKS, robots, required=False, dim=dim)
     if table is None:
         return None
     ids = list(table["id"])
@@ -557,8 +650,9 @@ def _read_landmarks(root: Path, robots: list[str]) -> Landmarks | None:
     return Landmarks(ids, table.stack(("x", "y", "z")), table["sigma_t"])
 
 
-def _read_tags(root: Path, name: str, robots: list[str], schema: dict, optional: Sequence[dict]) -> _Table | None:
-    table = _read_table(root, name, schema, robots, optional=optional, required=False)
+def _read_tags(root: Path, name: str, robots: list[str], schema: dict, optional: Sequence[dict],
+               dim: int) -> _Table | None:
+    table = _read_table(root, name, schema, robots, optional=optional, required=False, dim=dim)
     if table is not None:
         for row, tag in enumerate(table["tag"]):
             if not ROBOT_ID.fullmatch(tag):
@@ -579,17 +673,19 @@ def _tags(table: _Table | None) -> Tags | None:
 
 
 def _tag_values(table: _Table, tags: Tags | None, robots: list[str]) -> np.ndarray:
-    """``(A, 4)`` [x, y, z, offset] of ``table``'s rows (ground truth or estimate) in ``tags``' order."""
+    """``(A, dim + 1)`` [x, y(, z), offset] of ``table``'s rows (ground truth or estimate) in ``tags``' order."""
     where = {} if tags is None else {(int(r), t): k for k, (r, t) in enumerate(zip(tags.robot, tags.ids))}
-    out = np.full((len(where), 4), np.nan)
-    out[:, 3] = 0.0
+    position = table.stack(("x", "y", "z"))
+    d = position.shape[1]
+    out = np.full((len(where), d + 1), np.nan)
+    out[:, d] = 0.0
     for row, key in enumerate(zip(table["robot"], table["tag"])):
         if (int(key[0]), key[1]) not in where:
             raise table.error(row, f"tag '{key[1]}' of robot '{robots[key[0]]}' is not in the dataset's tags.csv")
         k = where[(int(key[0]), key[1])]
-        out[k, :3] = [table[c][row] for c in ("x", "y", "z")]
+        out[k, :d] = position[row]
         if "offset" in table:
-            out[k, 3] = table["offset"][row]
+            out[k, d] = table["offset"][row]
     if np.isnan(out).any():
         missing = int(np.flatnonzero(np.isnan(out).any(1))[0])
         raise table.error(None, f"missing row for tag '{tags.ids[missing]}' of robot '{robots[tags.robot[missing]]}'")
@@ -605,7 +701,8 @@ def _read_observations(root: Path, ctx: Context, steps: int) -> dict:
         sensor = sensors.get(name)
         if name == "range_bearing" or not hasattr(sensor, "columns"):
             continue
-        table = _read_table(root, sensor.file, sensor.columns, ctx.robots, steps=(0, steps), required=False)
+        table = _read_table(root, sensor.file, sensor.columns, ctx.robots, steps=(0, steps), required=False,
+                            dim=ctx.dim)
         if table is not None:
             out[name] = sensor.parse(table, ctx)
     return out
@@ -615,21 +712,22 @@ def read_dataset(path: str | Path) -> Dataset:
     """Read and validate a dataset directory (``groundtruth/`` optional)."""
     root = Path(path)
     meta = _read_meta(root)
-    robots, T = list(meta["robots"]), meta["steps"]
+    robots, T, dim = list(meta["robots"]), meta["steps"], meta.get("dim", 3)
     N = len(robots)
 
-    prior = _read_table(root, "prior.csv", PRIOR, robots)
-    calib = _read_table(root, "calibration_prior.csv", CALIBRATION_PRIOR, robots)
-    odom = _read_table(root, "odometry.csv", ODOMETRY, robots, steps=(1, T))
+    prior = _read_table(root, "prior.csv", PRIOR, robots, dim=dim)
+    calib = _read_table(root, "calibration_prior.csv", CALIBRATION_PRIOR, robots, dim=dim)
+    odom = _read_table(root, "odometry.csv", ODOMETRY, robots, steps=(1, T), dim=dim)
     version = meta["version"]
-    meas = _read_table(root, "measurements.csv", MEASUREMENTS, robots, steps=(0, T), required=version == 1)
+    meas = _read_table(root, "measurements.csv", MEASUREMENTS, robots, steps=(0, T), required=version == 1, dim=dim)
     if meas is None:   # version 2 without range-bearing
-        meas = _Table(root / "measurements.csv", robots, (0, T))
+        meas = _Table(root / "measurements.csv", robots, (0, T), dim)
         meas.columns = {c: np.zeros(0, dtype=int if k in (ROBOT, STEP) else float) for c, k in MEASUREMENTS.items()}
         meas.kinds = dict(MEASUREMENTS)
-    landmarks, tags = (_read_landmarks(root, robots), _tags(_read_tags(root, "tags.csv", robots, TAGS, [TAG_OFFSET]))) \
+    landmarks, tags = (_read_landmarks(root, robots, dim),
+                       _tags(_read_tags(root, "tags.csv", robots, TAGS, [TAG_OFFSET], dim))) \
         if version == 2 else (None, None)
-    observations = _read_observations(root, Context(robots, tags, landmarks), T) if version == 2 else {}
+    observations = _read_observations(root, Context(robots, tags, landmarks, dim), T) if version == 2 else {}
     p_rows, c_rows, o_rows, m_rows = _by_robot(prior), _by_robot(calib), _by_robot(odom), _by_event(meas)
     return Dataset(
         robots=robots,
@@ -648,18 +746,19 @@ def read_dataset(path: str | Path) -> Dataset:
         meas_target=meas["target"][m_rows],
         meas_z=meas.stack(("range", "azimuth", "elevation"))[m_rows],
         meas_sigma=meas.stack(("sigma_range", "sigma_azimuth", "sigma_elevation"))[m_rows],
-        groundtruth=_read_groundtruth(root / "groundtruth", robots, T, tags),
+        groundtruth=_read_groundtruth(root / "groundtruth", robots, T, tags, dim),
         landmarks=landmarks,
         tags=tags,
         observations=observations,
     )
 
 
-def _read_groundtruth(root: Path, robots: list[str], T: int, tags: Tags | None = None) -> GroundTruth | None:
+def _read_groundtruth(root: Path, robots: list[str], T: int, tags: Tags | None = None,
+                      dim: int = 3) -> GroundTruth | None:
     if not root.is_dir():
         return None
-    poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, T))
-    calib = _read_table(root, "calibration.csv", CALIBRATION, robots)
+    poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, T), dim=dim)
+    calib = _read_table(root, "calibration.csv", CALIBRATION, robots, dim=dim)
     out = _read_table(root, "outliers.csv", OUTLIERS, robots, steps=(0, T), required=False)
     p_rows, c_rows = _by_robot(poses), _by_robot(calib)
     return GroundTruth(
@@ -667,12 +766,12 @@ def _read_groundtruth(root: Path, robots: list[str], T: int, tags: Tags | None =
         T_BS=_poses(calib, "bs_")[c_rows],
         t_BM=calib.stack(_MARKER)[c_rows],
         outliers=None if out is None else np.stack([out["t"], out["observer"], out["target"]], -1)[_by_event(out)],
-        tags=_ground_truth_tags(root, robots, tags),
+        tags=_ground_truth_tags(root, robots, tags, dim),
     )
 
 
-def _ground_truth_tags(root: Path, robots: list[str], tags: Tags | None) -> np.ndarray | None:
-    table = _read_tags(root, "tags.csv", robots, GROUNDTRUTH_TAGS, [TAG_OFFSET_VALUE])
+def _ground_truth_tags(root: Path, robots: list[str], tags: Tags | None, dim: int) -> np.ndarray | None:
+    table = _read_tags(root, "tags.csv", robots, GROUNDTRUTH_TAGS, [TAG_OFFSET_VALUE], dim)
     return None if table is None else _tag_values(table, tags, robots)
 
 
@@ -680,11 +779,12 @@ def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
     """Read an estimate directory (poses.csv, calibration.csv, optional covariance.csv) for ``dataset``'s
     robots and steps."""
     root = Path(path)
-    robots, N = list(dataset.robots), len(dataset.robots)
-    poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, dataset.steps), optional=[POSE_SIGMA])
-    calib = _read_table(root, "calibration.csv", CALIBRATION, robots, optional=[BS_SIGMA, BM_SIGMA])
+    robots, N, dim = list(dataset.robots), len(dataset.robots), dataset.dim
+    poses = _read_table(root, "poses.csv", POSES, robots, steps=(0, dataset.steps), optional=[POSE_SIGMA], dim=dim)
+    calib = _read_table(root, "calibration.csv", CALIBRATION, robots, optional=[BS_SIGMA, BM_SIGMA], dim=dim)
     p_rows, c_rows = _by_robot(poses), _by_robot(calib)
-    tags = _read_tags(root, "tags.csv", robots, {**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, [TAG_SIGMA, TAG_OFFSET_SIGMA])
+    tags = _read_tags(root, "tags.csv", robots, {**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, [TAG_SIGMA, TAG_OFFSET_SIGMA],
+                      dim)
     est = Estimate(
         robots=robots,
         poses=_shaped(p_rows, _poses(poses), N),
@@ -695,14 +795,15 @@ def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
         bm_sigma=calib.stack(BM_SIGMA)[c_rows] if "bm_sigma_x" in calib else None,
         tags=None if tags is None else _tag_values(tags, dataset.tags, robots),
     )
-    _read_covariance(root, est, dataset.steps)
+    _read_covariance(root, est, dataset.steps, dim)
     return est
 
 
 #: covariance.csv (spec version 1.1): one row per block, the upper triangle row by row in v0..v20.
 COVARIANCE_COLUMNS = ["robot", "t", "block"] + [f"v{k}" for k in range(21)]
-COVARIANCE_BLOCKS = {"T_WB": ("pose_cov", "pose_sigma", 6), "T_BS": ("bs_cov", "bs_sigma", 6),
-                     "t_BM": ("bm_cov", "bm_sigma", 3)}
+#: each block's estimate attributes and its size in 3D and in 2D (a pose's tangent, a point)
+COVARIANCE_BLOCKS = {"T_WB": ("pose_cov", "pose_sigma", {3: 6, 2: 3}), "T_BS": ("bs_cov", "bs_sigma", {3: 6, 2: 3}),
+                     "t_BM": ("bm_cov", "bm_sigma", {3: 3, 2: 2})}
 #: Largest relative disagreement between a block's diagonal and the square of its sigma column.
 COVARIANCE_TOLERANCE = 1e-6
 
@@ -711,7 +812,7 @@ def _upper(d: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(d)
 
 
-def _read_covariance(root: Path, est: Estimate, steps: int) -> None:
+def _read_covariance(root: Path, est: Estimate, steps: int, dim: int = 3) -> None:
     """Fill ``est.pose_cov`` / ``bs_cov`` / ``bm_cov`` from ``covariance.csv[.gz]`` when present, validated
     against the spec: known robot and block, ``t`` in 0..T for T_WB and empty otherwise, one row per
     block (every robot and step of a block kind that appears), finite numbers in ``v0..v(n-1)`` and
@@ -745,7 +846,7 @@ def _read_covariance(root: Path, est: Estimate, steps: int) -> None:
             raise DatasetError(f"{where}: column 't' is '{t}', expected empty for block {block}")
         else:
             step = 0
-        d = COVARIANCE_BLOCKS[block][2]
+        d = COVARIANCE_BLOCKS[block][2][dim]
         n = d * (d + 1) // 2
         cells = [row[at[f"v{k}"]] for k in range(21)]
         values = np.array([_parse(float, c, math.nan) for c in cells[:n]])
@@ -765,8 +866,8 @@ def _read_covariance(root: Path, est: Estimate, steps: int) -> None:
         C[_upper(d)] = values
         C = C + np.triu(C, 1).T
         found[block][key] = (line, C)
-    for block, (attr, sigma_attr, d) in COVARIANCE_BLOCKS.items():
-        blocks = found[block]
+    for block, (attr, sigma_attr, size) in COVARIANCE_BLOCKS.items():
+        blocks, d = found[block], size[dim]
         if not blocks:
             continue
         keys = [(i, t) for i in range(N) for t in (range(steps + 1) if block == "T_WB" else [0])]
@@ -802,10 +903,11 @@ def _write_covariance(root: Path, est: Estimate) -> None:
     """Write ``covariance.csv`` from ``est``'s full covariances (none: the file is removed)."""
     lines = []
     N = len(est.robots)
-    for block, (attr, _, d) in COVARIANCE_BLOCKS.items():
+    for block, (attr, _, _) in COVARIANCE_BLOCKS.items():
         C = getattr(est, attr)
         if C is None:
             continue
+        d = np.shape(C)[-1]
         C = np.asarray(C, dtype=float).reshape(-1, d, d)
         upper = C[:, _upper(d)[0], _upper(d)[1]]
         steps = C.shape[0] // N
@@ -835,9 +937,10 @@ def _format(kind: str, values: np.ndarray, robots: Sequence[str]) -> list[str]:
 
 def _write_table(
     root: Path, name: str, schema: dict[str, str], values: dict[str, np.ndarray] | None,
-    robots: Sequence[str], compress: bool = False,
+    robots: Sequence[str], compress: bool = False, dim: int = 3,
 ) -> None:
-    """Write ``root/name`` (``.gz`` if compress) with ``schema``'s columns from ``values``.
+    """Write ``root/name`` (``.gz`` if compress) with ``schema``'s columns from ``values``
+    (in 2D its planar columns, :func:`schema_for`).
 
     The other form of the file is removed, so the folder holds exactly one; with
     ``values`` None both forms are removed (the file is absent).
@@ -847,6 +950,7 @@ def _write_table(
         stale.unlink(missing_ok=True)
     if values is None:
         return
+    schema = schema_for(schema, dim)
     cells = [_format(kind, np.asarray(values[column]).ravel(), robots) for column, kind in schema.items()]
     text = ",".join(schema) + "\n" + "".join(",".join(row) + "\n" for row in zip(*cells))
     if compress:
@@ -857,15 +961,21 @@ def _write_table(
 
 
 def _pose_values(T: np.ndarray, prefix: str = "") -> dict[str, np.ndarray]:
-    """Column values ``{prefix}x..qw`` of poses (..., 4, 4), flattened."""
+    """Column values ``{prefix}x..qw`` of poses (..., 4, 4), ``{prefix}x,y,theta`` of SE(2) poses (..., 3, 3),
+    flattened."""
+    if np.shape(T)[-1] == 3:
+        return {prefix + c: v for c, v in zip(("x", "y", "theta"), SE2.as_xytheta(T).reshape(-1, 3).T)}
     t = SE3.translation(T).reshape(-1, 3)
     q = SO3.as_quaternion(SE3.rotation(T)).reshape(-1, 4)
     return {prefix + c: v for c, v in zip(("x", "y", "z", "qx", "qy", "qz", "qw"), [*t.T, *q.T])}
 
 
 def _columns(names: Iterable[str], array: np.ndarray) -> dict[str, np.ndarray]:
-    """Columns ``names`` from the last axis of ``array``, flattened over the others."""
+    """Columns ``names`` from the last axis of ``array``, flattened over the others; an array with fewer
+    values than 3D ``names`` is 2D and fills their planar columns (:func:`planar`)."""
     names = list(names)
+    if np.shape(array)[-1] != len(names):
+        names = [planar(n) for n in names if planar(n)]
     flat = np.asarray(array).reshape(-1, len(names))
     return dict(zip(names, flat.T))
 
@@ -883,8 +993,8 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
     """Write ``ds`` as a dataset directory (CSV files gzip-compressed if ``compress``)."""
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
-    N, T, robots = len(ds.robots), ds.steps, ds.robots
-    meta = {"format": FORMAT, "version": ds.version, "dim": 3, "robots": list(robots), "steps": T,
+    N, T, robots, dim = len(ds.robots), ds.steps, ds.robots, ds.dim
+    meta = {"format": FORMAT, "version": ds.version, "dim": dim, "robots": list(robots), "steps": T,
             "description": ds.description}
     (root / "meta.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
 
@@ -911,14 +1021,14 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
         "sigma_offset": tags.offset_sigma})
     from swarmcal import sensors   # the catalogue builds on this module
 
-    ctx = Context(list(robots), tags, lm)
+    ctx = Context(list(robots), tags, lm, dim)
     for name in sensors.names():
         sensor = sensors.get(name)
         if name != "range_bearing" and hasattr(sensor, "columns"):
             obs = ds.observations.get(name)
             tables[sensor.file] = (sensor.columns, None if obs is None else sensor.values(obs, ctx))
     for name, (schema, values) in tables.items():
-        _write_table(root, name, schema, values, robots, compress)
+        _write_table(root, name, schema, values, robots, compress, dim)
 
     gt, gt_root = ds.groundtruth, root / "groundtruth"
     if gt is None and not gt_root.is_dir():
@@ -933,12 +1043,12 @@ def write_dataset(ds: Dataset, path: str | Path, compress: bool = False) -> None
                      {"robot": tags.robot, "tag": tags.ids, **_columns(("x", "y", "z", "offset"), gt.tags)}),
     }
     for name, (schema, values) in gt_tables.items():
-        _write_table(gt_root, name, schema, values, robots, compress)
+        _write_table(gt_root, name, schema, values, robots, compress, dim)
     if gt is None and not any(gt_root.iterdir()):
         gt_root.rmdir()  # a stale, now empty groundtruth/ would read as an incomplete one
 
 
-def _write_tags(root: Path, est: Estimate, tags: Tags | None) -> None:
+def _write_tags(root: Path, est: Estimate, tags: Tags | None, dim: int) -> None:
     """``tags.csv`` of an estimate: each tag's lever arm, range offset and, when known, their sigmas."""
     schema, values = {**GROUNDTRUTH_TAGS, **TAG_OFFSET_VALUE}, None
     if est.tags is not None:
@@ -948,7 +1058,7 @@ def _write_tags(root: Path, est: Estimate, tags: Tags | None) -> None:
         if est.tag_sigma is not None:
             schema |= {**TAG_SIGMA, **TAG_OFFSET_SIGMA}
             values |= _columns((*TAG_SIGMA, "sigma_offset"), np.maximum(est.tag_sigma, 1e-300))
-    _write_table(root, "tags.csv", schema, values, est.robots)
+    _write_table(root, "tags.csv", schema, values, est.robots, dim=dim)
 
 
 def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = None, tags: Tags | None = None) -> None:
@@ -958,6 +1068,7 @@ def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = 
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
     N, steps = est.poses.shape[:2]
+    dim = est.poses.shape[-1] - 1
     est = _sigmas_from_covariances(est)
     pose_schema, pose_values = dict(POSES), {**_robot_step(N, range(steps)), **_pose_values(est.poses)}
     if est.pose_sigma is not None:
@@ -968,9 +1079,9 @@ def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = 
         if sigma is not None:
             calib_schema.update(schema)
             calib_values.update(_columns(schema, sigma))
-    _write_table(root, "poses.csv", pose_schema, pose_values, est.robots)
-    _write_table(root, "calibration.csv", calib_schema, calib_values, est.robots)
-    _write_tags(root, est, tags)
+    _write_table(root, "poses.csv", pose_schema, pose_values, est.robots, dim=dim)
+    _write_table(root, "calibration.csv", calib_schema, calib_values, est.robots, dim=dim)
+    _write_tags(root, est, tags, dim)
     _write_covariance(root, est)
     stats = root / "solver.json"
     if solver_stats is None:
