@@ -14,7 +14,7 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import Factor, _pose_group, _range_bearing, _to_local
-from swarmcal.lie import SE3, Group, Rn, wrap_angle
+from swarmcal.lie import Group, Rn, wrap_angle
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
@@ -75,15 +75,15 @@ class BearingSensor(Sensor):
         """Bearings of the range-bearing sensor's selection (:func:`swarmcal.sim.observed`), with its noise."""
         from swarmcal.sim import observed
 
-        gt = ds.groundtruth
-        t, o, g, z = observed(c, SE3.compose(gt.poses, gt.T_BS[:, None]), SE3.act(gt.poses, gt.t_BM[:, None]))
-        sigma = np.full((len(t), 2), c.bearing_sigma)
+        gt, G = ds.groundtruth, ds.group
+        t, o, g, z = observed(c, G.compose(gt.poses, gt.T_BS[:, None]), G.act(gt.poses, gt.t_BM[:, None]))
+        sigma = np.full((len(t), ds.dim - 1), c.bearing_sigma)
         ds.observations[self.name] = Observations(t, o, g, wrap_angle(z[:, 1:] + rng.standard_normal(sigma.shape) * sigma),
                                                   sigma)
 
     def values(self, obs: Observations, ctx: io.Context) -> dict:
-        return {"t": obs.t, "observer": obs.observer, "target": obs.target, "azimuth": obs.z[:, 0],
-                "elevation": obs.z[:, 1], "sigma_azimuth": obs.sigma[:, 0], "sigma_elevation": obs.sigma[:, 1]}
+        return {"t": obs.t, "observer": obs.observer, "target": obs.target,
+                **io._columns(("azimuth", "elevation"), obs.z), **io._columns(("sigma_azimuth", "sigma_elevation"), obs.sigma)}
 
     def declare(self, team) -> None:
         team.graph.add_batch("bearing", Bearing(team.d), ["T_WS", "t_WM"], robust=team.config.robust)

@@ -21,7 +21,7 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import SINGULAR, Factor, _pose_group
-from swarmcal.lie import SE3, Group, Rn
+from swarmcal.lie import Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
@@ -144,13 +144,13 @@ class RangeSensor(Sensor):
 
     def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
         """Add one tag per robot (``ds.tags``, its truth) and the UWB ranges of :class:`~swarmcal.sim.SimConfig`."""
-        gt, N = ds.groundtruth, len(ds.robots)
-        lever = rng.normal(0.0, c.true_tag_sigma_t, (N, 3))
+        gt, N, d = ds.groundtruth, len(ds.robots), ds.dim
+        lever = rng.normal(0.0, c.true_tag_sigma_t, (N, d))
         offset = rng.normal(0.0, c.true_tag_offset_sigma, N)
         gt.tags = np.column_stack([lever, offset])
-        ds.tags = io.Tags(np.arange(N), [f"{r}_uwb" for r in ds.robots], lever + rng.normal(0.0, c.calib_tag_sigma_t, (N, 3)),
+        ds.tags = io.Tags(np.arange(N), [f"{r}_uwb" for r in ds.robots], lever + rng.normal(0.0, c.calib_tag_sigma_t, (N, d)),
                           np.full(N, c.calib_tag_sigma_t), np.full(N, c.calib_tag_offset_sigma))
-        p = SE3.act(gt.poses, lever[:, None])                       # (N, T+1, 3) the antennas in W
+        p = ds.group.act(gt.poses, lever[:, None])                  # (N, T+1, d) the antennas in W
         dist = np.linalg.norm(p[:, None] - p[None], axis=-1)          # (N, N, T+1)
         dist[np.arange(N), np.arange(N)] = np.inf
         dist[dist > c.uwb_max_range] = np.inf

@@ -14,8 +14,8 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import Between
-from swarmcal.lie import SE3
 from swarmcal.sensors.base import Observations, Sensor, register
+from swarmcal.team.graph import pose_sigma
 
 
 @register
@@ -30,7 +30,7 @@ class RelativePoseSensor(Sensor):
     def parse(self, table, ctx: io.Context) -> Observations:
         io._distinct(table)
         io.unique_rows(table, [table["t"], table["observer"], table["target"]], "this (t, observer, target)")
-        sigma = np.repeat(table.stack(("sigma_t", "sigma_r")), 3, axis=1)
+        sigma = pose_sigma(io.POSE_GROUPS[ctx.dim], table.stack(("sigma_t", "sigma_r")))
         return Observations(table["t"], table["observer"], table["target"], io._poses(table), sigma)
 
     def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
@@ -38,16 +38,16 @@ class RelativePoseSensor(Sensor):
         with noise ``(relative_sigma_t, relative_sigma_r)`` and moved to B with the factory ``ds.T_BS``."""
         from swarmcal.sim import _corrupt, observed
 
-        gt = ds.groundtruth
-        T_WS = SE3.compose(gt.poses, gt.T_BS[:, None])
-        t, o, g, _ = observed(c, T_WS, SE3.act(gt.poses, gt.t_BM[:, None]))
-        T_SG = _corrupt(rng, SE3.compose(SE3.inverse(T_WS[o, t]), gt.poses[g, t]), c.relative_sigma_t, c.relative_sigma_r)
-        sigma = np.repeat([[c.relative_sigma_t, c.relative_sigma_r]], len(t), axis=0).repeat(3, axis=1)
-        ds.observations[self.name] = Observations(t, o, g, SE3.compose(ds.T_BS[o], T_SG), sigma)
+        gt, G = ds.groundtruth, ds.group
+        T_WS = G.compose(gt.poses, gt.T_BS[:, None])
+        t, o, g, _ = observed(c, T_WS, G.act(gt.poses, gt.t_BM[:, None]))
+        T_SG = _corrupt(rng, G.compose(G.inverse(T_WS[o, t]), gt.poses[g, t]), c.relative_sigma_t, c.relative_sigma_r)
+        sigma = pose_sigma(G, np.repeat([[c.relative_sigma_t, c.relative_sigma_r]], len(t), axis=0))
+        ds.observations[self.name] = Observations(t, o, g, G.compose(ds.T_BS[o], T_SG), sigma)
 
     def values(self, obs: Observations, ctx: io.Context) -> dict:
         return {"t": obs.t, "observer": obs.observer, "target": obs.target, **io._pose_values(obs.z),
-                "sigma_t": obs.sigma[:, 0], "sigma_r": obs.sigma[:, 3]}
+                "sigma_t": obs.sigma[:, 0], "sigma_r": obs.sigma[:, -1]}
 
     def declare(self, team) -> None:
         team.graph.add_batch("relative_pose", Between(team.group), ["T_WS", "T_WB"], robust=team.config.robust)
