@@ -23,8 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from swarmcal.io import Estimate, GroundTruth
-from swarmcal.lie import SE3, SO3
+from swarmcal.io import POSE_GROUPS, Estimate, GroundTruth
 
 #: The blocks evaluated, in report order, with their dimensions.
 QUANTITIES = {"T_WB translation": 3, "T_WB rotation": 3, "T_BS": 6, "t_BM": 3}
@@ -32,23 +31,27 @@ QUANTITIES = {"T_WB translation": 3, "T_WB rotation": 3, "T_BS": 6, "t_BM": 3}
 
 def spec_covariance(X: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Covariance ``(..., 6, 6)`` in the spec's frames from the tangent covariance ``cov (..., 6, 6)``
-    of the right perturbation ``X Exp(tau)`` of poses ``X (..., 4, 4)``.
+    of the right perturbation ``X Exp(tau)`` of poses ``X (..., 4, 4)`` (SE(2): ``(..., 3, 3)`` each).
 
     To first order ``t = t_bar + R rho`` and ``R = R_bar Exp(phi)``, so the spec's block is
     ``A cov A^T`` with ``A = diag(R_bar, I)``: translation in the parent frame, rotation tangent
     in the child frame.
     """
+    d = np.shape(X)[-1] - 1
     A = np.zeros(np.shape(cov))
-    A[..., :3, :3] = SE3.rotation(X)
-    A[..., 3:, 3:] = np.eye(3)
+    A[..., :d, :d] = X[..., :d, :d]
+    A[..., d:, d:] = np.eye(np.shape(cov)[-1] - d)
     C = A @ cov @ np.swapaxes(A, -1, -2)
     return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 
 def se3_error(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Errors ``(..., 6)`` ``[t_gt - t_est, Log(R_est^T R_gt)]`` of poses ``(..., 4, 4)`` (spec frames)."""
-    dt = SE3.translation(gt) - SE3.translation(est)
-    dr = SO3.log(SO3.compose(SO3.inverse(SE3.rotation(est)), SE3.rotation(gt)))
+    """Errors ``(..., 6)`` ``[t_gt - t_est, Log(R_est^T R_gt)]`` of poses ``(..., 4, 4)`` (spec frames); of
+    SE(2) poses ``(..., 3)``."""
+    G = POSE_GROUPS[np.shape(est)[-1] - 1]
+    R = G.rotation_group
+    dt = G.translation(gt) - G.translation(est)
+    dr = R.log(R.compose(R.inverse(G.rotation(est)), G.rotation(gt)))
     return np.concatenate([dt, dr], axis=-1)
 
 
@@ -122,11 +125,12 @@ def evaluate_consistency(estimate: Estimate, groundtruth: GroundTruth) -> dict[s
     """
     out: dict[str, Consistency] = {}
     N, T1 = estimate.poses.shape[:2]
-    e = se3_error(estimate.poses, groundtruth.poses).reshape(N * T1, 6)
-    pose_cov = None if estimate.pose_cov is None else estimate.pose_cov.reshape(N * T1, 6, 6)
-    pose_sigma = None if estimate.pose_sigma is None else estimate.pose_sigma.reshape(N * T1, 6)
+    e = se3_error(estimate.poses, groundtruth.poses).reshape(N * T1, -1)
+    D, d = e.shape[1], estimate.poses.shape[-1] - 1
+    pose_cov = None if estimate.pose_cov is None else estimate.pose_cov.reshape(N * T1, D, D)
+    pose_sigma = None if estimate.pose_sigma is None else estimate.pose_sigma.reshape(N * T1, D)
     if pose_cov is not None or pose_sigma is not None:
-        for name, sl in (("T_WB translation", slice(0, 3)), ("T_WB rotation", slice(3, 6))):
+        for name, sl in (("T_WB translation", slice(0, d)), ("T_WB rotation", slice(d, D))):
             out[name] = consistency(e[:, sl], _diagonal_blocks(pose_cov, sl),
                                     None if pose_sigma is None else pose_sigma[:, sl])
     if estimate.bs_cov is not None or estimate.bs_sigma is not None:

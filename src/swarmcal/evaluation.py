@@ -1,7 +1,8 @@
 """Error metrics of the dataset spec's "Errors" section: RMSE ATE (m) and ARE (deg).
 
 No alignment (the priors fix the gauge). T_WB errors are over all robots and all
-steps t = 0..T in the world frame; T_BS and t_BM errors over robots, in frame B.
+steps t = 0..T in the world frame; T_BS and t_BM errors over robots, in frame B. The poses
+are SE(3) or, of a 2D dataset, SE(2): the rotation error is then the heading's.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ from typing import TypedDict
 
 import numpy as np
 
-from swarmcal.io import Estimate, GroundTruth
-from swarmcal.lie import SE3, SO3, wrap_angle
+from swarmcal.io import POSE_GROUPS, Estimate, GroundTruth
+from swarmcal.lie import SO2, SO3, wrap_angle
 
 
 class ErrorMetrics(TypedDict, total=False):
@@ -25,41 +26,45 @@ class ErrorMetrics(TypedDict, total=False):
 
 
 def translation_rmse(t_est: np.ndarray, t_gt: np.ndarray) -> float:
-    """sqrt(mean |t_est - t_gt|²) over all leading axes of (..., 3) translations (m)."""
+    """sqrt(mean |t_est - t_gt|²) over all leading axes of (..., d) translations (m)."""
     return float(np.sqrt(np.mean(np.sum((np.asarray(t_est) - t_gt) ** 2, axis=-1))))
 
 
 def rotation_rmse_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    """RMSE (deg) of the angle in [0, 180] of R_gtᵀ R_est over all leading axes of (..., 3, 3)."""
-    angle = np.linalg.norm(SO3.log(SO3.compose(SO3.inverse(R_gt), R_est)), axis=-1)
+    """RMSE (deg) of the angle in [0, 180] of R_gtᵀ R_est over all leading axes of (..., 3, 3) (or of
+    (..., 2, 2): the heading difference)."""
+    R = SO3 if np.shape(R_est)[-1] == 3 else SO2
+    angle = np.linalg.norm(R.log(R.compose(R.inverse(R_gt), R_est)), axis=-1)
     return float(np.rad2deg(np.sqrt(np.mean(angle**2))))
 
 
 def evaluate(estimate: Estimate, groundtruth: GroundTruth) -> ErrorMetrics:
-    """RMSE ATE / ARE of T_WB (N, T+1), T_BS (N) and ATE of t_BM (N) against ground truth."""
+    """RMSE ATE / ARE of T_WB (N, T+1), T_BS (N) and ATE of t_BM (N) against ground truth (SE(3) or SE(2))."""
     for name in ("poses", "T_BS", "t_BM"):
         est, gt = np.shape(getattr(estimate, name)), np.shape(getattr(groundtruth, name))
         if est != gt:
             raise ValueError(f"estimate.{name} has shape {est}, ground truth {gt}")
+    G = POSE_GROUPS[np.shape(estimate.poses)[-1] - 1]
     return ErrorMetrics(
-        T_WB_ate_m=translation_rmse(SE3.translation(estimate.poses), SE3.translation(groundtruth.poses)),
-        T_WB_are_deg=rotation_rmse_deg(SE3.rotation(estimate.poses), SE3.rotation(groundtruth.poses)),
-        T_BS_ate_m=translation_rmse(SE3.translation(estimate.T_BS), SE3.translation(groundtruth.T_BS)),
-        T_BS_are_deg=rotation_rmse_deg(SE3.rotation(estimate.T_BS), SE3.rotation(groundtruth.T_BS)),
+        T_WB_ate_m=translation_rmse(G.translation(estimate.poses), G.translation(groundtruth.poses)),
+        T_WB_are_deg=rotation_rmse_deg(G.rotation(estimate.poses), G.rotation(groundtruth.poses)),
+        T_BS_ate_m=translation_rmse(G.translation(estimate.T_BS), G.translation(groundtruth.T_BS)),
+        T_BS_are_deg=rotation_rmse_deg(G.rotation(estimate.T_BS), G.rotation(groundtruth.T_BS)),
         t_BM_ate_m=translation_rmse(estimate.t_BM, groundtruth.t_BM),
         **tag_errors(estimate, groundtruth),
     )
 
 
 def tag_errors(estimate: Estimate, groundtruth: GroundTruth) -> dict:
-    """RMSE of the tags' lever arms ``t_BA`` (m, frame B) and range offsets (m), when both have tags."""
+    """RMSE of the tags' lever arms ``t_BA`` (m, frame B) and range offsets (m), when both have tags
+    (``(A, dim + 1)`` each)."""
     if groundtruth.tags is None or estimate.tags is None:
         return {}
     est, gt = np.asarray(estimate.tags), np.asarray(groundtruth.tags)
     if est.shape != gt.shape:
         raise ValueError(f"estimate.tags has shape {est.shape}, ground truth {gt.shape}")
-    return {"t_BA_ate_m": translation_rmse(est[:, :3], gt[:, :3]),
-            "tag_offset_rmse_m": float(np.sqrt(np.mean((est[:, 3] - gt[:, 3]) ** 2)))}
+    return {"t_BA_ate_m": translation_rmse(est[:, :-1], gt[:, :-1]),
+            "tag_offset_rmse_m": float(np.sqrt(np.mean((est[:, -1] - gt[:, -1]) ** 2)))}
 
 
 def planar_errors(poses: np.ndarray, gt: np.ndarray) -> dict:

@@ -1,5 +1,5 @@
-"""The 3D team of a swarmcal dataset (``docs/format.md``, the paper's simulator) and
-its distributed solve.
+"""The team of a swarmcal dataset (``docs/format.md``, the paper's simulator), over SE(3) or, for a
+2D dataset, SE(2), and its distributed solve.
 
 Step ``t`` adds every local robot's ``T_WB(t)`` by dead reckoning from its previous estimate and
 the current calibration, the start prior (``t = 0``) or the odometry factor, and the
@@ -15,7 +15,6 @@ import numpy as np
 
 from swarmcal.evaluation import evaluate
 from swarmcal.io import Dataset, Estimate
-from swarmcal.lie import SE3
 from swarmcal.marginals import team_covariance
 from swarmcal.team.config import Formulation, SolverConfig
 from swarmcal import sensors
@@ -31,8 +30,8 @@ class Team(TeamGraph):
                  formulation: Formulation = "restructured", local: np.ndarray | None = None) -> None:
         """``owners``, ``local``, ``formulation``: as in :class:`~swarmcal.team.graph.TeamGraph`."""
         ds = self.ds = dataset
-        N = len(ds.robots)
-        prior = (ds.T_BS, pose_sigma(SE3, ds.bs_sigma), ds.t_BM, np.repeat(ds.bm_sigma[:, None], 3, axis=1))
+        N, G = len(ds.robots), dataset.group
+        prior = (ds.T_BS, pose_sigma(G, ds.bs_sigma), ds.t_BM, np.repeat(ds.bm_sigma[:, None], ds.dim, axis=1))
         self.observations = dict(ds.observations)
         if len(ds.meas_t) or not self.observations:
             self.observations["range_bearing"] = Observations(ds.meas_t, ds.meas_observer, ds.meas_target, ds.meas_z,
@@ -42,8 +41,8 @@ class Team(TeamGraph):
                              f"formulation only")
         catalogue = [sensors.get(name) for name in self.observations]
         L = 0 if ds.landmarks is None else len(ds.landmarks.ids)
-        super().__init__(SE3, N, config, ds.T_BS, ds.t_BM, prior, owners=owners, local=local,
-                         formulation=formulation, landmarks=L, tags=tag_priors(ds.tags, N, 3),
+        super().__init__(G, N, config, ds.T_BS, ds.t_BM, prior, owners=owners, local=local,
+                         formulation=formulation, landmarks=L, tags=tag_priors(ds.tags, N, ds.dim),
                          sensors=[s for s in catalogue if s.name != "range_bearing"])
         self._catalogue = catalogue
         self._bounds = {name: obs.step_bounds(ds.steps + 1) for name, obs in self.observations.items()}
@@ -52,17 +51,17 @@ class Team(TeamGraph):
             m = self.mine
             self.lm = np.full((N, L), -1)
             self.lm[m] = self.add_landmarks(np.tile(lm.position, (len(m), 1)), np.repeat(m, L),
-                                            np.repeat(np.tile(lm.sigma, len(m))[:, None], 3, axis=1)).reshape(-1, L)
+                                            np.repeat(np.tile(lm.sigma, len(m))[:, None], ds.dim, axis=1)).reshape(-1, L)
 
     def add_step(self, t: int) -> None:
         """Add step ``t``: new variables by dead reckoning and the current calibration, then factors."""
-        ds, m = self.ds, self.mine
+        ds, m, G = self.ds, self.mine, self.group
         if t == 0:
             self.add_poses(0, ds.prior[m])
-            self.add_prior(0, ds.prior[m], pose_sigma(SE3, ds.prior_sigma[m]))
+            self.add_prior(0, ds.prior[m], pose_sigma(G, ds.prior_sigma[m]))
         else:
-            self.add_poses(t, SE3.compose(self.T_WB(t - 1), ds.odometry[m, t - 1]))
-            self.add_odometry(t, ds.odometry[m, t - 1], pose_sigma(SE3, ds.odometry_sigma[m, t - 1]))
+            self.add_poses(t, G.compose(self.T_WB(t - 1), ds.odometry[m, t - 1]))
+            self.add_odometry(t, ds.odometry[m, t - 1], pose_sigma(G, ds.odometry_sigma[m, t - 1]))
         self.comm.positions = self._positions(t)
         for sensor in self._catalogue:
             bounds = self._bounds[sensor.name]
@@ -72,19 +71,19 @@ class Team(TeamGraph):
         return None if self.ds.tags is None or not self.local.all() else self.tag_values(self.ds.tags)
 
     def _positions(self, t: int) -> np.ndarray:
-        """Robot positions ``(N, 3)`` for the radio range: the truth where known, else the estimate."""
+        """Robot positions ``(N, d)`` for the radio range: the truth where known, else the estimate."""
         if self.ds.groundtruth is not None:
-            return SE3.translation(self.ds.groundtruth.poses[:, t])
+            return self.group.translation(self.ds.groundtruth.poses[:, t])
         return self.positions(t)
 
     def estimate(self, with_sigma: bool = True) -> Estimate:
         """The current values of the steps in the graph (later steps by dead reckoning; no window)."""
         ds, m = self.ds, self.mine
-        poses = np.empty((len(m), ds.steps + 1, 4, 4))
+        poses = np.empty((len(m), ds.steps + 1) + self.group.param_shape)
         done = self.steps_added
         poses[:, :done] = self.graph.stores["T_WB"].values[self.wb[m, :done]]
         for t in range(done, ds.steps + 1):
-            poses[:, t] = SE3.compose(poses[:, t - 1], ds.odometry[m, t - 1])
+            poses[:, t] = self.group.compose(poses[:, t - 1], ds.odometry[m, t - 1])
         T_BS, t_BM = self.calibration()
         est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self._tags())
         if with_sigma and done == ds.steps + 1:
@@ -103,19 +102,21 @@ class Team(TeamGraph):
 
 
 def se3_sigma(X: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Marginal std ``(..., 6)``: translation in the parent frame, rotation in the body frame.
+    """Marginal std ``(..., 6)`` of poses ``X (..., 4, 4)`` (``(..., 3)`` of SE(2) poses ``(..., 3, 3)``):
+    translation in the parent frame, rotation in the body frame.
 
     With the right perturbation ``t = t_bar + R rho``, the translation covariance is ``R C R^T``.
     """
-    R = SE3.rotation(X)
-    ct = R @ cov[..., :3, :3] @ np.swapaxes(R, -1, -2)
-    var = np.concatenate([np.diagonal(ct, axis1=-2, axis2=-1), np.diagonal(cov[..., 3:, 3:], axis1=-2, axis2=-1)],
+    d = X.shape[-1] - 1
+    R = X[..., :d, :d]
+    ct = R @ cov[..., :d, :d] @ np.swapaxes(R, -1, -2)
+    var = np.concatenate([np.diagonal(ct, axis1=-2, axis2=-1), np.diagonal(cov[..., d:, d:], axis1=-2, axis2=-1)],
                          axis=-1)
     return np.sqrt(np.maximum(var, 0.0))
 
 
 def add_sigmas(est: Estimate, pose_cov: np.ndarray, team: TeamGraph, calibrated: bool) -> None:
-    """Fill ``est``'s marginal standard deviations from ``pose_cov (n, K, 6, 6)`` and the team's
+    """Fill ``est``'s marginal standard deviations from ``pose_cov (n, K, dof, dof)`` and the team's
     calibration beliefs."""
     est.pose_sigma = se3_sigma(est.poses, pose_cov)
     if calibrated:
