@@ -8,6 +8,7 @@ import math
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
@@ -15,8 +16,8 @@ import numpy as np
 
 from swarmcal.evaluation import evaluate
 from swarmcal.mrclam.reader import MrclamError
-from swarmcal.io import (DatasetError, json_safe, read_dataset, read_estimate, versioned, write_dataset,
-                         write_estimate)
+from swarmcal.io import (DatasetError, json_safe, lift, lifted, read_dataset, read_estimate, versioned,
+                         write_dataset, write_estimate)
 from swarmcal.progress import progress
 from swarmcal.sim import SimConfig, simulate
 
@@ -94,6 +95,8 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--robots", type=positive_int, default=d.robots, help="number of robots N (default %(default)s)")
     g.add_argument("--steps", type=nonnegative_int, default=d.steps, help="number of motions T (default %(default)s)")
     g.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
+    g.add_argument("--dim", type=int, choices=(2, 3), default=d.dim, help=(
+        "3: the paper's team in space (SE(3)); 2: in the plane (SE(2), a 2D dataset) (default %(default)s)"))
     g.add_argument("--world-size", type=nonnegative_float, default=d.world_size, help="side of the start cube, m")
     g.add_argument("--outliers", type=fraction, default=0.0, help="fraction of range-bearing outliers (0..1)")
     g.add_argument("--range-sigma", type=nonnegative_float, default=d.range_sigma, help="range noise, m")
@@ -131,7 +134,7 @@ def _sim_config(a: argparse.Namespace) -> SimConfig:
                      calib_sensor_sigma_t=a.calib_sensor_sigma_t,
                      calib_sensor_sigma_r=np.deg2rad(a.calib_sensor_sigma_deg),
                      calib_marker_sigma_t=a.calib_marker_sigma_t, sensors=a.sensors, uwb_sigma=a.uwb_sigma,
-                     nlos_fraction=a.nlos)
+                     nlos_fraction=a.nlos, dim=a.dim)
 
 
 def cmd_simulate(a: argparse.Namespace) -> int:
@@ -259,7 +262,9 @@ def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = N
     write_estimate(result.estimate, out, result.stats, tags=ds.tags)
     from swarmcal.ros.commands import ros_outputs
 
-    ros_outputs(a, out, result.estimate, times, ds.groundtruth)  # <id>.tum, estimate.mcap, --rerun
+    gt = ds.groundtruth
+    ros_outputs(a, out, lifted(result.estimate), times,   # <id>.tum, estimate.mcap, --rerun (in 3D)
+                None if gt is None else replace(gt, poses=lift(gt.poses)))
     return result.stats
 
 
@@ -321,7 +326,8 @@ def _lm_marginals(ds, a: argparse.Namespace):
     None above :data:`~swarmcal.baselines.DIRECT_LIMIT` columns."""
     from swarmcal.baselines import DIRECT_LIMIT, solve_with
 
-    columns = len(ds.robots) * (6 * (ds.steps + 1) + 9)
+    D = ds.group.tangent_dim
+    columns = len(ds.robots) * (D * (ds.steps + 2) + ds.dim)
     if columns > DIRECT_LIMIT:
         print(f"LM exact marginals skipped: {columns} columns > {DIRECT_LIMIT}")
         return None

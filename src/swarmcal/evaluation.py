@@ -30,11 +30,16 @@ def translation_rmse(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((np.asarray(t_est) - t_gt) ** 2, axis=-1))))
 
 
-def rotation_rmse_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    """RMSE (deg) of the angle in [0, 180] of R_gtᵀ R_est over all leading axes of (..., 3, 3) (or of
-    (..., 2, 2): the heading difference)."""
+def rotation_angle(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
+    """The angle (rad) in [0, pi] of R_gtᵀ R_est ``(...)`` of rotations (..., 3, 3) (or (..., 2, 2): the
+    heading difference)."""
     R = SO3 if np.shape(R_est)[-1] == 3 else SO2
-    angle = np.linalg.norm(R.log(R.compose(R.inverse(R_gt), R_est)), axis=-1)
+    return np.linalg.norm(R.log(R.compose(R.inverse(R_gt), R_est)), axis=-1)
+
+
+def rotation_rmse_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """RMSE (deg) of :func:`rotation_angle` over all leading axes."""
+    angle = rotation_angle(R_est, R_gt)
     return float(np.rad2deg(np.sqrt(np.mean(angle**2))))
 
 

@@ -1123,6 +1123,39 @@ def json_safe(obj):
     return obj
 
 
+def lift(T: np.ndarray) -> np.ndarray:
+    """SE(2) poses ``(..., 3, 3)`` as the SE(3) poses ``(..., 4, 4)`` they are (z = 0, rotations about z);
+    SE(3) poses unchanged."""
+    T = np.asarray(T)
+    if T.shape[-1] == 4:
+        return T
+    out = np.broadcast_to(np.eye(4), T.shape[:-2] + (4, 4)).copy()
+    out[..., :2, :2], out[..., :2, 3] = T[..., :2, :2], T[..., :2, 2]
+    return out
+
+
+def lifted(est: Estimate) -> Estimate:
+    """A 2D estimate as the 3D one it equals (:func:`lift`; points with z = 0, the sigmas and covariances
+    of z and of the rotations about x and y zero); a 3D estimate unchanged."""
+    if est.poses.shape[-1] == 4:
+        return est
+    pose, point, tag = np.array([0, 1, 5]), np.array([0, 1]), np.array([0, 1, 3])
+
+    def embed(a: np.ndarray | None, at: np.ndarray, n: int, square: bool = False) -> np.ndarray | None:
+        if a is None:
+            return None
+        a = np.asarray(a)
+        out = np.zeros(a.shape[: a.ndim - 1 - square] + (n,) * (1 + square))
+        out[(..., *np.ix_(at, at)) if square else (..., at)] = a
+        return out
+
+    return replace(est, poses=lift(est.poses), T_BS=lift(est.T_BS), t_BM=embed(est.t_BM, point, 3),
+                   pose_sigma=embed(est.pose_sigma, pose, 6), bs_sigma=embed(est.bs_sigma, pose, 6),
+                   bm_sigma=embed(est.bm_sigma, point, 3), pose_cov=embed(est.pose_cov, pose, 6, True),
+                   bs_cov=embed(est.bs_cov, pose, 6, True), bm_cov=embed(est.bm_cov, point, 3, True),
+                   tags=embed(est.tags, tag, 4), tag_sigma=embed(est.tag_sigma, tag, 4))
+
+
 def write_tum(path: str | Path, stamps: np.ndarray, T_WB: np.ndarray) -> None:
     """Write a TUM trajectory: one line ``timestamp tx ty tz qx qy qz qw`` per pose.
 

@@ -10,28 +10,31 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from swarmcal.evaluation import rotation_angle  # noqa: E402
 from swarmcal.io import Dataset, Estimate  # noqa: E402
-from swarmcal.lie import SE3, SO3  # noqa: E402
 
 
 def trajectories(ds: Dataset, est: Estimate, path: Path, max_robots: int = 16) -> Path:
-    """3D trajectories ``T_WB``: estimate (solid) against truth (dashed) and dead reckoning (dotted)."""
+    """3D (or, of a 2D dataset, planar) trajectories ``T_WB``: estimate (solid) against truth (dashed) and
+    dead reckoning (dotted)."""
     fig = plt.figure(figsize=(8, 7))
-    ax = fig.add_subplot(projection="3d")
+    ax = fig.add_subplot(projection="3d" if ds.dim == 3 else None)
     init = ds.initial_guess()
+    G = ds.group
     colours = plt.cm.tab20(np.linspace(0, 1, max_robots))
     for i in range(min(len(ds.robots), max_robots)):
         c = colours[i]
-        p = SE3.translation(est.poses[i])
+        p = G.translation(est.poses[i])
         ax.plot(*p.T, color=c, lw=1.5, label="estimate" if i == 0 else None)
         if ds.groundtruth is not None:
-            ax.plot(*SE3.translation(ds.groundtruth.poses[i]).T, "--", color=c, lw=1,
+            ax.plot(*G.translation(ds.groundtruth.poses[i]).T, "--", color=c, lw=1,
                     label="ground truth" if i == 0 else None)
-        ax.plot(*SE3.translation(init.poses[i]).T, ":", color=c, lw=0.8, alpha=0.6,
+        ax.plot(*G.translation(init.poses[i]).T, ":", color=c, lw=0.8, alpha=0.6,
                 label="dead reckoning" if i == 0 else None)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
+    if ds.dim == 3:
+        ax.set_zlabel("z [m]")
     ax.set_title(f"T_WB trajectories (first {min(len(ds.robots), max_robots)} of {len(ds.robots)} robots)")
     ax.legend(loc="upper left")
     fig.tight_layout()
@@ -41,9 +44,9 @@ def trajectories(ds: Dataset, est: Estimate, path: Path, max_robots: int = 16) -
 
 
 def _calibration_errors(est: Estimate, gt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    bs_t = np.linalg.norm(SE3.translation(est.T_BS) - SE3.translation(gt.T_BS), axis=-1)
-    R = np.swapaxes(SE3.rotation(gt.T_BS), -1, -2) @ SE3.rotation(est.T_BS)
-    bs_r = np.rad2deg(np.linalg.norm(SO3.log(R), axis=-1))
+    d = est.t_BM.shape[-1]
+    bs_t = np.linalg.norm(est.T_BS[..., :d, d] - gt.T_BS[..., :d, d], axis=-1)
+    bs_r = np.rad2deg(rotation_angle(est.T_BS[..., :d, :d], gt.T_BS[..., :d, :d]))
     bm = np.linalg.norm(est.t_BM - gt.t_BM, axis=-1)
     return bs_t, bs_r, bm
 
