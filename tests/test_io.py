@@ -399,3 +399,153 @@ def test_write_tum(tmp_path: Path) -> None:
     np.testing.assert_allclose(rows, [[0, 1, 2, 3, 0, 0, np.sqrt(0.5), np.sqrt(0.5)],
                                       [1.5, 0.1, 0.2, 0.3, 0, 0, 0, 1]], atol=1e-15)
 
+
+
+# ------------------------------------------------------------------ 2D (dim 2)
+
+PLANAR_SENSORS = ("range_bearing", "range", "bearing", "relative_pose")
+
+
+@pytest.fixture
+def planar(tmp_path: Path) -> tuple[Dataset, Path]:
+    from swarmcal.sim import SimConfig, simulate
+
+    ds = simulate(SimConfig(robots=3, steps=3, seed=2, dim=2, sensors=PLANAR_SENSORS))
+    write_dataset(ds, tmp_path / "ds")
+    return ds, tmp_path / "ds"
+
+
+def test_planar_files_have_the_planar_columns(planar) -> None:
+    ds, root = planar
+    assert json.loads((root / "meta.json").read_text())["dim"] == 2 and ds.version == 2
+    headers = {p.relative_to(root).as_posix(): rows_of(p)[0] for p in root.rglob("*.csv")}
+    assert headers["prior.csv"] == "robot,x,y,theta,sigma_t,sigma_r".split(",")
+    assert headers["odometry.csv"] == "robot,t,x,y,theta,sigma_t,sigma_r".split(",")
+    assert headers["calibration_prior.csv"] == \
+        "robot,bs_x,bs_y,bs_theta,bs_sigma_t,bs_sigma_r,bm_x,bm_y,bm_sigma_t".split(",")
+    assert headers["measurements.csv"] == "t,observer,target,range,azimuth,sigma_range,sigma_azimuth".split(",")
+    assert headers["bearings.csv"] == "t,observer,target,azimuth,sigma_azimuth".split(",")
+    assert headers["relative_poses.csv"] == "t,observer,target,x,y,theta,sigma_t,sigma_r".split(",")
+    assert headers["tags.csv"] == "robot,tag,x,y,sigma_t,sigma_offset".split(",")
+    assert headers["groundtruth/poses.csv"] == "robot,t,x,y,theta".split(",")
+    assert headers["groundtruth/calibration.csv"] == "robot,bs_x,bs_y,bs_theta,bm_x,bm_y".split(",")
+    assert headers["groundtruth/tags.csv"] == "robot,tag,x,y,offset".split(",")
+
+
+def test_planar_round_trip(planar, tmp_path: Path) -> None:
+    ds, root = planar
+    back = read_dataset(root)
+    assert back.dim == 2 and back.prior.shape == (3, 3, 3) and back.meas_z.shape[1] == 2
+    for name in ("prior", "T_BS", "odometry"):
+        np.testing.assert_allclose(getattr(back, name), getattr(ds, name), rtol=0, atol=1e-15, err_msg=name)
+    for name in ("prior_sigma", "bs_sigma", "t_BM", "bm_sigma", "odometry_sigma", "meas_t", "meas_z", "meas_sigma"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(ds, name), err_msg=name)
+    np.testing.assert_allclose(back.groundtruth.poses, ds.groundtruth.poses, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(back.groundtruth.tags, ds.groundtruth.tags)
+    assert back.groundtruth.tags.shape == (3, 3) and back.tags.position.shape == (3, 2)
+    for name, obs in ds.observations.items():
+        got = back.observations[name]
+        assert got.z.shape == obs.z.shape and got.sigma.shape == obs.sigma.shape, name
+        np.testing.assert_allclose(got.z, obs.z, rtol=0, atol=1e-15, err_msg=name)
+        np.testing.assert_array_equal(got.sigma, obs.sigma, err_msg=name)
+    rng = np.random.default_rng(0)
+    est = ds.initial_guess()
+    est.tag_sigma = rng.uniform(0.01, 1, (3, 3))
+    A = rng.standard_normal((3, 4, 3, 3))
+    est.pose_cov = A @ np.swapaxes(A, -1, -2)
+    est.bs_cov, est.bm_cov = est.pose_cov[:, 0], est.pose_cov[:, 1, :2, :2]
+    write_estimate(est, tmp_path / "est", tags=ds.tags)
+    assert rows_of(tmp_path / "est" / "poses.csv")[0] == "robot,t,x,y,theta,sigma_x,sigma_y,sigma_rz".split(",")
+    got = read_estimate(tmp_path / "est", back)
+    np.testing.assert_allclose(got.poses, est.poses, rtol=0, atol=1e-15)
+    assert rows_of(tmp_path / "est" / "tags.csv")[0] == "robot,tag,x,y,offset,sigma_x,sigma_y,sigma_offset".split(",")
+    for name in ("tags", "pose_cov", "bs_cov", "bm_cov"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(est, name), err_msg=name)
+
+
+def test_planar_reads_a_yaw_quaternion_and_zero_columns(planar) -> None:
+    """The spec's "``z``, ``elevation``, ``qx``, ``qy`` absent or zero": a 2D file written with the 3D columns
+    (z, qx, qy zero and a yaw quaternion qz, qw for the heading, with or without theta) reads the same."""
+    ds, root = planar
+    expected = read_dataset(root)
+
+    def as_3d(rows, keep_theta: bool) -> None:
+        j = rows[0].index("theta")
+        for k, row in enumerate(rows):
+            quaternion = ["z", "qx", "qy", "qz", "qw"] if k == 0 else \
+                ["0", "0.0", "0", repr(float(np.sin(float(row[j]) / 2))), repr(float(np.cos(float(row[j]) / 2)))]
+            row[j + 1:j + 1] = quaternion
+            if not keep_theta:
+                row.pop(j)
+
+    edit(root, "odometry.csv", lambda rows: as_3d(rows, keep_theta=False))
+    edit(root, "groundtruth/poses.csv", lambda rows: as_3d(rows, keep_theta=True))
+    edit(root, "measurements.csv", lambda rows: [row.append("elevation" if k == 0 else "0") for k, row in enumerate(rows)])
+    edit(root, "bearings.csv", lambda rows: rows[0].__setitem__(rows[0].index("azimuth"), "bearing"))
+    back = read_dataset(root)
+    np.testing.assert_allclose(back.odometry, expected.odometry, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(back.groundtruth.poses, expected.groundtruth.poses, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(back.meas_z, expected.meas_z)
+    np.testing.assert_array_equal(back.observations["bearing"].z, expected.observations["bearing"].z)
+
+
+def _add_column(name: str, value: str, line: int = 2):
+    def change(rows):
+        for k, row in enumerate(rows):
+            row.append(name if k == 0 else value if k == line - 1 else "0")
+    return change
+
+
+def _quaternion_for_theta(q: tuple[str, str, str, str], keep_theta: bool):
+    def change(rows):
+        j = rows[0].index("theta")
+        for k, row in enumerate(rows):
+            row[j:j + 1] = (["theta"] if keep_theta else []) + ["qx", "qy", "qz", "qw"] if k == 0 else \
+                ([row[j]] if keep_theta else []) + (list(q) if k == 1 else ["0", "0", "0", "1"])
+    return change
+
+
+PLANAR_CASES = {
+    "dim 2 in version 1": (lambda r: edit_meta(r, version=1), ["meta.json", "dim 2", "version 1 is 3D only"]),
+    "unknown dim": (lambda r: edit_meta(r, dim=4), ["meta.json", "unsupported dim 4", "expected 2 or 3"]),
+    "nonzero z": (lambda r: edit(r, "prior.csv", _add_column("z", "0.5", line=3)),
+                  ["prior.csv, line 3", "column 'z' is '0.5'", "expected 0", "2D"]),
+    "nonzero marker z": (lambda r: edit(r, "calibration_prior.csv", _add_column("bm_z", "-1e-3")),
+                         ["calibration_prior.csv, line 2", "column 'bm_z'"]),
+    "nonzero elevation": (lambda r: edit(r, "bearings.csv", _add_column("elevation", "0.1")),
+                          ["bearings.csv, line 2", "column 'elevation' is '0.1'"]),
+    "tilted quaternion": (lambda r: edit(r, "groundtruth/poses.csv", _quaternion_for_theta(("0.6", "0", "0", "0.8"), False)),
+                          ["groundtruth/poses.csv, line 2", "column 'qx' is '0.6'", "expected 0"]),
+    "non-unit yaw quaternion": (lambda r: edit(r, "odometry.csv", _quaternion_for_theta(("0", "0", "0.5", "0.5"), False)),
+                                ["odometry.csv, line 2", "quaternion (qz,qw) has norm"]),
+    "theta against its quaternion": (lambda r: edit(r, "relative_poses.csv",
+                                                    _quaternion_for_theta(("0", "0", "1", "0"), True)),
+                                     ["relative_poses.csv, line 2", "column 'theta'", "the quaternion (qz,qw) gives",
+                                      "same heading"]),
+    "no heading": (lambda r: edit(r, "prior.csv", lambda rows: [row.pop(rows[0].index("theta")) for row in rows[::-1]]),
+                   ["prior.csv, line 1", "missing column 'theta' (or a quaternion qz, qw)"]),
+}
+
+
+@pytest.mark.parametrize("case", PLANAR_CASES)
+def test_invalid_planar_dataset_is_rejected(planar, case: str) -> None:
+    _, root = planar
+    change, fragments = PLANAR_CASES[case]
+    change(root)
+    with raises(*fragments):
+        read_dataset(root)
+
+
+def test_lifted_estimate_is_the_3d_one(planar) -> None:
+    from swarmcal.io import lift, lifted
+
+    ds, _ = planar
+    est = ds.initial_guess()
+    est.pose_sigma = np.ones(est.poses.shape[:2] + (3,))
+    up = lifted(est)
+    assert up.poses.shape == (3, 4, 4, 4) and up.tags.shape == (3, 4)
+    p = np.array([0.3, -0.2])
+    np.testing.assert_allclose(SE3.act(up.poses, np.append(p, 0.0))[..., :2], est.poses[..., :2, :2] @ p + est.poses[..., :2, 2])
+    np.testing.assert_array_equal(up.pose_sigma[0, 0], [1, 1, 0, 0, 0, 1])
+    np.testing.assert_array_equal(up.tags[:, [0, 1, 3]], est.tags)
+    assert lifted(up) is up and lift(up.poses) is up.poses
