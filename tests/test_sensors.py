@@ -90,16 +90,16 @@ def test_catalogue_lists_the_sensors() -> None:
 ALL = ("range_bearing", "range", "bearing", "relative_pose")
 
 
-@pytest.fixture(scope="module")
-def every_sensor():
-    return simulate(SimConfig(robots=5, steps=4, seed=3, sensors=ALL))
+@pytest.fixture(scope="module", params=[3, 2], ids=["3D", "2D"])
+def every_sensor(request):
+    return simulate(SimConfig(robots=5, steps=4, seed=3, sensors=ALL, dim=request.param))
 
 
 def test_version_2_round_trip(tmp_path, every_sensor) -> None:
     ds = every_sensor
     write_dataset(ds, tmp_path / "ds")
     back = read_dataset(tmp_path / "ds")
-    assert back.version == 2 and set(back.observations) == set(ALL) - {"range_bearing"}
+    assert back.version == 2 and back.dim == ds.dim and set(back.observations) == set(ALL) - {"range_bearing"}
     for name, obs in ds.observations.items():
         got = back.observations[name]
         for field in ("t", "observer", "target", "landmark", "observer_tag", "target_tag", "sigma"):
@@ -145,19 +145,25 @@ def test_version_2_bad_input(tmp_path, every_sensor, case: str) -> None:
         assert fragment in str(info.value)
 
 
-@pytest.mark.parametrize("name", ["range", "bearing", "relative_pose"])
-def test_gbp_equals_centralised_lm(name: str) -> None:
-    """Each sensor alone: the distributed GBP solve ends at the centralised LM's solution, and the
-    calibration is better than the factory guess. Without the robust kernel, whose non-convex cost
-    can hold GBP (with dropout) and LM in different modes (docs/sensors.md)."""
-    ds = simulate(SimConfig(robots=6, steps=5, seed=1, sensors=(name,), nlos_fraction=0.0))
-    config = SolverConfig(robust="none")
+@pytest.mark.parametrize("dim, name, window", [(3, name, None) for name in ALL[1:]]
+                         + [(2, name, window) for name in ALL for window in (None, 4)])
+def test_gbp_equals_centralised_lm(dim: int, name: str, window: int | None) -> None:
+    """Each sensor alone, in 3D and in 2D, incremental and in a window of 4 steps (its smoothed output):
+    the distributed GBP solve ends at the centralised LM's solution, and the calibration is better than
+    the factory guess. Without the robust kernel, whose non-convex cost can hold GBP (with dropout) and
+    LM in different modes (docs/sensors.md). A window freezes the linearisation of the steps that leave
+    it: UWB's, the least linear (the lever arm and offset act through the rotation, still poorly known
+    after two steps), lands 1-11% from LM (either side; 2D and 3D alike), the others within 2%."""
+    ds = simulate(SimConfig(robots=6, steps=5, seed=1, sensors=(name,), nlos_fraction=0.0, dim=dim))
+    config = SolverConfig(robust="none", window=window)
     gbp = evaluate(solve(ds, config).estimate, ds.groundtruth)
     lm = evaluate(solve_with(ds, "lm", config).estimate, ds.groundtruth)
     initial = evaluate(ds.initial_guess(), ds.groundtruth)
+    rel = 0.15 if window and name == "range" else 0.02
     for key, value in lm.items():
-        assert gbp[key] == pytest.approx(value, rel=0.02, abs=1e-3), key
-    calibrated = {"range": ["t_BA_ate_m", "tag_offset_rmse_m"], "bearing": ["T_BS_are_deg"],
+        assert gbp[key] == pytest.approx(value, rel=rel, abs=1e-3), key
+    calibrated = {"range_bearing": ["T_BS_ate_m", "T_BS_are_deg", "t_BM_ate_m"],
+                  "range": ["t_BA_ate_m", "tag_offset_rmse_m"], "bearing": ["T_BS_are_deg"],
                   "relative_pose": ["T_BS_ate_m", "T_BS_are_deg"]}[name]
     for key in calibrated:
         assert gbp[key] < initial[key], key
