@@ -179,3 +179,73 @@ def test_simulated_dataset_round_trips(tmp_path: Path) -> None:
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
     np.testing.assert_array_equal(got.groundtruth.t_BM, ds.groundtruth.t_BM)
     np.testing.assert_array_equal(got.groundtruth.outliers, ds.groundtruth.outliers)
+
+
+def test_3d_output_of_a_seed_is_unchanged() -> None:
+    """The 3D simulator's arrays for a seed, every sensor (the digest of main before 2D was added)."""
+    import hashlib
+
+    ds = simulate(SimConfig(robots=4, steps=3, seed=0, sensors=("range_bearing", "range", "bearing", "relative_pose")))
+    arrays = [ds.prior, ds.T_BS, ds.t_BM, ds.odometry, ds.odometry_sigma, ds.meas_z, ds.groundtruth.poses,
+              ds.groundtruth.tags, ds.tags.position] + [o.z for o in ds.observations.values()]
+    assert hashlib.sha256(b"".join(np.round(a, 10).tobytes() for a in arrays)).hexdigest()[:16] == "af4ebd6986f9bfae"
+
+
+# ------------------------------------------------------------------ 2D
+
+@pytest.fixture(scope="module")
+def planar():
+    return simulate(SimConfig(robots=32, steps=50, seed=1, dim=2, outlier_fraction=0.05,
+                              sensors=("range_bearing", "range", "bearing", "relative_pose")))
+
+
+def test_planar_team_moves_in_the_plane(planar) -> None:
+    from swarmcal.lie import SE2, SO2
+
+    ds, gt = planar, planar.groundtruth
+    assert ds.dim == 2 and gt.poses.shape == (32, 51, 3, 3) and ds.t_BM.shape == (32, 2)
+    assert np.abs(SE2.translation(gt.poses[:, 0])).max() <= 10.0
+    heading = SO2.angle(SE2.rotation(gt.poses[:, 0]))
+    assert heading.min() < -2.5 and heading.max() > 2.5   # uniform in (-pi, pi]
+    motion = SE2.compose(SE2.inverse(gt.poses[:, :-1]), gt.poses[:, 1:])
+    t, yaw = SE2.translation(motion), SO2.angle(SE2.rotation(motion))
+    assert t.min() >= 0 and t.max() <= 1 and abs(t.mean() - 0.5) < 0.02
+    assert yaw.max() > 3.0 and abs(yaw.mean()) < 0.1
+    sigma_t, sigma_r = ds.odometry_sigma[..., 0], ds.odometry_sigma[..., 1]
+    np.testing.assert_allclose(sigma_t, 0.01 * np.linalg.norm(t, axis=-1), rtol=1e-9)
+    np.testing.assert_allclose(sigma_r, np.deg2rad(1) * np.abs(yaw) / (np.pi / 2), rtol=1e-9)
+    residual = SE2.minus(motion, ds.odometry)
+    assert_standard_normal(residual[..., :2] / sigma_t[..., None])
+    assert_standard_normal(residual[..., 2:] / sigma_r[..., None])
+    assert np.abs(SO2.angle(SE2.rotation(gt.T_BS))).max() <= np.deg2rad(30)
+
+
+def test_planar_sensors_see_the_truth_through_their_noise(planar) -> None:
+    from swarmcal.lie import SE2
+
+    ds, gt = planar, planar.groundtruth
+    t, o, g = ds.meas_t, ds.meas_observer, ds.meas_target
+    p = SE2.act(SE2.inverse(SE2.compose(gt.poses[o, t], gt.T_BS[o])), SE2.act(gt.poses[g, t], gt.t_BM[g]))
+    z = spherical(p)
+    assert ds.meas_z.shape == (len(t), 2) and np.all(np.abs(z[:, 1]) < SimConfig().fov_azimuth)
+    residual = ds.meas_z - z
+    residual[:, 1] = wrap_angle(residual[:, 1])
+    inlier = ~(np.column_stack([t, o, g])[:, None] == gt.outliers[None]).all(-1).any(1)
+    assert (~inlier).sum() == round(0.05 * len(t))
+    assert_standard_normal(residual[inlier] / ds.meas_sigma[inlier])
+    bearing = ds.observations["bearing"]
+    assert bearing.z.shape == (len(bearing), 1) and bearing.sigma.shape == (len(bearing), 1)
+    relative = ds.observations["relative_pose"]
+    assert relative.z.shape == (len(relative), 3, 3) and relative.sigma.shape == (len(relative), 3)
+    ranges = ds.observations["range"]
+    antenna = SE2.act(gt.poses, gt.tags[:, None, :2])
+    true = np.linalg.norm(antenna[ranges.observer, ranges.t] - antenna[ranges.target, ranges.t], axis=-1)
+    excess = ranges.z[:, 0] - true - gt.tags[ranges.observer, 2] - gt.tags[ranges.target, 2]
+    line_of_sight = excess < 0.3
+    assert abs(np.mean(~line_of_sight) - 0.05) < 0.02
+    assert_standard_normal(excess[line_of_sight, None] / 0.1, tol=0.1)
+
+
+def test_planar_config_is_checked() -> None:
+    with pytest.raises(ValueError, match="dim must be 2 or 3"):
+        SimConfig(dim=1)
