@@ -85,3 +85,24 @@ def test_solve_with_baselines(tmp_path, solver):
     assert main(["solve", str(ds), "--out", str(est), "--solver", solver, "--batch", "5", "--quiet"]) == 0
     assert json.loads((est / "solver.json").read_text())["solver"] == solver
     assert (est / "poses.csv").exists() and (est / "calibration.csv").exists()
+
+
+def test_planar_simulate_solve_evaluate(tmp_path, capsys):
+    """``--dim 2``: a 2D dataset with every sensor, solved in a window and by LM, evaluated; its estimate's
+    ROS outputs are the 3D poses it equals."""
+    ds, est, lm = tmp_path / "ds", tmp_path / "est", tmp_path / "lm"
+    assert main(["simulate", "--dim", "2", "--robots", "4", "--steps", "4", "--out", str(ds), "--quiet",
+                 "--sensors", "range_bearing,range,bearing,relative_pose"]) == 0
+    assert json.loads((ds / "meta.json").read_text())["dim"] == 2
+    assert main(["solve", str(ds), "--out", str(est), "--window", "3", "--quiet"]) == 0
+    assert main(["solve", str(ds), "--out", str(lm), "--solver", "lm", "--quiet"]) == 0
+    assert (est / "poses.csv").read_text().startswith("robot,t,x,y,theta,sigma_x,sigma_y,sigma_rz\n")
+    tum = (est / "r000.tum").read_text().split("\n")[0].split()
+    assert len(tum) == 8 and float(tum[3]) == 0.0 and float(tum[4]) == float(tum[5]) == 0.0
+    capsys.readouterr()
+    metrics = {}
+    for name in (est, lm):
+        assert main(["evaluate", str(ds), str(name), "--json"]) == 0
+        metrics[name] = json.loads(capsys.readouterr().out)["estimate"]
+    assert metrics[est]["T_WB_ate_m"] == pytest.approx(metrics[lm]["T_WB_ate_m"], rel=0.15)
+    assert main(["simulate", "--dim", "4", "--out", str(tmp_path / "x")]) == 2

@@ -88,3 +88,18 @@ def test_initial_guess_errors_match_the_prior_sigmas() -> None:
                                       np.rad2deg(c.calib_sensor_sigma_r), c.calib_marker_sigma_t])
     np.testing.assert_allclose([errors[k] for k in ("T_WB_ate_m", "T_WB_are_deg", "T_BS_ate_m", "T_BS_are_deg",
                                                    "t_BM_ate_m")], expected, rtol=0.04)
+
+
+def test_planar_errors_are_the_headings() -> None:
+    """2D: translation errors in the plane, rotation errors the heading differences (wrapped)."""
+    from swarmcal.lie import SE2
+
+    gt = GroundTruth(poses=SE2.from_xytheta([[[0, 0, 3.0], [1, 1, 0.0]]]), T_BS=SE2.from_xytheta([[0, 0, 0.5]]),
+                     t_BM=np.zeros((1, 2)))
+    est = Estimate(["a"], SE2.from_xytheta([[[3, 4, -3.0], [1, 1, 0.0]]]), SE2.from_xytheta([[0, 2, 0.2]]),
+                   np.array([[1.0, 0.0]]))
+    errors = evaluate(est, gt)
+    np.testing.assert_allclose(errors["T_WB_ate_m"], np.sqrt(25 / 2), rtol=1e-12)
+    np.testing.assert_allclose(errors["T_WB_are_deg"], np.rad2deg(2 * np.pi - 6.0) / np.sqrt(2), rtol=1e-9)
+    np.testing.assert_allclose([errors["T_BS_ate_m"], errors["T_BS_are_deg"], errors["t_BM_ate_m"]],
+                               [2.0, np.rad2deg(0.3), 1.0], rtol=1e-9)
