@@ -395,7 +395,7 @@ def _read_table(
             full.update(group)
     wanted = schema_for(full, dim)
     for column in wanted:
-        if column not in header and not (column.endswith("theta") and {column[:-5] + "qz", column[:-5] + "qw"} <= set(header)):
+        if column not in header and not _yaw_quaternion(column, header):
             also = f" (or a quaternion {column[:-5]}qz, {column[:-5]}qw)" if column.endswith("theta") else ""
             raise DatasetError(f"{path}, line 1: missing column '{column}'{also} in the header")
         if header.count(column) > 1:
@@ -411,6 +411,12 @@ def _read_table(
     if dim == 2:
         _read_planar(table, header, rows, full)
     return table
+
+
+def _yaw_quaternion(theta: str, header: list[str]) -> bool:
+    """Whether ``header`` gives the 2D heading ``{p}theta`` as a quaternion (``{p}qz`` and ``{p}qw``)."""
+    prefix = theta[:-5]
+    return theta.endswith("theta") and {prefix + "qz", prefix + "qw"} <= set(header)
 
 
 def _read_planar(table: _Table, header: list[str], rows: list[list[str]], schema: dict[str, str]) -> None:
@@ -429,7 +435,7 @@ def _read_planar(table: _Table, header: list[str], rows: list[list[str]], schema
                                           f"(or the column absent) in a 2D dataset (dim 2)")
     for name in schema:
         prefix, theta = name[:-2], name[:-2] + "theta"
-        if not name.endswith("qz") or not {prefix + "qz", prefix + "qw"} <= set(header):
+        if not name.endswith("qz") or not _yaw_quaternion(theta, header):
             continue
         qz, qw = numbers(prefix + "qz"), numbers(prefix + "qw")
         norm = np.hypot(qz, qw)
