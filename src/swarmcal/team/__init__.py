@@ -2,7 +2,7 @@
 
 ``config`` (the solver settings), ``comm`` (the communication model), ``graph`` (the team graph over
 SE(2) or SE(3): ownership, steps, calibration, the window), ``solve`` (the one solve driver and its
-three outputs), ``dataset`` (the 3D team of a swarmcal dataset and :func:`solve`).
+three outputs), ``dataset`` (the team of a swarmcal dataset, 3D or 2D, and :func:`solve`).
 """
 
 from swarmcal.team.comm import CommunicationModel
