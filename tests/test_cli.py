@@ -106,3 +106,5 @@ def test_planar_simulate_solve_evaluate(tmp_path, capsys):
         metrics[name] = json.loads(capsys.readouterr().out)["estimate"]
     assert metrics[est]["T_WB_ate_m"] == pytest.approx(metrics[lm]["T_WB_ate_m"], rel=0.15)
     assert main(["simulate", "--dim", "4", "--out", str(tmp_path / "x")]) == 2
+    assert main(["swarm", str(ds), "--out", str(tmp_path / "w")]) == 2   # the robot processes are 3D
+    assert "a 2D dataset" in capsys.readouterr().err

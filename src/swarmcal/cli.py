@@ -426,6 +426,14 @@ def _check_duration(a: argparse.Namespace, fmt: str) -> None:
         raise CliError("--duration applies to a MR.CLAM folder")
 
 
+def _deployable(dataset: Path, fmt: str) -> None:
+    """Rejects a 2D dataset for the robot processes (:mod:`swarmcal.deploy` runs the 3D team)."""
+    meta = dataset / "meta.json"
+    if fmt == "dataset" and meta.is_file() and json.loads(meta.read_text(encoding="utf-8-sig")).get("dim", 3) == 2:
+        raise CliError(f"{dataset}: a 2D dataset (dim 2): 'swarmcal robot' and 'swarmcal swarm' run 3D datasets; "
+                       f"solve it with 'swarmcal solve'")
+
+
 def cmd_robot(a: argparse.Namespace) -> int:
     from swarmcal.deploy.process import RobotProcessConfig, read_solver_config, run_robot
 
@@ -433,6 +441,7 @@ def cmd_robot(a: argparse.Namespace) -> int:
 
     with input_stage():
         fmt = a.format or source_io.detect_format(a.dataset)
+        _deployable(Path(a.dataset), fmt)
         if a.solver_config:
             solver = read_solver_config(Path(a.solver_config), source_io.config_class(fmt))
         else:
@@ -470,6 +479,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     dataset, times, ds = Path(a.dataset), None, None
     with input_stage():
         fmt = "dataset" if getattr(a, "topics", None) else a.format or source_io.detect_format(dataset)
+        _deployable(dataset, fmt)
     if getattr(a, "topics", None):  # a 3D ROS 2 bag: its dataset goes to EST/input/
         from swarmcal.ros.commands import swarm_input
 
