@@ -95,7 +95,7 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--robots", type=positive_int, default=d.robots, help="number of robots N (default %(default)s)")
     g.add_argument("--steps", type=nonnegative_int, default=d.steps, help="number of motions T (default %(default)s)")
     g.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
-    g.add_argument("--dim", type=int, choices=(2, 3), default=d.dim, help=(
+    g.add_argument("--dim", type=number(int, 2, 3), default=d.dim, help=(
         "3: the paper's team in space (SE(3)); 2: in the plane (SE(2), a 2D dataset) (default %(default)s)"))
     g.add_argument("--world-size", type=nonnegative_float, default=d.world_size, help="side of the start cube, m")
     g.add_argument("--outliers", type=fraction, default=0.0, help="fraction of range-bearing outliers (0..1)")
