@@ -459,7 +459,7 @@ def test_planar_round_trip(planar, tmp_path: Path) -> None:
     got = read_estimate(tmp_path / "est", back)
     np.testing.assert_allclose(got.poses, est.poses, rtol=0, atol=1e-15)
     assert rows_of(tmp_path / "est" / "tags.csv")[0] == "robot,tag,x,y,offset,sigma_x,sigma_y,sigma_offset".split(",")
-    for name in ("tags", "pose_cov", "bs_cov", "bm_cov"):
+    for name in ("tags", "tag_sigma", "pose_cov", "bs_cov", "bm_cov"):
         np.testing.assert_array_equal(getattr(got, name), getattr(est, name), err_msg=name)
 
 

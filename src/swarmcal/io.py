@@ -678,10 +678,11 @@ def _tags(table: _Table | None) -> Tags | None:
     return Tags(table["robot"], list(table["tag"]), table.stack(("x", "y", "z")), table["sigma_t"], offset)
 
 
-def _tag_values(table: _Table, tags: Tags | None, robots: list[str]) -> np.ndarray:
-    """``(A, dim + 1)`` [x, y(, z), offset] of ``table``'s rows (ground truth or estimate) in ``tags``' order."""
+def _tag_values(table: _Table, tags: Tags | None, robots: list[str], prefix: str = "") -> np.ndarray:
+    """``(A, dim + 1)`` [x, y(, z), offset] of ``table``'s rows (ground truth or estimate) in ``tags``' order
+    (``prefix`` "sigma_": their sigmas); an absent offset column is 0."""
     where = {} if tags is None else {(int(r), t): k for k, (r, t) in enumerate(zip(tags.robot, tags.ids))}
-    position = table.stack(("x", "y", "z"))
+    position = table.stack(prefix + c for c in ("x", "y", "z"))
     d = position.shape[1]
     out = np.full((len(where), d + 1), np.nan)
     out[:, d] = 0.0
@@ -690,8 +691,8 @@ def _tag_values(table: _Table, tags: Tags | None, robots: list[str]) -> np.ndarr
             raise table.error(row, f"tag '{key[1]}' of robot '{robots[key[0]]}' is not in the dataset's tags.csv")
         k = where[(int(key[0]), key[1])]
         out[k, :d] = position[row]
-        if "offset" in table:
-            out[k, d] = table["offset"][row]
+        if prefix + "offset" in table:
+            out[k, d] = table[prefix + "offset"][row]
     if np.isnan(out).any():
         missing = int(np.flatnonzero(np.isnan(out).any(1))[0])
         raise table.error(None, f"missing row for tag '{tags.ids[missing]}' of robot '{robots[tags.robot[missing]]}'")
@@ -800,6 +801,7 @@ def read_estimate(path: str | Path, dataset: Dataset) -> Estimate:
         bs_sigma=calib.stack(BS_SIGMA)[c_rows] if "bs_sigma_x" in calib else None,
         bm_sigma=calib.stack(BM_SIGMA)[c_rows] if "bm_sigma_x" in calib else None,
         tags=None if tags is None else _tag_values(tags, dataset.tags, robots),
+        tag_sigma=None if tags is None or "sigma_x" not in tags else _tag_values(tags, dataset.tags, robots, "sigma_"),
     )
     _read_covariance(root, est, dataset.steps, dim)
     return est
