@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import swarmcal
+
 from swarmcal.io import (
     Dataset,
     DatasetError,
@@ -362,7 +364,8 @@ def test_estimate_round_trip(tmp_path: Path, sigmas: bool) -> None:
             np.testing.assert_array_equal(getattr(got, name), getattr(est, name))
         else:
             assert getattr(got, name) is None
-    assert json.loads((tmp_path / "solver.json").read_text()) == {"iterations": 30, "energy": [1.5, 0.5]}
+    written = json.loads((tmp_path / "solver.json").read_text())
+    assert written.pop("swarmcal_version") == swarmcal.__version__ and written == {"iterations": 30, "energy": [1.5, 0.5]}
     header = rows_of(tmp_path / "poses.csv")[0]
     assert header[:9] == "robot,t,x,y,z,qx,qy,qz,qw".split(",")
     assert header[9:] == ("sigma_x,sigma_y,sigma_z,sigma_rx,sigma_ry,sigma_rz".split(",") if sigmas else [])
