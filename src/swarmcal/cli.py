@@ -270,6 +270,8 @@ def cmd_solve(a: argparse.Namespace) -> int:
 
         return solve_bag(a, lambda ds, times, out: _solve_dataset(ds, a, times),
                          lambda: _solver_config(a, PlanarConfig))
+    if a.duration is not None:
+        raise CliError("--duration applies to a 2D bag (--topics) or, in 'swarmcal mrclam', a MR.CLAM folder")
     return _solve_dataset(read_dataset(Path(a.dataset)), a)
 
 
@@ -609,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gbp (distributed, the default), lm (centralised Levenberg-Marquardt), "
                         "gs / sor (block Gauss-Seidel / SOR per robot); --batch K sets their iterations")
     _add_solver_args(s)
+    s.add_argument("--duration", type=positive_float, metavar="S",
+                   help="a 2D bag (--topics): only its first S seconds, as 'swarmcal mrclam --duration'")
     s.add_argument("--quiet", action="store_true", help="no progress bar or table")
     add_ros_args(s)
     s.set_defaults(func=cmd_solve)

@@ -10,6 +10,7 @@ R = R̄ Exp(n_r), t = t̄ + n_t, n ~ N(0, sigma² I₃).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,9 @@ from swarmcal import sensors
 from swarmcal.factors import range_bearing
 from swarmcal.io import Dataset, GroundTruth
 from swarmcal.lie import SE3, SO3, wrap_angle
+
+if TYPE_CHECKING:
+    from swarmcal.mrclam.reader import MrclamLog
 
 
 @dataclass(frozen=True)
@@ -230,3 +234,68 @@ def observed(c: SimConfig, T_WS: np.ndarray, t_WM: np.ndarray) -> tuple[np.ndarr
     t = np.concatenate([np.full(len(o), k) for k, (o, _, _) in enumerate(rows)]).astype(int)
     return t, np.concatenate([o for o, _, _ in rows]).astype(int), np.concatenate([g for _, g, _ in rows]).astype(int), \
         np.concatenate([z for _, _, z in rows]).reshape(-1, 3)
+
+
+#: Anchors of :func:`planar_uwb_log` by default: three surveyed UWB nodes (x, y) m around the team.
+UWB_ANCHORS = np.array([[6.0, 0.0], [-4.0, 5.0], [0.0, -6.0]])
+
+
+def planar_uwb_log(robots: int = 3, duration: float = 60.0, rate: float = 10.0, sigma: float = 0.05, seed: int = 0,
+                   lever: np.ndarray | None = None, offset: np.ndarray | None = None,
+                   anchors: np.ndarray = UWB_ANCHORS) -> tuple["MrclamLog", np.ndarray, np.ndarray]:
+    """A planar team with UWB ranging: a :class:`~swarmcal.mrclam.MrclamLog` (robots' ground truth in it)
+    and the antennas' true ``lever (N, 2)``, ``offset (N,)``.
+
+    Robot ``k`` (subject ``k + 1``) drives an arc from ``(k - 1, 0)`` heading ``2k`` rad: forward
+    ``0.3 + 0.05 k`` m/s, turn rate ``0.25 sin(0.1 t + k)`` rad/s, ground truth and odometry at 50 Hz
+    (the odometry's speed off by one N(0, 3 %) scale, its turn rate by ``0.02 (k - 1)`` rad/s; at most 5
+    robots, MR.CLAM's subjects). It has
+    one antenna ``tag{k}``: lever arm ``lever (N, 2)`` m in the base frame, range offset ``offset (N,)``
+    m (default: drawn from ``seed``, N(0, 0.1 m) per axis and U(0.1, 0.3) m); its prior in the log is
+    0 +- 0.2 m and 0 +- 0.3 m. ``anchors (A, 2)``: surveyed nodes ``anchor{j}`` (subjects 6, 7, ...,
+    std 0.01 m). At ``rate`` Hz, at times uniform over the log (off the steps), a random robot ranges to a
+    random other robot and to a random anchor: ``2 rate duration`` ranges, ``r = |a_o - a_g| + b_o + b_g
+    + N(0, sigma)`` (an anchor has no offset), their sigma left to the solver's fit (NaN)."""
+    from swarmcal.io import Tags
+    from swarmcal.mrclam.reader import GroundTruth, Landmarks, Measurements, MrclamLog, Odometry, RobotLog
+    from swarmcal.ros.bag import RangeData
+
+    if not 2 <= robots <= 5:
+        raise ValueError(f"robots = {robots}, expected 2..5")
+    rng = np.random.default_rng(seed)
+    draw = np.random.default_rng((seed, 1))
+    lever = draw.normal(0.0, 0.1, (robots, 2)) if lever is None else np.asarray(lever, float)
+    offset = draw.uniform(0.1, 0.3, robots) if offset is None else np.asarray(offset, float)
+    t = np.arange(0.0, duration, 0.02)
+    log_robots, truth = {}, []
+    for k in range(robots):
+        v, w = 0.3 + 0.05 * k, 0.25 * np.sin(0.1 * t + k)
+        theta = k * 2.0 + np.concatenate([[0.0], np.cumsum(w[:-1] * 0.02)])
+        x = np.concatenate([[k - 1.0], (k - 1.0) + np.cumsum(v * np.cos(theta[:-1]) * 0.02)])
+        y = np.concatenate([[0.0], np.cumsum(v * np.sin(theta[:-1]) * 0.02)])
+        truth.append(np.stack([x, y, theta]))
+        odometry = Odometry(t=t, v=np.full(len(t), v) * (1 + 0.03 * rng.normal()), w=w + 0.02 * (k - 1))
+        log_robots[k + 1] = RobotLog(odometry, Measurements(*(np.zeros(0),) * 4), GroundTruth(t, x, y, theta))
+    stamps = np.sort(rng.uniform(0.5, duration - 0.5, int(duration * rate)))
+    pairs = np.array([(*rng.choice(robots, 2, replace=False), rng.integers(len(anchors))) for _ in stamps])
+    o, g, j = pairs.T if len(stamps) else (np.zeros(0, int),) * 3
+
+    def antenna(k: np.ndarray) -> np.ndarray:
+        """World points ``(M, 2)`` of robots ``k``'s antennas at the stamps."""
+        x, y, theta = (np.array([np.interp(s, t, truth[i][c]) for s, i in zip(stamps, k)]) for c in range(3))
+        c, s = np.cos(theta), np.sin(theta)
+        return np.column_stack([x + c * lever[k, 0] - s * lever[k, 1], y + s * lever[k, 0] + c * lever[k, 1]])
+
+    p = antenna(o)
+    r = np.column_stack([np.linalg.norm(p - antenna(g), axis=1) + offset[o] + offset[g],
+                         np.linalg.norm(p - anchors[j], axis=1) + offset[o]]).ravel()
+    name = np.array([f"tag{k}" for k in range(robots)], dtype=object)
+    ranges = RangeData(t=np.repeat(stamps, 2), source=np.repeat(name[o], 2),
+                       target=np.column_stack([name[g], [f"anchor{i}" for i in j]]).ravel().astype(object),
+                       range=r + rng.normal(0, sigma, len(r)), sigma=np.full(len(r), np.nan))
+    tags = Tags(np.arange(1, robots + 1), list(name), np.zeros((robots, 2)), np.full(robots, 0.2),
+                np.full(robots, 0.3))
+    landmarks = Landmarks(np.arange(6, 6 + len(anchors)), np.asarray(anchors, float).copy(),
+                          np.full((len(anchors), 2), 0.01))
+    return MrclamLog(name="uwb", barcodes={}, landmarks=landmarks, robots=log_robots, tags=tags, ranges=ranges,
+                     landmark_names={f"anchor{i}": 6 + i for i in range(len(anchors))}), lever, offset

@@ -234,3 +234,14 @@ def encode_tf(transforms) -> bytes:
         m.string(child)
         m.f64(pose)
     return m.bytes()
+
+
+def encode_range(t: float, frame: str, r: float, radiation_type: int = 0, field_of_view: float = 0.0,
+                 min_range: float = 0.0, max_range: float = 0.0) -> bytes:
+    """sensor_msgs/Range (the Humble layout; Jazzy's trailing ``variance`` is not written) of range ``r``
+    (m) at ``t`` (s) in ``frame``; ``min_range = max_range = 0``: no bounds given."""
+    m = _Out()
+    m.header(t, frame)
+    m._put("B", 1, 1, radiation_type)
+    m._put("4f", 16, 4, field_of_view, min_range, max_range, r)
+    return m.bytes()

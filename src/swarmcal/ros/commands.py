@@ -35,6 +35,9 @@ def add_convert_parser(sub) -> None:
     s.add_argument("--step", type=positive_float, default=1.0, help="graph step written into TOPICS.toml, s (default "
                                                           "%(default)s; dataset: also the seconds between its steps)")
     s.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default %(default)s)")
+    s.add_argument("--sensors", choices=["range_bearing", "range"], default="range_bearing",
+                   help="mrclam: each detection as a range-bearing point (TFMessage; default) or its range alone "
+                        "(sensor_msgs/Range between the camera's and the target's tags, docs/sensors.md)")
     s.set_defaults(func=cmd_convert)
 
 
@@ -50,8 +53,10 @@ def cmd_convert(a: argparse.Namespace) -> int:
         log = read_mrclam(Path(a.source), allow_missing_robots=True)
         for w in log.warnings:
             print(f"swarmcal: note: {w}", file=sys.stderr)
-        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage)
+        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors)
     else:
+        if a.sensors != "range_bearing":
+            raise TopicsError(f"--sensors {a.sensors}: only for 'convert mrclam'; a dataset is written as it is")
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag
 
@@ -127,12 +132,16 @@ def swarm_input(bag: str, topics_path: str, path: Path):
 def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
     """``swarmcal solve BAG --topics TOML --out EST``: 2D by the MR.CLAM model with the settings of
     ``solver_2d()`` (the solver options given, as ``swarmcal mrclam``'s; the bag's step, noise and
-    start replace theirs), 3D by ``solve_3d(dataset, times, out)`` (the CLI's solve of a dataset)."""
+    start replace theirs; ``--duration S``: the steps of its first S seconds), 3D by
+    ``solve_3d(dataset, times, out)`` (the CLI's solve of a dataset)."""
+    from swarmcal.cli import _duration_steps
     from swarmcal.progress import progress
 
     topics, data = load_bag(a.dataset, a.topics)
     out = Path(a.out)
     if topics.dimension == 3:
+        if getattr(a, "duration", None) is not None:
+            raise TopicsError("--duration: only for 2D bags; a 3D bag is solved whole")
         return solve_3d(*bag_dataset(topics, data), out)
     from swarmcal.mrclam.output import write_mrclam_estimate, summary
     from swarmcal.ros.bag import planar_log
@@ -145,7 +154,8 @@ def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
         raise TopicsError(f"--solver {a.solver}: a 2D bag is solved by GBP (the MR.CLAM model); the "
                           "centralised solvers take 3D bags and datasets")
     config = planar_config(topics, solver_2d())
-    result = solve_planar(log, topics, config, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet))
+    result = solve_planar(log, topics, config, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet),
+                          steps=_duration_steps(getattr(a, "duration", None), config.subsample))
     paths = write_mrclam_estimate(result, out, plot=importlib.util.find_spec("matplotlib") is not None)
     print(f"{log.name}: {result.stats['steps']} steps in {result.stats['wall_time_s']:.1f} s -> {out}")
     print(summary(result.metrics, result.config.output, [r.id for r in topics.robots]))

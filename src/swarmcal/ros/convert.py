@@ -9,6 +9,16 @@ surveyed position and std and starts each robot at its ground truth where it has
 detections of barcodes absent from ``Barcodes.dat`` are not in the log (the reader drops and
 counts them), so they are not in the bag either.
 
+MR.CLAM as range-only (``sensors="range"``): the detections' ranges alone, each a
+``sensor_msgs/Range`` (``header.stamp`` the detection time, frame ``RobotK/sensor``) between two tags:
+the observer's camera centre ``RobotK_cam`` and the target's marker ``RobotJ_marker`` (both at
+``[0, 0]`` in the base frame, since MR.CLAM's ``T_BS = I`` and ``t_BM = 0``; prior std
+``tag_std``, no offset: a camera range has no antenna delay), or the camera and a surveyed landmark;
+one topic ``/RobotK/range/<target>`` per (camera, target) pair, as TOPICS.toml's ``[[range]]`` asks.
+No detections topics, so a robot without ground truth starts at the pose fitted to its first
+landmark detections (:func:`~swarmcal.mrclam.problem.landmark_start`, written as an explicit
+``start``: the bearings' only use).
+
 A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/odom``
 nav_msgs/Odometry (the odometry composed from the identity, frame ``<id>/odom``),
 ``/<id>/detections`` (from ``<id>/sensor`` to the target's id: the marker point of the range,
@@ -27,12 +37,17 @@ import numpy as np
 
 from swarmcal.io import Dataset
 from swarmcal.lie import SE3, SO3
-from swarmcal.mrclam.reader import MrclamLog
-from swarmcal.ros.cdr import encode_odometry, encode_pose_stamped, encode_tf, encode_twist_stamped
-from swarmcal.ros.topics import ODOMETRY, POSE, TF, TWIST, Landmark, Noise, Robot, TopicMap, format_topics
+from swarmcal.mrclam.reader import MrclamLog, subsample_times
+from swarmcal.ros.cdr import encode_odometry, encode_pose_stamped, encode_range, encode_tf, encode_twist_stamped
+from swarmcal.ros.topics import (ODOMETRY, POSE, RANGE, TF, TWIST, Landmark, Noise, RangeTopic, Robot, Tag, TopicMap,
+                                 format_topics)
 from swarmcal.ros.write import BagWriter, planar_se3
 
 TOPICS_FILE = "TOPICS.toml"
+#: What ``mrclam_to_bag`` writes of each detection: range and bearing (TFMessage points), or the range alone.
+SENSORS = ("range_bearing", "range")
+#: Prior std (m) of the camera and marker tags of a range-only MR.CLAM bag, about their [0, 0].
+CAMERA_TAG_STD = 0.05
 
 
 def _frames(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,13 +69,22 @@ def _pose7(T: np.ndarray) -> np.ndarray:
     return np.concatenate([SE3.translation(T), SO3.as_quaternion(SE3.rotation(T))], axis=-1)
 
 
-def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, storage: str = "mcap") -> TopicMap:
+def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, storage: str = "mcap",
+                  sensors: str = "range_bearing", tag_std: float = CAMERA_TAG_STD) -> TopicMap:
     """Write ``log`` as the rosbag2 directory ``out`` (must not exist; ``storage`` "mcap" or "sqlite3")
-    with ``out/TOPICS.toml``."""
+    with ``out/TOPICS.toml``; ``sensors`` one of :data:`SENSORS` (the module docstring)."""
+    if sensors not in SENSORS:
+        raise ValueError(f"sensors = {sensors!r}, expected one of {', '.join(SENSORS)}")
     out = Path(out)
     subject_name = {s: f"Robot{s}" for s in log.robots}
     subject_name.update({int(s): f"landmark{int(s)}" for s in log.landmarks.subject})
-    robots = []
+    robots, tags, ranges = [], [], []
+    fitted = None
+    if sensors == "range" and any(r.groundtruth is None for r in log.robots.values()):
+        from swarmcal.mrclam.problem import landmark_start
+
+        fitted = dict(zip(sorted(log.team), landmark_start(log, subsample_times(log, step),
+                                                           np.zeros((len(log.team), 3)))[0]))
     with BagWriter(out, storage=storage) as bag:
         for k, r in sorted(log.robots.items()):
             rid = f"Robot{k}"
@@ -70,8 +94,11 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
                               encode_twist_stamped(t, f"{rid}/base_link", (v, 0.0, 0.0, 0.0, 0.0, w)))
             ms = r.measurements
             child = [subject_name.get(int(s), f"subject{int(s)}") for s in ms.subject]
-            pts = np.stack([ms.range * np.cos(ms.bearing), ms.range * np.sin(ms.bearing), np.zeros(len(ms.t))], -1)
-            _write_detections(bag, f"/{rid}/detections", f"{rid}/sensor", ms.t, child, pts)
+            if sensors == "range_bearing":
+                pts = np.stack([ms.range * np.cos(ms.bearing), ms.range * np.sin(ms.bearing), np.zeros(len(ms.t))], -1)
+                _write_detections(bag, f"/{rid}/detections", f"{rid}/sensor", ms.t, child, pts)
+            else:
+                ranges += _write_ranges(bag, rid, ms.t, child, ms.range)
             gt_topic = None
             if r.groundtruth is not None:
                 gt_topic = f"/{rid}/groundtruth"
@@ -79,14 +106,37 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
                 poses = _pose7(planar_se3(np.stack([g.x, g.y, g.theta], axis=-1))).tolist()
                 for t, p in zip(g.t.tolist(), poses):
                     bag.write_raw(gt_topic, POSE, t, encode_pose_stamped(t, "map", p))
-            robots.append(Robot(id=rid, odometry=f"/{rid}/cmd_vel", detections=f"/{rid}/detections",
-                                groundtruth=gt_topic, start="groundtruth" if gt_topic else "landmarks"))
+            start = ("groundtruth" if gt_topic else "landmarks") if sensors == "range_bearing" else (
+                "groundtruth" if gt_topic else fitted[k])
+            robots.append(Robot(id=rid, odometry=f"/{rid}/cmd_vel",
+                                detections=f"/{rid}/detections" if sensors == "range_bearing" else None,
+                                groundtruth=gt_topic, start=start))
+    ends = {e for rt in ranges for e in (rt.source, rt.target)}
+    tags = [Tag(robot=rid, id=f"{rid}_{part}", position=np.zeros(2), std=tag_std)
+            for rid in (r.id for r in robots) for part in ("cam", "marker") if f"{rid}_{part}" in ends]
     lm = log.landmarks
     topics = TopicMap(source=str(out / TOPICS_FILE), dimension=2, step=float(step), noise=Noise(),
                       landmarks=[Landmark(id=f"landmark{int(s)}", position=p, std=sd)
-                                 for s, p, sd in zip(lm.subject, lm.position, lm.std)], robots=robots)
+                                 for s, p, sd in zip(lm.subject, lm.position, lm.std)], robots=robots,
+                      tags=tags, ranges=ranges)
     (out / TOPICS_FILE).write_text(format_topics(topics), encoding="utf-8")
     return topics
+
+
+def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: np.ndarray) -> list[RangeTopic]:
+    """Robot ``rid``'s detections ``(t, child, r) (m,)`` as sensor_msgs/Range from its camera tag to the
+    child's marker tag (a landmark: the landmark), one topic per child (not of a robot absent from the
+    log, ``subjectK``); their ``[[range]]`` entries."""
+    child = np.asarray(child, dtype=object)
+    out = []
+    for c in sorted(set(child.tolist())):
+        if c.startswith("subject"):
+            continue
+        topic, sel = f"/{rid}/range/{c}", child == c
+        for s, z in zip(t[sel].tolist(), r[sel].tolist()):
+            bag.write_raw(topic, RANGE, s, encode_range(s, f"{rid}/sensor", z))
+        out.append(RangeTopic(topic=topic, source=f"{rid}_cam", target=c if c.startswith("landmark") else f"{c}_marker"))
+    return out
 
 
 def dataset_to_bag(ds: Dataset, out: str | os.PathLike, step: float = 1.0, t0: float = 0.0,
