@@ -17,7 +17,7 @@ import numpy as np
 
 from swarmcal.mrclam.config import (START_SIGMA_GROUNDTRUTH, START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN,
                                     PlanarConfig)
-from swarmcal.mrclam.problem import landmark_start, prepare
+from swarmcal.mrclam.problem import PlanarProblem, landmark_start, prepare
 from swarmcal.mrclam.reader import MrclamError, MrclamLog
 from swarmcal.mrclam.solve import PlanarResult, fit_and_solve, solve_mrclam
 from swarmcal.ros.topics import TopicMap, TopicsError
@@ -53,6 +53,14 @@ def solve_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig,
 
 
 def _solve_custom(log: MrclamLog, topics: TopicMap, config: PlanarConfig, progress, steps) -> PlanarResult:
+    # [noise] given: the paper's with its sigmas
+    return fit_and_solve(prepare_planar(log, topics, config), config, progress, steps, log.warnings,
+                         topics.noise.odometry)
+
+
+def prepare_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig) -> PlanarProblem:
+    """:func:`~swarmcal.mrclam.prepare` of a 2D bag's log with each robot's ``start`` of the topic map
+    (what :func:`solve_planar` solves; for other solvers on the same data)."""
     problem = prepare(log, config)
     fit = None
     for i, r in enumerate(topics.robots):
@@ -71,5 +79,4 @@ def _solve_custom(log: MrclamLog, topics: TopicMap, config: PlanarConfig, progre
         else:
             problem.start[i], problem.start_sigma[i] = r.start, START_SIGMA_GROUNDTRUTH
             problem.start_source[i] = "topics"
-    # [noise] given: the paper's with its sigmas
-    return fit_and_solve(problem, config, progress, steps, log.warnings, topics.noise.odometry)
+    return problem
