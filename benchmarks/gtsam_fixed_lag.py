@@ -73,6 +73,16 @@ def L(i: int, j: int) -> int:
     return gtsam.symbol("l", i * 1000 + j)
 
 
+def A(a: int) -> int:
+    """Key of tag ``a``'s lever arm ``t_BA`` (Point2)."""
+    return gtsam.symbol("a", a)
+
+
+def Bo(a: int) -> int:
+    """Key of tag ``a``'s range offset (a 1-vector), for the tags that estimate one."""
+    return gtsam.symbol("b", a)
+
+
 def observe(T_WB: gtsam.Pose2, T_BS: gtsam.Pose2, p_W: np.ndarray, z: np.ndarray, jacobians: bool):
     """Range-bearing residual ``(2,)`` of the world point ``p_W (2,)`` seen from the sensor
     ``T_WB T_BS``, against ``z = (range, bearing)``, and (with ``jacobians``) its derivatives
@@ -127,6 +137,75 @@ def robot_factor(keys: list[int], z: np.ndarray, noise) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(noise, keys, error)
 
 
+def antenna(T_WB: gtsam.Pose2, motion: np.ndarray, t_BA: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The antenna's world point ``(2,)`` at the range's time, ``T_WB (+) motion`` acting on ``t_BA (2,)``
+    (``motion (3,)`` the base's (dx, dy, dtheta) from the step time, swarmcal's ``range_motion``), and its
+    derivatives ``(2, 3)`` w.r.t. the right perturbation of ``T_WB`` and ``(2, 2)`` w.r.t. ``t_BA``."""
+    c, s = math.cos(T_WB.theta()), math.sin(T_WB.theta())
+    cm, sm = math.cos(motion[2]), math.sin(motion[2])
+    R, R_m = np.array([[c, -s], [s, c]]), np.array([[cm, -sm], [sm, cm]])
+    q = motion[:2] + R_m @ t_BA                                   # in B(step)
+    return (np.array([T_WB.x(), T_WB.y()]) + R @ q, R @ np.array([[1.0, 0.0, -q[1]], [0.0, 1.0, q[0]]]), R @ R_m)
+
+
+def range_factor(keys: list[int], z: float, motion: np.ndarray, noise) -> gtsam.CustomFactor:
+    """UWB range on ``(T_WB observer, t_BA observer, T_WB target, t_BA target[, b observer][, b target])``
+    (an offset key for each tag that estimates one): ``r = |a_o - a_g| + b_o + b_g - z`` with each
+    antenna moved to the range's time by its base's ``motion (2, 3)`` (:func:`antenna`), the exact form
+    of swarmcal's ``Range`` with its motion term."""
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        k = this.keys()
+        p_o, J_o, Ja_o = antenna(v.atPose2(k[0]), motion[0], v.atPoint2(k[1]))
+        p_g, J_g, Ja_g = antenna(v.atPose2(k[2]), motion[1], v.atPoint2(k[3]))
+        d = p_o - p_g
+        rho = max(math.hypot(d[0], d[1]), 1e-9)
+        b = [v.atVector(key)[0] for key in k[4:]]
+        if H is not None:
+            u = (d / rho)[None]
+            H[0], H[1], H[2], H[3] = u @ J_o, u @ Ja_o, -u @ J_g, -u @ Ja_g
+            for j in range(4, len(k)):
+                H[j] = np.ones((1, 1))
+        return np.array([rho + sum(b) - z])
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
+def landmark_range_factor(keys: list[int], z: float, motion: np.ndarray, noise) -> gtsam.CustomFactor:
+    """UWB range on ``(T_WB observer, t_BA observer, landmark[, b observer])``: ``r = |a_o - l| + b_o - z``."""
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H) -> np.ndarray:
+        k = this.keys()
+        p_o, J_o, Ja_o = antenna(v.atPose2(k[0]), motion, v.atPoint2(k[1]))
+        d = p_o - v.atPoint2(k[2])
+        rho = max(math.hypot(d[0], d[1]), 1e-9)
+        if H is not None:
+            u = (d / rho)[None]
+            H[0], H[1], H[2] = u @ J_o, u @ Ja_o, -u
+            if len(k) > 3:
+                H[3] = np.ones((1, 1))
+        return np.array([rho + (v.atVector(k[3])[0] if len(k) > 3 else 0.0) - z])
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
+def add_ranges(graph: gtsam.NonlinearFactorGraph, p: PlanarProblem, k: int, rows: range) -> None:
+    """Step ``k``'s UWB ranges (``p.ranges`` rows ``rows``), Huber on the Mahalanobis distance as swarmcal's."""
+    r, tags = p.ranges, p.tags
+    index = {(int(i), int(j)): a for a, (i, j) in enumerate(zip(tags.robot, tags.slots(len(p.robots))))}
+    for m in rows:
+        o, g = int(r.observer[m]), int(r.target[m])
+        ao = index[o, int(r.observer_tag[m])]
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
+                                               gtsam.noiseModel.Isotropic.Sigma(1, float(r.sigma[m, 0])))
+        z, motion = float(r.z[m, 0]), p.range_motion[m]
+        if g >= 0:
+            ag = index[g, int(r.target_tag[m])]
+            keys = [X(o, k), A(ao), X(g, k), A(ag)] + [Bo(a) for a in (ao, ag) if tags.offset_sigma[a] > 0]
+            graph.add(range_factor(keys, z, motion, noise))
+        else:
+            keys = [X(o, k), A(ao), L(o, int(r.landmark[m]))] + ([Bo(ao)] if tags.offset_sigma[ao] > 0 else [])
+            graph.add(landmark_range_factor(keys, z, motion[0], noise))
+
+
 def solve_fixed_lag(problem: PlanarProblem, noise: NoiseModel, lag: float, params: gtsam.ISAM2Params,
                     steps: int | None = None) -> dict:
     """Run the smoother over the first ``steps`` steps; returns ``filter`` and ``lagged`` poses
@@ -145,6 +224,10 @@ def solve_fixed_lag(problem: PlanarProblem, noise: NoiseModel, lag: float, param
                                                Dg(noise.range_bearing[i])) for i in range(N)]
     st, sr = CALIBRATION_NOISE
     static = [S(i) for i in range(N)] + [M(i) for i in range(N)] + [L(i, j) for i in range(N) for j in range(Lm)]
+    tags = p.tags if p.ranges is not None else None
+    if tags is not None:
+        static += [A(a) for a in range(len(tags.ids))] + [Bo(a) for a in np.flatnonzero(tags.offset_sigma > 0)]
+        range_bounds = np.searchsorted(p.ranges.t, np.arange(K + 1))
     smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
     filt, lagged = np.full((N, K, 3), np.nan), np.full((N, K, 3), np.nan)
     prev: list[gtsam.Pose2] = []
@@ -166,6 +249,12 @@ def solve_fixed_lag(problem: PlanarProblem, noise: NoiseModel, lag: float, param
                 x0 = gtsam.Pose2(*p.start[i])
                 values.insert(X(i, 0), x0)
                 graph.add(gtsam.PriorFactorPose2(X(i, 0), x0, Dg(np.repeat(p.start_sigma[i], [2, 1]))))
+            for a in range(0 if tags is None else len(tags.ids)):   # the tags' priors (swarmcal's TagCalibration)
+                values.insert(A(a), tags.position[a].copy())
+                graph.add(gtsam.PriorFactorPoint2(A(a), tags.position[a].copy(), Dg([tags.sigma[a]] * 2)))
+                if tags.offset_sigma[a] > 0:
+                    values.insert(Bo(a), np.zeros(1))
+                    graph.add(gtsam.PriorFactorVector(Bo(a), np.zeros(1), Dg([tags.offset_sigma[a]])))
         else:
             for i in range(N):
                 z = gtsam.Pose2(*p.odometry[i, k - 1])
@@ -179,6 +268,8 @@ def solve_fixed_lag(problem: PlanarProblem, noise: NoiseModel, lag: float, param
                 graph.add(robot_factor([X(o, k), S(o), X(tg, k), M(tg)], z, rb_noise[o]))
             else:
                 graph.add(landmark_factor([X(o, k), S(o), L(o, tg)], z, rb_noise[o]))
+        if tags is not None:
+            add_ranges(graph, p, k, range(range_bounds[k], range_bounds[k + 1]))
         factors += graph.size()
         while left < k and t[left] < t[k] - lag:     # leaves in this update: its last estimate
             lagged[:, left] = [[q.x(), q.y(), q.theta()] for q in (smoother.calculateEstimatePose2(X(i, left))
@@ -191,13 +282,19 @@ def solve_fixed_lag(problem: PlanarProblem, noise: NoiseModel, lag: float, param
         lagged[:, j] = [[q.x(), q.y(), q.theta()] for q in (smoother.calculateEstimatePose2(X(i, j)) for i in range(N))]
     T_BS = np.array([[q.x(), q.y(), q.theta()] for q in (smoother.calculateEstimatePose2(S(i)) for i in range(N))])
     t_BM = np.array([smoother.calculateEstimatePoint2(M(i)) for i in range(N)])
-    return {"filter": filt, "lagged": lagged, "T_BS": T_BS, "t_BM": t_BM, "factors": factors,
+    est = smoother.calculateEstimate()
+    tag = np.array([[*est.atPoint2(A(a)), est.atVector(Bo(a))[0] if tags.offset_sigma[a] > 0 else 0.0]
+                    for a in range(len(tags.ids))]) if tags is not None else np.zeros((0, 3))
+    return {"filter": filt, "lagged": lagged, "T_BS": T_BS, "t_BM": t_BM, "tags": tag, "factors": factors,
             "wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu}
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("dataset", nargs="?", default=str(DATA), help="an MRCLAM_DatasetN folder (default: dataset 6)")
+    p.add_argument("dataset", nargs="?", default=str(DATA), help="an MRCLAM_DatasetN folder (default: dataset 6), or "
+                                                                 "with --topics a 2D bag")
+    p.add_argument("--topics", type=Path, metavar="TOML", help="the input is a 2D ROS 2 bag with this topic map: its "
+                                                               "problem as `swarmcal solve BAG --topics` prepares it")
     p.add_argument("--lag", type=float, default=30.0, help="smoother lag, s (default %(default)s)")
     p.add_argument("--relinearize-threshold", type=float, default=0.1, help="iSAM2's (default %(default)s)")
     p.add_argument("--relinearize-skip", type=int, default=10, help="iSAM2's (default %(default)s)")
@@ -208,8 +305,16 @@ def main() -> None:
     a = p.parse_args()
     cpu = time.process_time()
     config = PlanarConfig(seed=a.seed)
-    log = read_mrclam(a.dataset, allow_missing_robots=True)
-    problem = prepare(log, config)
+    if a.topics:
+        from swarmcal.ros.bag import planar_log, read_bag
+        from swarmcal.ros.solve import planar_config, prepare_planar
+        from swarmcal.ros.topics import read_topics
+
+        topics = read_topics(a.topics)
+        config = planar_config(topics, config)
+        problem = prepare_planar(planar_log(read_bag(a.dataset, topics), topics), topics, config)
+    else:
+        problem = prepare(read_mrclam(a.dataset, allow_missing_robots=True), config)
     prepare_cpu = time.process_time() - cpu
     if a.noise_from:
         m = json.loads(a.noise_from.read_text())
@@ -232,6 +337,8 @@ def main() -> None:
         "T_WB_ate_m": round(planar_errors(res["filter"], gt)["T_WB_ate_m"], 5),
         "lagged_T_WB_ate_m": round(planar_errors(res["lagged"], gt)["T_WB_ate_m"], 5),
         "T_BS": np.round(res["T_BS"], 4).tolist(), "t_BM": np.round(res["t_BM"], 4).tolist(),
+        "ranges": 0 if problem.ranges is None else int(np.sum(problem.ranges.t < K)),
+        "tags": dict(zip(problem.tags.ids, np.round(res["tags"], 4).tolist())) if problem.tags is not None else {},
         "loadavg": [round(x, 2) for x in os.getloadavg()],
     }))
 
