@@ -165,6 +165,14 @@ def test_decode_ranges_reads_rosbags_messages(little):
     assert np.isnan(r[6:]).all() and np.isnan(t[6:]).all()
 
 
+@pytest.mark.parametrize("frame", ["", "uwb", "Robot1/sensor"])
+def test_encode_range_matches_rosbags_byte_for_byte(frame):
+    t, r = 1248272272.841, 3.25
+    assert cdr.encode_range(t, frame, r) == _raw(_range(t, r, frame=frame))
+    _, (lo, hi, back), ok = cdr.decode_ranges([cdr.encode_range(t, frame, r, min_range=0.1, max_range=9.5)])
+    assert ok.all() and (lo[0], hi[0], back[0]) == (np.float32(0.1), np.float32(9.5), r)
+
+
 def test_decode_ranges_is_vectorised():
     raws = [_raw(_range(1e9 + 0.01 * j, 1.0 + j % 7, frame="uwb")) for j in range(20_000)]
     start = time.perf_counter()
