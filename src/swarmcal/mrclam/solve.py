@@ -188,7 +188,8 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     smoothed poses nor covariances). With ``fit_odometry_heading`` the odometry's heading sigma is
     measured on the pilot too (:func:`odometry_heading_sigma`, on every landmark detection), at
     least :data:`FITTED_ODOMETRY_HEADING_FLOOR` and at most the paper's; the paper's where it
-    cannot be measured."""
+    cannot be measured. A log without landmark detections (UWB or range-only: nothing to fit on) gets
+    the paper's without a pilot."""
     paper = NoiseModel.paper(len(problem.robots), config.subsample)
     if config.range_sigma is not None:
         paper.range_bearing[:, 0] = config.range_sigma
@@ -204,6 +205,8 @@ def noise_model(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
         return NoiseModel(config.odometry_sigmas(), sigma, "given")
     if config.noise != "fitted":
         raise ValueError(f"unknown noise {config.noise!r}; expected 'paper' or 'fitted'")
+    if problem.detections.is_robot.all():
+        return paper
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
     pilot_steps = max(2, min(K, int(round(config.fit_seconds / config.subsample)) + 1))
     det = problem.detections

@@ -94,14 +94,15 @@ class PlanarTeam(TeamGraph):
         """Step ``k``'s UWB ranges, each with the motion of its two antennas from the step time to the
         range's (:class:`~swarmcal.sensors.range.Range`'s ``w``): the bases' motions moved to the world by
         the current headings (a target held in another process: the observer's), the lever arms at their
-        priors."""
+        current estimates (a tag held in another process: its prior)."""
         rows = slice(self._range_bounds[k], self._range_bounds[k + 1])
         obs = self.p.ranges.at(rows)
         if not len(obs):
             return
         motion = self.p.range_motion[rows]
         lever = np.zeros((self.N, self.A, 2))
-        lever[self.p.tags.robot, self.p.tags.slots(self.N)] = self.p.tags.position
+        held = self.tag_values(self.p.tags)[:, :2]
+        lever[self.p.tags.robot, self.p.tags.slots(self.N)] = np.where(np.isfinite(held), held, self.p.tags.position)
         heading = SE2.as_xytheta(self.graph.stores["T_WB"].values[self.wb[obs.observer, k]])[:, 2]
 
         def moved(end: int, robot: np.ndarray, tag: np.ndarray, theta: np.ndarray) -> np.ndarray:

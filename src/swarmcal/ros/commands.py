@@ -38,6 +38,9 @@ def add_convert_parser(sub) -> None:
     s.add_argument("--sensors", choices=["range_bearing", "range"], default="range_bearing",
                    help="mrclam: each detection as a range-bearing point (TFMessage; default) or its range alone "
                         "(sensor_msgs/Range between the camera's and the target's tags, docs/sensors.md)")
+    s.add_argument("--range-sigma", type=positive_float, metavar="M",
+                   help="--sensors range: the sigma written for every range topic, m (default: none, fitted from "
+                        "the ranges' second differences, which misses the camera's correlated errors: docs/sensors.md)")
     s.set_defaults(func=cmd_convert)
 
 
@@ -53,9 +56,11 @@ def cmd_convert(a: argparse.Namespace) -> int:
         log = read_mrclam(Path(a.source), allow_missing_robots=True)
         for w in log.warnings:
             print(f"swarmcal: note: {w}", file=sys.stderr)
-        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors)
+        if a.range_sigma is not None and a.sensors != "range":
+            raise TopicsError("--range-sigma: only with --sensors range")
+        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors, range_sigma=a.range_sigma)
     else:
-        if a.sensors != "range_bearing":
+        if a.sensors != "range_bearing" or a.range_sigma is not None:
             raise TopicsError(f"--sensors {a.sensors}: only for 'convert mrclam'; a dataset is written as it is")
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag

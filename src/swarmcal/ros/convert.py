@@ -70,9 +70,11 @@ def _pose7(T: np.ndarray) -> np.ndarray:
 
 
 def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, storage: str = "mcap",
-                  sensors: str = "range_bearing", tag_std: float = CAMERA_TAG_STD) -> TopicMap:
+                  sensors: str = "range_bearing", tag_std: float = CAMERA_TAG_STD,
+                  range_sigma: float | None = None) -> TopicMap:
     """Write ``log`` as the rosbag2 directory ``out`` (must not exist; ``storage`` "mcap" or "sqlite3")
-    with ``out/TOPICS.toml``; ``sensors`` one of :data:`SENSORS` (the module docstring)."""
+    with ``out/TOPICS.toml``; ``sensors`` one of :data:`SENSORS` (the module docstring); ``range_sigma``
+    (m) each ``[[range]]``'s sigma (None: none, fitted from the data)."""
     if sensors not in SENSORS:
         raise ValueError(f"sensors = {sensors!r}, expected one of {', '.join(SENSORS)}")
     out = Path(out)
@@ -98,7 +100,7 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
                 pts = np.stack([ms.range * np.cos(ms.bearing), ms.range * np.sin(ms.bearing), np.zeros(len(ms.t))], -1)
                 _write_detections(bag, f"/{rid}/detections", f"{rid}/sensor", ms.t, child, pts)
             else:
-                ranges += _write_ranges(bag, rid, ms.t, child, ms.range)
+                ranges += _write_ranges(bag, rid, ms.t, child, ms.range, range_sigma)
             gt_topic = None
             if r.groundtruth is not None:
                 gt_topic = f"/{rid}/groundtruth"
@@ -123,7 +125,8 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
     return topics
 
 
-def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: np.ndarray) -> list[RangeTopic]:
+def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: np.ndarray,
+                  sigma: float | None) -> list[RangeTopic]:
     """Robot ``rid``'s detections ``(t, child, r) (m,)`` as sensor_msgs/Range from its camera tag to the
     child's marker tag (a landmark: the landmark), one topic per child (not of a robot absent from the
     log, ``subjectK``); their ``[[range]]`` entries."""
@@ -135,7 +138,8 @@ def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: 
         topic, sel = f"/{rid}/range/{c}", child == c
         for s, z in zip(t[sel].tolist(), r[sel].tolist()):
             bag.write_raw(topic, RANGE, s, encode_range(s, f"{rid}/sensor", z))
-        out.append(RangeTopic(topic=topic, source=f"{rid}_cam", target=c if c.startswith("landmark") else f"{c}_marker"))
+        out.append(RangeTopic(topic=topic, source=f"{rid}_cam", target=c if c.startswith("landmark") else f"{c}_marker",
+                              sigma=sigma))
     return out
 
 
