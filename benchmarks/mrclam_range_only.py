@@ -1,10 +1,10 @@
 """MR.CLAM as range-only against range-bearing, dataset by dataset (docs/sensors.md, "MR.CLAM as range-only").
 
     python benchmarks/mrclam_range_only.py /work/shared/data/mrclam/MRCLAM_Dataset6 --duration 300 --work /tmp/ro
-    python benchmarks/mrclam_range_only.py DIR1 DIR2 ... --duration 300 --work /tmp/ro --reuse
+    python benchmarks/mrclam_range_only.py DIR1 DIR2 ... --duration 300 --range-sigma 0.25 --work /tmp/ro --reuse
 
 For each ``MRCLAM_DatasetN`` folder, in ``--work``: ``swarmcal convert mrclam DIR --out dsN_range --sensors
-range`` (the detections' ranges alone, between the camera's and the target's tags), then ``swarmcal solve
+range [--range-sigma M]`` (the detections' ranges alone, between the camera's and the target's tags), then ``swarmcal solve
 dsN_range --topics dsN_range/TOPICS.toml --duration S --out estN_range`` and the range-bearing ``swarmcal
 mrclam DIR --duration S --out estN_rb --no-plot``, each timed (wall); ``--reuse`` keeps an output that is
 already there. Prints per dataset the ranges used, the fitted range sigma, the ATEs (filter, fixed-lag,
@@ -55,6 +55,7 @@ def main() -> None:
     p.add_argument("datasets", nargs="+", type=Path)
     p.add_argument("--duration", type=float, help="only the first S seconds (default: the whole log)")
     p.add_argument("--work", type=Path, required=True, help="folder for the bags and estimates")
+    p.add_argument("--range-sigma", type=float, help="convert's --range-sigma, m (default: none, fitted)")
     p.add_argument("--reuse", action="store_true", help="keep the bags and estimates already in --work")
     a = p.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
@@ -63,7 +64,8 @@ def main() -> None:
     for ds in a.datasets:
         n = ds.name.removeprefix("MRCLAM_Dataset")
         bag, ro, rb = a.work / f"ds{n}_range", a.work / f"est{n}_range", a.work / f"est{n}_rb"
-        run(["convert", "mrclam", str(ds), "--out", str(bag), "--sensors", "range"], bag, a.reuse)
+        sigma = [] if a.range_sigma is None else ["--range-sigma", f"{a.range_sigma:g}"]
+        run(["convert", "mrclam", str(ds), "--out", str(bag), "--sensors", "range", *sigma], bag, a.reuse)
         t_ro = run(["solve", str(bag), "--topics", str(bag / "TOPICS.toml"), "--out", str(ro), "--quiet", *cut], ro,
                    a.reuse)
         t_rb = run(["mrclam", str(ds), "--out", str(rb), "--quiet", "--no-plot", *cut], rb, a.reuse)
