@@ -46,6 +46,7 @@ def test_every_command_takes_quiet_and_reads_well():
     (["robot", "{tmp}", "--id", "r000", "--out", "{tmp}/o"], "neither a swarmcal dataset"),
     (["swarm", "{ds}", "--out", "{tmp}/w", "--damping", "2"], "--damping"),
     (["swarm", "{ds}", "--out", "{tmp}/w", "--duration", "5"], "--duration"),
+    (["solve", "{ds}", "--out", "{tmp}/e", "--duration", "5"], "--duration"),
     (["robot", "{ds}", "--id", "r000", "--out", "{tmp}/o", "--duration", "5"], "--duration"),
     (["keys", "issue", "r1", "--dir", "{tmp}/no-keys"], "no-keys"),
     (["mrclam", "{tmp}/no-log", "--out", "{tmp}/m"], "no-log"),
