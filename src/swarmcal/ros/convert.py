@@ -17,7 +17,8 @@ the observer's camera centre ``RobotK_cam`` and the target's marker ``RobotJ_mar
 one topic ``/RobotK/range/<target>`` per (camera, target) pair, as TOPICS.toml's ``[[range]]`` asks.
 No detections topics, so a robot without ground truth starts at the pose fitted to its first
 landmark detections (:func:`~swarmcal.mrclam.problem.landmark_start`, written as an explicit
-``start``: the bearings' only use).
+``start``: the bearings' only use). ``range_sigma`` is written as every ``[[range]]``'s sigma (None:
+fitted from the data, which misses the camera's frame-to-frame correlated errors; docs/sensors.md).
 
 A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/odom``
 nav_msgs/Odometry (the odometry composed from the identity, frame ``<id>/odom``),
@@ -80,7 +81,7 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
     out = Path(out)
     subject_name = {s: f"Robot{s}" for s in log.robots}
     subject_name.update({int(s): f"landmark{int(s)}" for s in log.landmarks.subject})
-    robots, tags, ranges = [], [], []
+    robots, ranges = [], []
     fitted = None
     if sensors == "range" and any(r.groundtruth is None for r in log.robots.values()):
         from swarmcal.mrclam.problem import landmark_start
@@ -108,8 +109,7 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
                 poses = _pose7(planar_se3(np.stack([g.x, g.y, g.theta], axis=-1))).tolist()
                 for t, p in zip(g.t.tolist(), poses):
                     bag.write_raw(gt_topic, POSE, t, encode_pose_stamped(t, "map", p))
-            start = ("groundtruth" if gt_topic else "landmarks") if sensors == "range_bearing" else (
-                "groundtruth" if gt_topic else fitted[k])
+            start = "groundtruth" if gt_topic else "landmarks" if sensors == "range_bearing" else fitted[k]
             robots.append(Robot(id=rid, odometry=f"/{rid}/cmd_vel",
                                 detections=f"/{rid}/detections" if sensors == "range_bearing" else None,
                                 groundtruth=gt_topic, start=start))
