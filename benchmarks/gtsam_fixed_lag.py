@@ -1,4 +1,5 @@
-"""GTSAM's incremental fixed-lag smoother on the MR.CLAM problem that ``swarmcal mrclam`` solves.
+"""GTSAM's incremental fixed-lag smoother on the MR.CLAM problem that ``swarmcal mrclam`` (or ``swarmcal solve
+BAG --topics`` of a 2D bag) solves.
 
     python benchmarks/gtsam_fixed_lag.py /work/shared/data/mrclam/MRCLAM_Dataset6
     python benchmarks/gtsam_fixed_lag.py DIR --lag 30 --relinearize-threshold 0.1 --relinearize-skip 10
@@ -21,6 +22,15 @@ no soft calibration constraints):
 * landmark detections on ``(X(o, k), S(o), L(o, j))``, robot detections on ``(X(o, k), S(o),
   X(t, k), M(t))``, residual ``(range - z_r, wrap(bearing - z_b))``, Huber (k = 1.345) on the
   Mahalanobis distance, as swarmcal's.
+
+UWB / camera ranges (``problem.ranges``: a 2D bag's ``[[range]]`` topics, ``--topics``, or a log with
+``tags`` and ``ranges``), as swarmcal's ``Range`` / ``LandmarkRange``: per tag ``A(a)`` = ``t_BA``
+(``Point2``) and, where it estimates one, ``Bo(a)`` = its range offset (a 1-vector), with the tag's
+priors, kept in the window; each range on ``(X(o, k), A(ao), X(g, k), A(ag)[, Bo(ao)][, Bo(ag)])`` or
+``(X(o, k), A(ao), L(o, j)[, Bo(ao)])`` with each antenna moved exactly from the step time to the
+range's by its base's ``range_motion``, Huber as above, its sigma the problem's (given or fitted).
+
+    python benchmarks/gtsam_fixed_lag.py BAG --topics BAG/TOPICS.toml --steps 301 --noise-from EST/metrics.json
 
 New poses start at the previous step's estimate composed with the odometry (swarmcal's initial
 values). Outputs, scored by :func:`swarmcal.evaluation.planar_errors` against the ground truth:
