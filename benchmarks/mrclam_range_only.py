@@ -76,9 +76,10 @@ def main() -> None:
                "wall_rb_s": t_rb if t_rb is not None else mrb["stats"]["wall_time_s"],
                "rms_range_vs_rb_m": rms_between(ro, rb), "loadavg": round(os.getloadavg()[0], 1)}
         for name, m in (("range", mro), ("rb", mrb)):
+            scores = m["metrics"] if isinstance(m["metrics"], dict) else {}     # "unscored" without ground truth
             for out, key in (("filter", "T_WB_ate_m"), ("lagged", "lagged_T_WB_ate_m"),
                              ("smoothed", "smoothed_T_WB_ate_m")):
-                row[f"{name}_{out}_ate_m"] = m["metrics"].get(key)
+                row[f"{name}_{out}_ate_m"] = scores.get(key)
         rows.append(row)
         print(json.dumps(row), flush=True)
     f = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.3f}"   # noqa: E731
