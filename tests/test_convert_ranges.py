@@ -12,6 +12,7 @@ import pytest
 from test_mrclam_reader import _row, _write
 
 from swarmcal.cli import main
+from swarmcal.mrclam.config import START_SIGMA_LANDMARKS
 from swarmcal.sim import planar_uwb_log
 
 rosbags = pytest.importorskip("rosbags", reason="needs the ros extra (rosbags)")
@@ -99,10 +100,25 @@ def test_range_bearing_stays_the_default_and_range_only_starts_without_ground_tr
     assert not rb.tags and not rb.ranges
     assert all(r.detections == f"/{r.id}/detections" and r.start == "landmarks" for r in rb.robots)
     assert main(["convert", "mrclam", str(tmp_path / "dat"), "--out", str(tmp_path / "r"), "--sensors", "range"]) == 0
-    starts = np.array([r.start for r in read_topics(tmp_path / "r" / "TOPICS.toml").robots])
+    robots = read_topics(tmp_path / "r" / "TOPICS.toml").robots
+    assert all(r.start_std == pytest.approx(START_SIGMA_LANDMARKS) for r in robots)   # a fit's, not a survey's
+    starts = np.array([r.start for r in robots])
     truth = np.array([[k - 1.0, 0.0, 2.0 * k] for k in range(3)])          # planar_uwb_log's first poses
     assert np.abs(starts[:, :2] - truth[:, :2]).max() < 0.2                   # fitted to the landmarks
     assert np.abs(np.angle(np.exp(1j * (starts[:, 2] - truth[:, 2])))).max() < 0.1
+
+
+def test_start_std_is_only_for_a_pose_start_in_2d():
+    from swarmcal.ros.topics import TopicsError, format_topics, parse_topics
+
+    text = 'dimension = 2\nstep = 1.0\n[[robot]]\nid = "R"\nodometry = "/R/odom"\nstart = [0.0, 1.0, 0.5]\n'
+    topics = parse_topics(text + "start_std = [0.5, 30.0]\n")
+    assert topics.robots[0].start_std == pytest.approx((0.5, np.radians(30.0)))
+    assert parse_topics(format_topics(topics)).robots[0].start_std == pytest.approx(topics.robots[0].start_std)
+    assert parse_topics(text).robots[0].start_std is None
+    with pytest.raises(TopicsError, match=r"robot\[0\]\.start_std"):
+        parse_topics(text.replace("[0.0, 1.0, 0.5]", '"landmarks"') + "start_std = [0.5, 30.0]\n[[landmark]]\n"
+                     'id = "L"\nposition = [1.0, 2.0]\n')
 
 
 def test_convert_dataset_refuses_range_only(tmp_path, capsys):

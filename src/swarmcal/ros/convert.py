@@ -17,7 +17,8 @@ the observer's camera centre ``RobotK_cam`` and the target's marker ``RobotJ_mar
 one topic ``/RobotK/range/<target>`` per (camera, target) pair, as TOPICS.toml's ``[[range]]`` asks.
 No detections topics, so a robot without ground truth starts at the pose fitted to its first
 landmark detections (:func:`~swarmcal.mrclam.problem.landmark_start`, written as an explicit
-``start``: the bearings' only use). ``range_sigma`` is written as every ``[[range]]``'s sigma (None:
+``start`` with the prior std a range-bearing run gives that fit, ``START_SIGMA_LANDMARKS``: the
+bearings' only use). ``range_sigma`` is written as every ``[[range]]``'s sigma (None:
 fitted from the data, which misses the camera's frame-to-frame correlated errors; docs/sensors.md).
 
 A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/odom``
@@ -38,6 +39,7 @@ import numpy as np
 
 from swarmcal.io import Dataset
 from swarmcal.lie import SE3, SO3
+from swarmcal.mrclam.config import START_SIGMA_LANDMARKS
 from swarmcal.mrclam.reader import MrclamLog, subsample_times
 from swarmcal.ros.cdr import encode_odometry, encode_pose_stamped, encode_range, encode_tf, encode_twist_stamped
 from swarmcal.ros.topics import (ODOMETRY, POSE, RANGE, TF, TWIST, Landmark, Noise, RangeTopic, Robot, Tag, TopicMap,
@@ -112,7 +114,8 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
             start = "groundtruth" if gt_topic else "landmarks" if sensors == "range_bearing" else fitted[k]
             robots.append(Robot(id=rid, odometry=f"/{rid}/cmd_vel",
                                 detections=f"/{rid}/detections" if sensors == "range_bearing" else None,
-                                groundtruth=gt_topic, start=start))
+                                groundtruth=gt_topic, start=start,
+                                start_std=None if isinstance(start, str) else START_SIGMA_LANDMARKS))
     ends = {e for rt in ranges for e in (rt.source, rt.target)}
     tags = [Tag(robot=rid, id=f"{rid}_{part}", position=np.zeros(2), std=tag_std)
             for rid in (r.id for r in robots) for part in ("cam", "marker") if f"{rid}_{part}" in ends]

@@ -4,7 +4,7 @@
 2D: ``step`` is the model's ``subsample``; ``[noise]`` replaces the fitted noise by the given
 sigmas (unset ones: the paper's); ``start`` per robot: "groundtruth" (the first step's ground
 truth, sigma 0.01 m / 1 deg), "landmarks" (fitted to the first landmark detections, as
-``swarmcal mrclam --start-prior landmarks``) or an explicit pose (sigma 0.01 m / 1 deg).
+``swarmcal mrclam --start-prior landmarks``) or an explicit pose (sigma ``start_std``, default 0.01 m / 1 deg).
 """
 
 from __future__ import annotations
@@ -77,6 +77,6 @@ def prepare_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig) -> Pl
                 problem.start_sigma[i] = (START_SIGMA_LANDMARKS if config.landmarks == "anchors"
                                           else START_SIGMA_LANDMARKS_UNKNOWN)
         else:
-            problem.start[i], problem.start_sigma[i] = r.start, START_SIGMA_GROUNDTRUTH
+            problem.start[i], problem.start_sigma[i] = r.start, r.start_std or START_SIGMA_GROUNDTRUTH
             problem.start_source[i] = "topics"
     return problem

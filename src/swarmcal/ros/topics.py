@@ -18,6 +18,7 @@ The schema (``docs/ros2.md`` documents it for users and other tools)::
     detections = "/Robot1/detections"    # optional tf2_msgs/TFMessage
     groundtruth = "/Robot1/groundtruth"  # optional geometry_msgs/PoseStamped
     start = "groundtruth"                # | "landmarks" | [x, y, theta] | [x, y, z, qx, qy, qz, qw]
+    start_std = [1.0, 90.0]              # optional, 2D with a pose start: its prior std [m, deg]; default 0.01 m, 1 deg
     [[robot.tag]]            # optional point sensors on the robot (a UWB antenna)
     id = "Robot1_uwb"        # unique among tags, landmarks and robots
     position = [0.0, 0.0]    # prior t_BA in the base frame, m
@@ -91,13 +92,15 @@ class Landmark:
 
 @dataclass(frozen=True)
 class Robot:
-    """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,)."""
+    """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,);
+    ``start_std`` (m, rad) the prior std of a 2D pose start (None: the default, 0.01 m and 1 deg)."""
 
     id: str
     odometry: str
     detections: str | None
     groundtruth: str | None
     start: str | np.ndarray
+    start_std: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -231,7 +234,7 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
     robots, tags, tag_keys = [], [], []
     for j, r in enumerate(_tables(source, doc, "robot")):
         where = f"robot[{j}]"
-        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "tag"})
+        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "start_std", "tag"})
         _required(source, where, r, ("id", "odometry"))
         rid = _string(source, f"{where}.id", r["id"])
         if not ROBOT_ID.fullmatch(rid):
@@ -251,8 +254,14 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
                 q = start[3:]
                 if abs(np.linalg.norm(q) - 1.0) > 1e-3:
                     raise _fail(source, f"{where}.start", f"quaternion has norm {np.linalg.norm(q)!r}, expected 1")
+        start_std = None
+        if "start_std" in r:
+            if dim != 2 or isinstance(start, str):
+                raise _fail(source, f"{where}.start_std", "only for a pose start in 2D")
+            m, deg = _vector(source, f"{where}.start_std", r["start_std"], (2,), positive=True)
+            start_std = (float(m), math.radians(deg))
         robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics.get("detections"),
-                            groundtruth=topics.get("groundtruth"), start=start))
+                            groundtruth=topics.get("groundtruth"), start=start, start_std=start_std))
         for k, tg in enumerate(_tables(source, r, "tag", f"{where}.tag")):
             at = f"{where}.tag[{k}]"
             _unknown(source, f"{at}.", tg, {"id", "position", "std", "offset_std"})
@@ -377,6 +386,8 @@ def format_topics(topics: TopicMap) -> str:
         lines += ["", "[[robot]]", f"id = {_toml_value(r.id)}"]
         lines += [f"{role} = {_toml_value(getattr(r, role))}" for role in ROBOT_ROLES if getattr(r, role) is not None]
         lines.append(f"start = {_toml_value(r.start)}")
+        if r.start_std is not None:
+            lines.append(f"start_std = {_toml_value([r.start_std[0], math.degrees(r.start_std[1])])}")
         for tag in (t for t in topics.tags if t.robot == r.id):
             lines += ["", "[[robot.tag]]", f"id = {_toml_value(tag.id)}", f"position = {_toml_value(tag.position)}",
                       f"std = {_toml_value(tag.std)}"]
