@@ -3,13 +3,14 @@
     python benchmarks/mrclam_range_only.py /work/shared/data/mrclam/MRCLAM_Dataset6 --duration 300 --work /tmp/ro
     python benchmarks/mrclam_range_only.py DIR1 DIR2 ... --duration 300 --range-sigma 0.25 --work /tmp/ro --reuse
 
-For each ``MRCLAM_DatasetN`` folder, in ``--work``: ``swarmcal convert mrclam DIR --out dsN_range --sensors
-range [--range-sigma M]`` (the detections' ranges alone, between the camera's and the target's tags), then ``swarmcal solve
-dsN_range --topics dsN_range/TOPICS.toml --duration S --out estN_range`` and the range-bearing ``swarmcal
-mrclam DIR --duration S --out estN_rb --no-plot``, each timed (wall); ``--reuse`` keeps an output that is
-already there. Prints per dataset the ranges used, the fitted range sigma, the ATEs (filter, fixed-lag,
-smoothed) of both where the folder has ground truth, and the RMS distance between the two smoothed
-trajectories (robots' positions at the same step times), a markdown table last.
+For each ``MRCLAM_DatasetN`` folder, in ``--work``: ``swarmcal convert mrclam DIR --out dsN_range
+--sensors range [--range-sigma M]`` (the detections' ranges alone, between the camera's and the target's
+tags), then ``swarmcal solve dsN_range --topics dsN_range/TOPICS.toml --duration S --out estN_range``
+and the range-bearing ``swarmcal mrclam DIR --duration S --out estN_rb --no-plot``, each timed (wall);
+``--reuse`` keeps an output that is already there. Prints per dataset the ranges used, their median
+sigma (given or fitted), the ATEs (filter, fixed-lag, smoothed) of both where the folder has ground
+truth, and the RMS distance between the two smoothed trajectories (robots' positions at the same step
+times), a markdown table last.
 """
 
 from __future__ import annotations

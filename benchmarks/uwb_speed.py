@@ -75,7 +75,8 @@ def main() -> None:
         r["loadavg"] = [round(x, 2) for x in os.getloadavg()]
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}))
     print(f"\n{a.robots} robots, {a.duration:g} s, {len(log.ranges.t)} ranges\n")
-    print("| solver | wall s | CPU s | wall / log | ATE filter m | fixed-lag m | smoothed m | lever err m | offset err m |")
+    print("| solver | wall s | CPU s | wall / log | ATE filter m | fixed-lag m | smoothed m | lever err m | "
+          "offset err m |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         sm = "-" if r["smoothed_ate_m"] is None else f"{r['smoothed_ate_m']:.4f}"

@@ -54,7 +54,8 @@ def _mrclam_folder(path: Path, seed: int = 0) -> int:
         _write(path, f"Robot{k}_Measurement.dat", rows)
         _write(path, f"Robot{k}_Odometry.dat", [_row(f"{T0 + t:.3f}", f"{v:.5f}", f"{w:.5f}")
                                                 for t, v, w in zip(od.t, od.v, od.w)])
-        _write(path, f"Robot{k}_Groundtruth.dat", [_row(f"{T0 + t:.3f}", f"{x:.5f}", f"{y:.5f}", f"{np.angle(np.exp(1j * a)):.5f}")
+        _write(path, f"Robot{k}_Groundtruth.dat", [_row(f"{T0 + t:.3f}", f"{x:.5f}", f"{y:.5f}",
+                                                        f"{np.angle(np.exp(1j * a)):.5f}")
                                                    for t, x, y, a in zip(g.t, g.x, g.y, g.theta)])
     return count
 

@@ -61,7 +61,8 @@ def cmd_convert(a: argparse.Namespace) -> int:
         topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors, range_sigma=a.range_sigma)
     else:
         if a.sensors != "range_bearing" or a.range_sigma is not None:
-            raise TopicsError("--sensors range, --range-sigma: only for 'convert mrclam'; a dataset is written as it is")
+            raise TopicsError("--sensors range, --range-sigma: only for 'convert mrclam'; a dataset is written as "
+                              "it is")
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag
 
