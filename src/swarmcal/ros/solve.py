@@ -4,7 +4,7 @@
 2D: ``step`` is the model's ``subsample``; ``[noise]`` replaces the fitted noise by the given
 sigmas (unset ones: the paper's); ``start`` per robot: "groundtruth" (the first step's ground
 truth, sigma 0.01 m / 1 deg), "landmarks" (fitted to the first landmark detections, as
-``swarmcal mrclam --start-prior landmarks``) or an explicit pose (sigma 0.01 m / 1 deg).
+``swarmcal mrclam --start-prior landmarks``) or an explicit pose (sigma ``start_std``, default 0.01 m / 1 deg).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from swarmcal.mrclam.config import (START_SIGMA_GROUNDTRUTH, START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN,
                                     PlanarConfig)
-from swarmcal.mrclam.problem import landmark_start, prepare
+from swarmcal.mrclam.problem import PlanarProblem, landmark_start, prepare
 from swarmcal.mrclam.reader import MrclamError, MrclamLog
 from swarmcal.mrclam.solve import PlanarResult, fit_and_solve, solve_mrclam
 from swarmcal.ros.topics import TopicMap, TopicsError
@@ -53,6 +53,14 @@ def solve_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig,
 
 
 def _solve_custom(log: MrclamLog, topics: TopicMap, config: PlanarConfig, progress, steps) -> PlanarResult:
+    # [noise] given: the paper's with its sigmas
+    return fit_and_solve(prepare_planar(log, topics, config), config, progress, steps, log.warnings,
+                         topics.noise.odometry)
+
+
+def prepare_planar(log: MrclamLog, topics: TopicMap, config: PlanarConfig) -> PlanarProblem:
+    """:func:`~swarmcal.mrclam.prepare` of a 2D bag's log with each robot's ``start`` of the topic map
+    (what :func:`solve_planar` solves; for other solvers on the same data)."""
     problem = prepare(log, config)
     fit = None
     for i, r in enumerate(topics.robots):
@@ -69,7 +77,6 @@ def _solve_custom(log: MrclamLog, topics: TopicMap, config: PlanarConfig, progre
                 problem.start_sigma[i] = (START_SIGMA_LANDMARKS if config.landmarks == "anchors"
                                           else START_SIGMA_LANDMARKS_UNKNOWN)
         else:
-            problem.start[i], problem.start_sigma[i] = r.start, START_SIGMA_GROUNDTRUTH
+            problem.start[i], problem.start_sigma[i] = r.start, r.start_std or START_SIGMA_GROUNDTRUTH
             problem.start_source[i] = "topics"
-    # [noise] given: the paper's with its sigmas
-    return fit_and_solve(problem, config, progress, steps, log.warnings, topics.noise.odometry)
+    return problem
