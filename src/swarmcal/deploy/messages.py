@@ -10,7 +10,8 @@ Layout, little-endian, no padding::
 
     header (30 + len(sender) + len(receiver) bytes)
       4s   magic b"SWCL"
-      u1   schema version (= 3; 2 had float64 records only and an f8x3 position, 1 no SE(2) / R^2)
+      u1   schema version (= 4; 3 had no R^4 and range-bearing's edge ids only, 2 float64 records only and
+           an f8x3 position, 1 no SE(2) / R^2)
       u1   kind: 1 = factor-to-variable batch, 2 = variable-to-factor batch
       u1   n, then n bytes: sender robot id (UTF-8, [A-Za-z0-9_.-]+, 1 <= n <= 64)
       u1   m, then m bytes: receiver robot id (same rules)
@@ -19,14 +20,16 @@ Layout, little-endian, no padding::
       u1   encoding: bits 0-3 the record encoding (0 = F8, 1 = F4 below), bit 7 set: the body
            is one zlib stream (at most MAX_BODY_BYTES once inflated); other bits 0
     body
-      u1   S, the number of sections (0..2)
+      u1   S, the number of sections (0..5)
       S sections (5 bytes + records), variable kinds strictly increasing
         u1   variable kind: 1 = SE(3) pose (tangent d = 6), 2 = R^3 point (d = 3),
-                           3 = SE(2) pose (d = 3), 4 = R^2 point (d = 2)
+                           3 = SE(2) pose (d = 3), 4 = R^2 point (d = 2), 5 = R^4 point (d = 4:
+                           a 3D tag's world point and range offset)
         u4   K, then K fixed-size records:
-               u8              edge id (opaque, chosen by the graph builder)
+               u8              edge id (chosen by the graph builder: :func:`swarmcal.team.edge_id`, its
+                               crossing (channel), step, robots and tags)
                p floats        linearisation point: top 3x4 [R | t] of T row-major (p = 12) | the
-                               point (3) | top 2x3 [R | t] of the SE(2) T row-major (6) | the point (2)
+                               point (3) | top 2x3 [R | t] of the SE(2) T row-major (6) | the point (2 | 4)
                d floats        eta
                d(d+1)/2 floats F8: upper triangle of Lambda, row-major (np.triu_indices(d));
                                F4: lower triangle of a Cholesky factor C of Lambda = C C^T,
@@ -47,8 +50,8 @@ Layout, little-endian, no padding::
               u4 count, records: u8 edge id, d*K floats (f8 in F8, f4 in F4)
       sums:   f8 x K (nothing for an abort)
 
-An F8 record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 104 for R^3, 128 for SE(2) and 64 for
-R^2; an F4 record 164, 56, 68 and 36. Sections let one batch carry pose and point edges together,
+An F8 record is 8 + 96 + 48 + 168 = 320 bytes for SE(3), 104 for R^3, 128 for SE(2), 64 for R^2
+and 152 for R^4; an F4 record 164, 56, 68, 36 and 80. Sections let one batch carry pose and point edges together,
 while every record in a section has the same size.
 
 Why this format: fixed-size records decode as one ``np.frombuffer`` with a structured dtype (no
@@ -82,7 +85,7 @@ from enum import IntEnum
 import numpy as np
 
 MAGIC = b"SWCL"
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 MAX_ID_BYTES = 64
 #: Largest inflated body of a compressed batch (a bigger one is refused, not inflated).
 MAX_BODY_BYTES = 1 << 24
@@ -130,6 +133,7 @@ class VarKind(IntEnum):
     R3 = 2
     SE2 = 3
     R2 = 4
+    R4 = 5
 
 
 class Encoding(IntEnum):
@@ -140,9 +144,9 @@ class Encoding(IntEnum):
     F4 = 1
 
 
-TANGENT_DIM = {VarKind.SE3: 6, VarKind.R3: 3, VarKind.SE2: 3, VarKind.R2: 2}
-_POINT_SHAPE = {VarKind.SE3: (4, 4), VarKind.R3: (3,), VarKind.SE2: (3, 3), VarKind.R2: (2,)}
-_POINT_WIRE = {VarKind.SE3: 12, VarKind.R3: 3, VarKind.SE2: 6, VarKind.R2: 2}
+TANGENT_DIM = {VarKind.SE3: 6, VarKind.R3: 3, VarKind.SE2: 3, VarKind.R2: 2, VarKind.R4: 4}
+_POINT_SHAPE = {VarKind.SE3: (4, 4), VarKind.R3: (3,), VarKind.SE2: (3, 3), VarKind.R2: (2,), VarKind.R4: (4,)}
+_POINT_WIRE = {VarKind.SE3: 12, VarKind.R3: 3, VarKind.SE2: 6, VarKind.R2: 2, VarKind.R4: 4}
 #: The poses' matrix size (the wire carries their top rows; the last is 0 ... 0 1).
 _POSE_SIZE = {VarKind.SE3: 4, VarKind.SE2: 3}
 _TRIU = {k: np.triu_indices(d) for k, d in TANGENT_DIM.items()}
@@ -156,12 +160,21 @@ RECORD_DTYPE = {
                        ("lam", f, (d * (d + 1) // 2,))]) for k, d in TANGENT_DIM.items()}
     for enc, f in _FLOAT.items()
 }
-#: Bytes per record: F8 320 for SE(3), 104 for R^3, 128 for SE(2), 64 for R^2; F4 164, 56, 68, 36.
+#: Bytes per record: F8 320 for SE(3), 104 for R^3, 128 for SE(2), 64 for R^2, 152 for R^4; F4 164, 56, 68, 36, 80.
 RECORD_SIZE = {enc: {k: dt.itemsize for k, dt in dts.items()} for enc, dts in RECORD_DTYPE.items()}
 
 _FIXED = struct.Struct("<4sBB")  # magic, version, kind
 _STAMP = struct.Struct("<Q3fB")  # iteration, position, encoding
 _SECTION = struct.Struct("<BI")  # variable kind, K
+
+
+def var_kind(group) -> VarKind:
+    """The variable kind of a store's group (a pose group, or R^n with n in 2..4); ValueError otherwise."""
+    shape = tuple(group.param_shape)
+    for vk, point in _POINT_SHAPE.items():
+        if point == shape:
+            return vk
+    raise ValueError(f"no wire variable kind for {group!r}")
 
 
 class InvalidMessage(ValueError):

@@ -2,18 +2,20 @@
 
 A :class:`RobotNode` holds one robot's sub-graph of the team (a :class:`~swarmcal.team.TeamGraph`
 with only that robot local, in SE(3) for a swarmcal dataset, in SE(2) for MR.CLAM, with the same
-sliding window, joint marginal and outputs as in-process). The only inter-robot edges are
-range-bearing factors from an observer's ``T_WS(t)`` to a target's ``t_WM(t)``:
+sliding window, joint marginal and outputs as in-process). The only inter-robot edges are the team's
+*crossings* (:attr:`~swarmcal.team.TeamGraph.crossings`: a factor slot whose variable is another
+robot's, e.g. range-bearing's on a target's ``t_WM(t)``, range's on its tag's ``t_WA(t)``, relative
+pose's on its ``T_WB(t)``), every one handled the same way (:class:`Boundary`):
 
-* the observer mirrors the target's ``t_WM(t)`` as a *remote* variable; it sends the
+* the observer mirrors the target's variable as a *remote* variable; it sends the
   factor-to-variable message of its factor and receives the target's
   variable-to-factor message (with the linearisation point, which it adopts);
-* the target holds the observer's factor as a *remote* factor on its ``t_WM(t)``; it
-  receives the factor-to-variable message (re-expressed at its own linearisation
-  point) and sends back its variable-to-factor message.
+* the target holds the observer's factor as a *remote* factor on its variable (the crossing's
+  ``remote`` batch); it receives the factor-to-variable message (re-expressed at its own
+  linearisation point) and sends back its variable-to-factor message.
 
-Edges are named by :func:`~swarmcal.team.edge_id` ``(step, observer, target)``, kept with each
-factor as its tag, so a window's compaction never confuses them. A message for a step that has
+Edges are named by :func:`~swarmcal.team.edge_id` ``(crossing, step, observer, target, tags)``, kept
+with each factor as its tag, so a window's compaction never confuses them. A message for a step that has
 left the window is dropped and counted (``late_records``), one for a step not reached yet too
 (``early_records``).
 
@@ -38,13 +40,13 @@ import numpy as np
 from swarmcal.deploy import state as state_file
 from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase, PhaseLanes
 from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, PamBatch, RawBatch, VarKind,
-                                      batch_body,
-                                      cholesky, cholesky_solve, encode_batch, header_prefix, header_rest, pack_records,
-                                      parse_batch, unpack_records)
+                                      batch_body, cholesky, cholesky_solve, encode_batch, header_prefix, header_rest,
+                                      pack_records, parse_batch, unpack_records, var_kind)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
-from swarmcal.team import CommunicationModel, Recorder, Run, SolverConfig, Team, TeamGraph, split_edge_id
+from swarmcal.team import CommunicationModel, Recorder, Run, SolverConfig, Team, TeamGraph, edge_fields, split_edge_id
+from swarmcal.team.graph import EDGE_LIMITS
 from swarmcal.team.solve import FINAL_BLOCK, BlockTest
 from swarmcal.marginals import team_covariance
 
@@ -107,20 +109,49 @@ class WireConfig:
                              f"{self.threshold!r}, {self.refresh!r}")
 
 
+@dataclass(frozen=True)
+class Boundary:
+    """One direction of the messages on one kind of boundary edge: ``kind`` F2V, the factor messages of the
+    observer's crossing slot ``slot`` of ``batch`` to the targets' variables, or V2F, the variable messages
+    of the target's remote batch ``batch`` (slot 0) to the observers' factors; ``store`` their variables'
+    store, ``vk`` its kind on the wire, ``peer`` the edge id field naming the robot at the other end."""
+
+    kind: MessageKind
+    batch: str
+    slot: int
+    store: str
+    vk: VarKind
+
+    @property
+    def peer(self) -> str:
+        return "target" if self.kind == MessageKind.F2V else "observer"
+
+    @staticmethod
+    def of(team: TeamGraph) -> list["Boundary"]:
+        """A team's boundaries: F2V per crossing (in channel order), then V2F per remote batch."""
+        kinds = {c.store: var_kind(team.graph.stores[c.store].group) for c in team.crossings}
+        out = [Boundary(MessageKind.F2V, c.batch, c.slot, c.store, kinds[c.store]) for c in team.crossings]
+        remotes = dict.fromkeys((c.remote, c.store) for c in team.crossings)
+        return out + [Boundary(MessageKind.V2F, remote, 0, store, kinds[store]) for remote, store in remotes]
+
+
 class Sent:
-    """The last message sent on each edge of one direction, by edge id: ``ids (k,)`` sorted, the
-    message's mean ``mean (k, d)`` (R^d points), its information ``lam (k, d, d)``, the iteration ``at (k,)``."""
+    """The last message sent on each edge of one :class:`Boundary`, by edge id: ``ids (k,)`` sorted, the
+    message's mean ``mean (k, d)`` (in the tangent at its point, plus the point for R^n: the mean itself; a
+    pose's mean move is measured in the tangent at the point it was sent with), its information
+    ``lam (k, d, d)``, the iteration ``at (k,)``."""
 
     _ARRAYS = (("ids", np.uint64), ("mean", np.float64), ("lam", np.float64), ("at", np.int64))
 
-    def __init__(self, d: int) -> None:
-        self.d = d
+    def __init__(self, group) -> None:
+        self.group, self.d = group, group.tangent_dim
+        self.shape = tuple(group.param_shape)
         self.ids, self.at = np.empty(0, np.uint64), np.empty(0, np.int64)
-        self.mean, self.lam = np.empty((0, d)), np.empty((0, d, d))
+        self.mean, self.lam = np.empty((0, *self.shape)), np.empty((0, self.d, self.d))
 
     def select(self, ids: np.ndarray, x: np.ndarray, eta: np.ndarray, lam: np.ndarray, iteration: int,
                wire: WireConfig) -> tuple[np.ndarray, np.ndarray | None]:
-        """Which of the messages ``(eta (k, d), lam (k, d, d))`` at points ``x (k, d)`` on edges ``ids (k,)``
+        """Which of the messages ``(eta (k, d), lam (k, d, d))`` at points ``x (k, *shape)`` on edges ``ids (k,)``
         go out now, and remember them as sent. A message goes
         if it was never sent, was sent ``wire.refresh`` iterations ago or more, or moved by more than
         ``wire.threshold``: its mean by that many of its own standard deviations
@@ -130,7 +161,7 @@ class Sent:
         if wire.threshold <= 0:
             return np.ones(len(ids), dtype=bool), None
         c = cholesky(lam)
-        mean = x + cholesky_solve(c, eta)
+        mean = self.group.plus(x, cholesky_solve(c, eta))
         if len(self.ids):
             at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
             found = self.ids[at] == ids
@@ -138,7 +169,7 @@ class Sent:
         else:
             found = np.zeros(len(ids), dtype=bool)
             old_mean, old_lam, old_at = mean, lam, np.zeros(len(ids), np.int64)
-        dm = mean - old_mean
+        dm = self.group.minus(mean, old_mean)
         moved = np.sqrt(np.square(np.einsum("kji,kj->ki", c, dm)).sum(axis=1))   # |C^T dm|, C C^T ~ Lambda
         flat = (len(ids), self.d * self.d)
         informed = np.linalg.norm((lam - old_lam).reshape(flat), axis=1) / (
@@ -147,7 +178,7 @@ class Sent:
         kept = go | found
         order = np.argsort(ids[kept])
         self.ids = ids[kept][order]
-        self.mean = np.where(go[:, None], mean, old_mean)[kept][order]
+        self.mean = np.where(go.reshape((-1,) + (1,) * len(self.shape)), mean, old_mean)[kept][order]
         self.lam = np.where(go[:, None, None], lam, old_lam)[kept][order]
         self.at = np.where(go, iteration, old_at)[kept][order]
         return go, c
@@ -160,7 +191,7 @@ class Sent:
         """Check :meth:`state`'s output (``bad(why)`` makes the error to raise); the assignments to make."""
         got = {name: arrays.get(f"{prefix}/{name}") for name, _ in self._ARRAYS}
         k = len(got["ids"]) if got["ids"] is not None else -1
-        shapes = {"ids": (k,), "mean": (k, self.d), "lam": (k, self.d, self.d), "at": (k,)}
+        shapes = {"ids": (k,), "mean": (k, *self.shape), "lam": (k, self.d, self.d), "at": (k,)}
         for name, dtype in self._ARRAYS:
             a = got[name]
             if a is None or a.dtype != dtype or a.shape != shapes[name] or \
@@ -211,7 +242,13 @@ class RobotNode:
             self.steps = source.steps
         self.graph = self.team.graph
         self.roster = frozenset(self.robots).intersection(self.robots if roster is None else roster)
-        self.var_kind = VarKind.R3 if self.team.d == 3 else VarKind.R2
+        #: what crosses the network (:class:`Boundary`), each with its :class:`Sent` table
+        self.boundary = Boundary.of(self.team)
+        self._crossed = {(c.batch, c.slot) for c in self.team.crossings}
+        #: per channel of an edge id, the variable kind of its crossing (0: no crossing of this team)
+        self._channel_kind = np.zeros(EDGE_LIMITS["channel"], dtype=np.int64)
+        self._channel_kind[: len(self.team.crossings)] = [
+            var_kind(self.graph.stores[c.store].group) for c in self.team.crossings]
         self._pending: list[RawBatch] = []
         self.stats = NodeStats()
         seed = config.seed * 1000 + self.i
@@ -234,8 +271,8 @@ class RobotNode:
         self.blocked: set[str] = set()
         self.last_move = float("inf")
         self.wire = wire or WireConfig()
-        #: the last message sent per edge, per direction of :attr:`_DIRECTIONS`
-        self.sent = [Sent(self.team.d), Sent(self.team.d)]
+        #: the last message sent per edge, per :attr:`boundary`
+        self.sent = [Sent(self.graph.stores[b.store].group) for b in self.boundary]
         self._out: tuple[int, list] | None = None   # this iteration's chosen records (iteration, bodies)
         self._tag_index: dict[str, tuple] = {}
         self._fingerprint: str | None = None
@@ -298,10 +335,12 @@ class RobotNode:
             return False
         return iterations >= max(c.max_iters_per_step, c.iters_per_step) or self.last_move < c.converge_tol
 
-    @staticmethod
-    def _mask(batch, slot: int, direction: str):
-        if batch.name == "range_bearing" and slot == 1 and direction == "v2f":
-            return np.zeros(batch.n, dtype=bool)
+    def _mask(self, batch, slot: int, direction: str):
+        """The engine's delivery mask: no variable-to-factor message from a mirror to a crossing's factor
+        (it comes from the network, :meth:`_apply_v2f`)."""
+        if direction == "v2f" and (batch.name, slot) in self._crossed:
+            e = batch.edges[slot]
+            return ~e.store.remote[e.var[: batch.n]]
         return None
 
     def position(self) -> np.ndarray:
@@ -311,21 +350,23 @@ class RobotNode:
             out[: self.team.d] = self.team.group.translation(self.team.T_WB(self.steps_added - 1)[0])
         return out
 
-    #: what crosses the network, per direction: (kind, batch, slot of the mirrored / observed marker)
-    _DIRECTIONS = ((MessageKind.F2V, "range_bearing", 1), (MessageKind.V2F, "observed_by", 0))
-
-    def _messages(self, kind: MessageKind, name: str, slot: int):
-        """The boundary messages of one direction now: ``(edge ids (k,), peer (k,), point (k, d),
-        eta (k, d), lam (k, d, d))`` (views of the graph's arrays)."""
-        b = self.graph.batches[name]
-        e, ids = b.edges[slot], b.tag[: b.n]
-        _, obs, tgt = split_edge_id(ids)
-        if kind == MessageKind.F2V:
-            return ids, tgt, e.v2f_x[: b.n], e.f2v_eta[: b.n], e.f2v_lam[: b.n]
-        return ids, obs, e.v2f_x[: b.n], e.v2f_eta[: b.n], e.v2f_lam[: b.n]
+    def _messages(self, b: Boundary):
+        """The messages of boundary ``b`` now: ``(edge ids (k,), peer (k,), point (k, *shape), eta (k, d),
+        lam (k, d, d))`` (views of the graph's arrays where every row crosses)."""
+        bt = self.graph.batches[b.batch]
+        e, ids = bt.edges[b.slot], bt.tag[: bt.n]
+        x = e.v2f_x[: bt.n]
+        eta, lam = (e.f2v_eta[: bt.n], e.f2v_lam[: bt.n]) if b.kind == MessageKind.F2V else \
+            (e.v2f_eta[: bt.n], e.v2f_lam[: bt.n])
+        if b.kind == MessageKind.F2V:   # the rows on mirrors (a range between two tags of mine does not cross)
+            rows = e.store.remote[e.var[: bt.n]]
+            if not rows.all():
+                ids, x, eta, lam = ids[rows], x[rows], eta[rows], lam[rows]
+        return ids, edge_fields(ids)[b.peer], x, eta, lam
 
     def outgoing(self, stamp: int) -> list[tuple[str, bytes]]:
-        """The boundary messages of this iteration: ``(receiver, payload)`` per neighbour and kind.
+        """The boundary messages of this iteration: ``(receiver, payload)`` per neighbour and kind, one
+        section per variable kind (the records of every :class:`Boundary` of that kind and direction).
 
         With ``wire.threshold > 0`` a record goes out only if its message changed by more than the
         threshold since it was last sent (:class:`Sent`), or was last sent ``wire.refresh``
@@ -337,21 +378,23 @@ class RobotNode:
         self._flush()
         wire = self.wire
         if self._out is None or self._out[0] != self._stats.iterations:
-            chosen = []
-            for (kind, name, slot), sent in zip(self._DIRECTIONS, self.sent):
-                ids, peer, x, eta, lam = self._messages(kind, name, slot)
+            sections: dict[tuple[MessageKind, int], dict[VarKind, list[np.ndarray]]] = {}
+            for b, sent in zip(self.boundary, self.sent):
+                ids, peer, x, eta, lam = self._messages(b)
                 go, chol = sent.select(ids, x, eta, lam, self._stats.iterations, wire)
                 order = np.argsort(peer[go], kind="stable")
                 idx = np.flatnonzero(go)[order]
                 if not len(idx):
                     continue
-                rec = pack_records(self.var_kind, ids[idx], x[idx], eta[idx], lam[idx], wire.encoding,
+                rec = pack_records(b.vk, ids[idx], x[idx], eta[idx], lam[idx], wire.encoding,
                                    None if chol is None else chol[idx])
                 p = peer[idx]
                 cuts = np.flatnonzero(p[1:] != p[:-1]) + 1
                 for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(p)]):
-                    chosen.append((kind, self.robots[p[lo]], batch_body([(self.var_kind, rec[lo:hi])],
-                                                                        wire.compressed)))
+                    sections.setdefault((b.kind, int(p[lo])), {}).setdefault(b.vk, []).append(rec[lo:hi])
+            chosen = [(kind, self.robots[p], batch_body([(vk, recs[0] if len(recs) == 1 else np.concatenate(recs))
+                                                         for vk, recs in sorted(by_kind.items())], wire.compressed))
+                      for (kind, p), by_kind in sorted(sections.items())]
             self._out = (self._stats.iterations, chosen)
         rest = header_rest(stamp, self.position(), wire.encoding, wire.compressed)
         prefix = self._prefix
@@ -453,91 +496,112 @@ class RobotNode:
     def _flush(self) -> None:
         """Check the records of the batches taken since the last flush and apply them, vectorised over all
         of them (the communication model as in-process: a batch from out of range is dropped, each record
-        lost with ``comm_failure``)."""
+        lost with ``comm_failure``), each to its crossing (the edge id's channel)."""
         accepted, self._pending = self._pending, []
         if not accepted:
             return
-        st, vk = self._stats, self.var_kind
+        st = self._stats
+        kinds = sorted({b.vk for b in self.boundary})
         # records of a variable kind this team has no edges of (an SE(3) team sent R^2 points, say)
-        st.invalid_records += sum(len(a) for b in accepted for k, a in b.raw.items() if k != vk)
-        parts, reasons = [], {}
-        for enc in {b.encoding for b in accepted}:
-            which = [i for i, b in enumerate(accepted) if b.encoding == enc and len(b.raw.get(vk, ()))]
-            if not which:
-                continue
-            raw = accepted[which[0]].raw[vk] if len(which) == 1 else np.frombuffer(
-                b"".join([accepted[i].raw[vk].tobytes() for i in which]), dtype=accepted[which[0]].raw[vk].dtype)
-            ok, point, eta, lam = unpack_records(vk, enc, raw, None, reasons)
-            of = np.repeat(which, [len(accepted[i].raw[vk]) for i in which])
-            parts.append((of, raw["edge"], point, eta, lam) if ok.all() else
-                         (of[ok], raw["edge"][ok], point[ok], eta[ok], lam[ok]))
+        st.invalid_records += sum(len(a) for b in accepted for k, a in b.raw.items() if k not in kinds)
+        groups, reasons = [], {}   # per variable kind: (kind, of, edge, point, eta, lam)
+        for vk in kinds:
+            parts = []
+            for enc in {b.encoding for b in accepted}:
+                which = [i for i, b in enumerate(accepted) if b.encoding == enc and len(b.raw.get(vk, ()))]
+                if not which:
+                    continue
+                raw = accepted[which[0]].raw[vk] if len(which) == 1 else np.frombuffer(
+                    b"".join([accepted[i].raw[vk].tobytes() for i in which]), dtype=accepted[which[0]].raw[vk].dtype)
+                ok, point, eta, lam = unpack_records(vk, enc, raw, None, reasons)
+                of = np.repeat(which, [len(accepted[i].raw[vk]) for i in which])
+                parts.append((of, raw["edge"], point, eta, lam) if ok.all() else
+                             (of[ok], raw["edge"][ok], point[ok], eta[ok], lam[ok]))
+            if parts:
+                arrays = parts[0] if len(parts) == 1 else tuple(np.concatenate(a) for a in zip(*parts))
+                if len(parts) > 1:
+                    order = np.argsort(arrays[0], kind="stable")   # arrival order
+                    arrays = tuple(a[order] for a in arrays)
+                groups.append((vk, *arrays))
         st.invalid_records += sum(reasons.values())
-        if not parts:
+        if not groups:
             return
-        of, edge, point, eta, lam = parts[0] if len(parts) == 1 else (np.concatenate(a) for a in zip(*parts))
-        if len(parts) > 1:
-            order = np.argsort(of, kind="stable")   # arrival order
-            of, edge, point, eta, lam = of[order], edge[order], point[order], eta[order], lam[order]
         B, comm = len(accepted), self.comm
         if np.isfinite(comm.radius) or comm.failure > 0:
             comm.positions = np.vstack([np.array([b.position for b in accepted]), self.position()])
             near = comm.in_range(np.arange(B), np.full(B, B))
             st.out_of_range_batches += _count(~near)
+            of = np.concatenate([g[1] for g in groups])
             keep = near[of]
             arrived = comm.arrives(of[keep], np.full(_count(keep), B))
             st.comm_failures += _count(~arrived)
             keep[keep] = arrived
-            of, edge, point, eta, lam = of[keep], edge[keep], point[keep], eta[keep], lam[keep]
-        sender = np.array([self.robots.index(b.sender) for b in accepted])[of]
-        kind = np.array([int(b.kind) for b in accepted])[of]
-        t, obs, tgt = split_edge_id(edge)
-        np.maximum.at(self.peer_step, sender, t.astype(np.int64))
-        pairs = {(b.sender, b.kind) for b in accepted}
-        for k, apply, mine, theirs in ((MessageKind.F2V, self._apply_f2v, tgt, obs),
-                                       (MessageKind.V2F, self._apply_v2f, obs, tgt)):
-            sel = np.flatnonzero(kind == k)
-            if not len(sel):
-                continue
-            if len(pairs) < B:   # a sender's two batches of one kind: the later message of an edge stands
-                sel = sel[_last_of_each(edge[sel])]
-            apply(edge[sel], t[sel], obs[sel], point[sel], eta[sel], lam[sel],
-                  (mine[sel] == self.i) & (theirs[sel] == sender[sel]))
+            cuts = np.cumsum([len(g[1]) for g in groups])[:-1]
+            groups = [(g[0], *(a[k] for a in g[1:])) for g, k in zip(groups, np.split(keep, cuts))]
+        senders = np.array([self.robots.index(b.sender) for b in accepted])
+        kinds_of = np.array([int(b.kind) for b in accepted])
+        repeated = len({(b.sender, b.kind) for b in accepted}) < B
+        crossings = self.team.crossings
+        for vk, of, edge, point, eta, lam in groups:
+            sender, kind, f = senders[of], kinds_of[of], edge_fields(edge)
+            np.maximum.at(self.peer_step, sender, f["t"])
+            for k, mine, theirs in ((MessageKind.F2V, "target", "observer"), (MessageKind.V2F, "observer", "target")):
+                sel = np.flatnonzero(kind == k)
+                if not len(sel):
+                    continue
+                if repeated:   # a sender's two batches of one kind: the later message of an edge stands
+                    sel = sel[_last_of_each(edge[sel])]
+                ok = (f[mine][sel] == self.i) & (f[theirs][sel] == sender[sel])
+                channel = f["channel"][sel]
+                fits = self._channel_kind[channel] == int(vk)
+                st.invalid_records += _count(~fits)   # no crossing of this team, or not of its variables
+                for c in np.unique(channel[fits]):
+                    on = sel[channel == c]
+                    apply = self._apply_f2v if k == MessageKind.F2V else self._apply_v2f
+                    apply(crossings[c], edge[on], {n: a[on] for n, a in f.items()}, point[on], eta[on], lam[on],
+                          ok[channel == c])
 
-    def _apply_f2v(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
+    def _apply_f2v(self, crossing, edge: np.ndarray, f: dict[str, np.ndarray], point: np.ndarray, eta: np.ndarray,
                    lam: np.ndarray, ok: np.ndarray) -> None:
-        """Peers' factor messages to my ``t_WM(t)``: create the remote factor on first sight."""
+        """Peers' factor messages to my variables of ``crossing``: create the remote factor on first sight."""
+        t = f["t"]
         early = ok & (t >= self.steps_added)
         late = ok & (t < self.team.oldest)
         self._stats.early_records += _count(early)
         self._stats.late_records += _count(late)
-        self._stats.invalid_records += _count(~ok)
+        bad = ~ok
         ok &= ~early & ~late
-        idx = self._rows("observed_by", edge)
+        var = self.team.variables_of(crossing.store, self.i, t, f["target_tag"])
+        bad |= ok & (var < 0)   # (a tag I do not have)
+        ok &= ~bad
+        self._stats.invalid_records += _count(bad)
+        idx = self._rows(crossing.remote, edge)
         new = ok & (idx < 0)
         if new.any():
-            idx[new] = self.graph.add_factors("observed_by", [self.team.wm[self.i, t[new]]], None,
-                                              np.zeros((_count(new), 0)), obs[new], edge[new])
-        e = self.graph.batches["observed_by"].edges[0]
+            idx[new] = self.graph.add_factors(crossing.remote, [var[new]], None, np.zeros((_count(new), 0)),
+                                              f["observer"][new], edge[new])
+        e = self.graph.batches[crossing.remote].edges[0]
         k = idx[ok]
-        d = e.store.values[e.var[k]] - point[ok]   # R^d: re-express at my current point
+        d = e.store.group.minus(e.store.values[e.var[k]], point[ok])   # re-express at my current point
         e.f2v_eta[k] = eta[ok] - np.einsum("kij,kj->ki", lam[ok], d)
         e.f2v_lam[k] = lam[ok]
         self._stats.records_applied += _count(ok)
 
-    def _apply_v2f(self, edge: np.ndarray, t: np.ndarray, obs: np.ndarray, point: np.ndarray, eta: np.ndarray,
+    def _apply_v2f(self, crossing, edge: np.ndarray, f: dict[str, np.ndarray], point: np.ndarray, eta: np.ndarray,
                    lam: np.ndarray, ok: np.ndarray) -> None:
-        """Targets' variable messages to my range-bearing factors: adopt their points."""
-        idx = self._rows("range_bearing", edge)
+        """Targets' variable messages to my factors of ``crossing``: adopt their points in my mirrors."""
+        idx = self._rows(crossing.batch, edge)
+        e = self.graph.batches[crossing.batch].edges[crossing.slot]
         self._stats.late_records += _count(ok & (idx < 0))   # a step that left my window
-        self._stats.invalid_records += _count(~ok)
-        sel = ok & (idx >= 0)
-        k = idx[sel]
-        e = self.graph.batches["range_bearing"].edges[1]
-        e.v2f_x[k] = point[sel]
-        e.v2f_eta[k] = eta[sel]
-        e.v2f_lam[k] = lam[sel]
-        e.store.values[e.var[k]] = point[sel]
-        self._stats.records_applied += _count(sel)
+        mirror = ok & (idx >= 0)
+        mirror[mirror] = e.store.remote[e.var[idx[mirror]]]
+        self._stats.invalid_records += _count(~ok | (ok & (idx >= 0) & ~mirror))
+        k = idx[mirror]
+        e.v2f_x[k] = point[mirror]
+        e.v2f_eta[k] = eta[mirror]
+        e.v2f_lam[k] = lam[mirror]
+        e.store.values[e.var[k]] = point[mirror]
+        self._stats.records_applied += _count(mirror)
     # -- results ---------------------------------------------------------------------------
     def result(self) -> Run:
         """The outputs so far (:class:`~swarmcal.team.Run`)."""
@@ -569,9 +633,8 @@ class RobotNode:
         """Forget what was sent to ``peers`` (robots that left and came back, maybe restarted from an
         older state): the next :meth:`outgoing` sends them every record, not only the changed ones."""
         gone = [self.robots.index(p) for p in peers if p in self.robots]
-        for (kind, _, _), sent in zip(self._DIRECTIONS, self.sent):
-            _, obs, tgt = split_edge_id(sent.ids)
-            keep = ~np.isin(tgt if kind == MessageKind.F2V else obs, gone)
+        for b, sent in zip(self.boundary, self.sent):
+            keep = ~np.isin(edge_fields(sent.ids)[b.peer], gone)
             sent.ids, sent.mean, sent.lam, sent.at = sent.ids[keep], sent.mean[keep], sent.lam[keep], sent.at[keep]
         self._out = None
 
@@ -678,12 +741,16 @@ class FinalPhase:
         self._ran, self._next = 0, FINAL_BLOCK
 
     def _heard(self) -> tuple[int, int]:
-        """``(remote factors on my markers, my range-bearing factors that have had their target's
-        message)``: both only grow, while a peer adds the steps we share."""
-        g = self.node.graph
-        rb = g.batches["range_bearing"]
-        lam = rb.edges[1].v2f_lam[: rb.n]   # (n, d, d)
-        return g.batches["observed_by"].n, int(np.count_nonzero(lam.any(axis=(1, 2))))
+        """``(remote factors on my variables, my crossing factors that have had their target's message)``:
+        both only grow, while a peer adds the steps we share."""
+        g, heard = self.node.graph, [0, 0]
+        for b in self.node.boundary:
+            bt = g.batches[b.batch]
+            if b.kind == MessageKind.V2F:
+                heard[0] += bt.n
+            else:
+                heard[1] += int(np.count_nonzero(bt.edges[b.slot].v2f_lam[: bt.n].any(axis=(1, 2))))
+        return heard[0], heard[1]
 
     @property
     def iterations(self) -> int:

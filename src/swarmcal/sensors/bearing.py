@@ -87,9 +87,11 @@ class BearingSensor(Sensor):
 
     def declare(self, team) -> None:
         team.graph.add_batch("bearing", Bearing(team.d), ["T_WS", "t_WM"], robust=team.config.robust)
+        team.add_crossing("bearing", 1)
 
     def add(self, team, k: int, obs: Observations) -> None:
         obs = obs.at(team.local[obs.observer])
         if len(obs):
             team.graph.add_factors("bearing", [team.ws[obs.observer, k], team.markers(k, obs.observer, obs.target)],
-                                   obs.z, obs.sigma, team.robot[obs.observer])
+                                   obs.z, obs.sigma, team.robot[obs.observer],
+                                   team.edge_ids("bearing", k, obs.observer, obs.target))

@@ -157,6 +157,7 @@ class RangeSensor(Sensor):
 
     def declare(self, team) -> None:
         team.graph.add_batch("range", Range(team.d), ["t_WA", "t_WA"], robust=team.config.robust)
+        team.add_crossing("range", 1)
         team.graph.add_batch("landmark_range", LandmarkRange(team.d), ["t_WA", "landmark"], robust=team.config.robust)
 
     def add(self, team, k: int, obs: Observations) -> None:
@@ -169,7 +170,8 @@ class RangeSensor(Sensor):
             r = obs.at(to_robot)
             guess = team.graph.stores["t_WA"].values[mine[to_robot]]
             team.graph.add_factors("range", [mine[to_robot], team.tag_points(k, r.target, r.target_tag, guess)],
-                                   r.z, r.sigma, team.robot[r.observer])
+                                   r.z, r.sigma, team.robot[r.observer],
+                                   team.edge_ids("range", k, r.observer, r.target, r.observer_tag, r.target_tag))
         if (~to_robot).any():
             r = obs.at(~to_robot)
             team.graph.add_factors("landmark_range", [mine[~to_robot], team.landmark_of(r.observer, r.landmark)],

@@ -51,11 +51,14 @@ class RelativePoseSensor(Sensor):
 
     def declare(self, team) -> None:
         team.graph.add_batch("relative_pose", Between(team.group), ["T_WS", "T_WB"], robust=team.config.robust)
+        team.add_crossing("relative_pose", 1)
 
     def add(self, team, k: int, obs: Observations) -> None:
         obs = obs.at(team.local[obs.observer])
         if len(obs):
             G = team.group
             z = G.compose(G.inverse(team.T_BS0[obs.observer]), obs.z)
-            team.graph.add_factors("relative_pose", [team.ws[obs.observer, k], team.wb[obs.target, k]], z, obs.sigma,
-                                   team.robot[obs.observer])
+            T_WS = team.ws[obs.observer, k]
+            target = team.poses(k, obs.observer, obs.target, G.compose(team.graph.stores["T_WS"].values[T_WS], z))
+            team.graph.add_factors("relative_pose", [T_WS, target], z, obs.sigma, team.robot[obs.observer],
+                                   team.edge_ids("relative_pose", k, obs.observer, obs.target))

@@ -8,8 +8,8 @@ three outputs), ``dataset`` (the 3D team of a swarmcal dataset and :func:`solve`
 from swarmcal.team.comm import CommunicationModel
 from swarmcal.team.config import OUTPUTS, Formulation, Output, RegulariserSchedule, SolverConfig
 from swarmcal.team.dataset import SolveResult, Team, se3_sigma, solve
-from swarmcal.team.graph import TeamGraph, edge_id, pose_sigma, split_edge_id
+from swarmcal.team.graph import Crossing, TeamGraph, edge_fields, edge_id, pose_sigma, split_edge_id
 from swarmcal.team.solve import Recorder, Run, run
 
 __all__ = ["OUTPUTS", "CommunicationModel", "Formulation", "Output", "RegulariserSchedule", "Run", "SolveResult",
-           "SolverConfig", "Team", "TeamGraph", "Recorder", "edge_id", "pose_sigma", "run", "se3_sigma", "solve", "split_edge_id"]
+           "Crossing", "SolverConfig", "Team", "TeamGraph", "Recorder", "edge_fields", "edge_id", "pose_sigma", "run", "se3_sigma", "solve", "split_edge_id"]

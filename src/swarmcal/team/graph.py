@@ -26,6 +26,7 @@ neighbours' priors. Index tables follow the store compaction.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -70,17 +71,56 @@ def tag_priors(tags, robots: int, d: int) -> tuple[np.ndarray, np.ndarray] | Non
     return mean, sigma
 
 
-def edge_id(t: np.ndarray | int, observer: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Stable id ``(k,) uint64`` of the range-bearing edge ``(step t, observer, target)`` (robot indices)."""
-    t = np.broadcast_to(np.asarray(t, np.uint64), np.shape(observer))
-    return (t << np.uint64(32)) | (np.asarray(observer, np.uint64) << np.uint64(16)) | np.asarray(target, np.uint64)
+#: Bits of an edge id (:func:`edge_id`), low to high: target robot, observer robot, step, target tag, observer
+#: tag, crossing (its channel). Range-bearing's ids (channel 0, no tags) are those of wire schema 3.
+_EDGE_BITS = (("target", 16), ("observer", 16), ("t", 24), ("target_tag", 2), ("observer_tag", 2), ("channel", 4))
+_EDGE_SHIFT = dict(zip((n for n, _ in _EDGE_BITS), np.cumsum([0] + [b for _, b in _EDGE_BITS[:-1]]).tolist()))
+#: The largest value of each field of an edge id, plus one.
+EDGE_LIMITS = {name: 1 << bits for name, bits in _EDGE_BITS}
+
+
+def edge_id(t: np.ndarray | int, observer: np.ndarray, target: np.ndarray, channel: np.ndarray | int = 0,
+            observer_tag: np.ndarray | int = 0, target_tag: np.ndarray | int = 0) -> np.ndarray:
+    """Stable id ``(k,) uint64`` of the inter-robot edge of crossing ``channel`` (:attr:`TeamGraph.crossings`)
+    at step ``t`` from ``observer`` to ``target`` (robot indices), between their tags ``observer_tag`` and
+    ``target_tag`` (0 where the sensor has none)."""
+    fields = {"t": t, "observer": observer, "target": target, "channel": channel, "observer_tag": observer_tag,
+              "target_tag": target_tag}
+    out = np.zeros(np.shape(observer), np.uint64)
+    for name, value in fields.items():
+        out |= np.broadcast_to(np.asarray(value, np.uint64), out.shape) << np.uint64(_EDGE_SHIFT[name])
+    return out
+
+
+def edge_fields(eid: np.ndarray) -> dict[str, np.ndarray]:
+    """The fields ``(k,) int64`` each of edge ids ``eid (k,)`` (:func:`edge_id`'s arguments by name)."""
+    eid = np.asarray(eid, np.uint64)
+    return {name: ((eid >> np.uint64(_EDGE_SHIFT[name])) & np.uint64((1 << bits) - 1)).astype(np.int64)
+            for name, bits in _EDGE_BITS}
 
 
 def split_edge_id(eid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t, observer, target)`` ``(k,)`` each of edge ids ``(k,)``."""
-    eid = np.asarray(eid, np.uint64)
-    return ((eid >> np.uint64(32)).astype(np.int64), ((eid >> np.uint64(16)) & np.uint64(0xFFFF)).astype(np.int64),
-            (eid & np.uint64(0xFFFF)).astype(np.int64))
+    f = edge_fields(eid)
+    return f["t"], f["observer"], f["target"]
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A factor slot whose variable may be another robot's: slot ``slot`` of batch ``batch``, on store
+    ``store``. The observer mirrors the target's variable there; the target holds the observers' factors
+    as the :class:`~swarmcal.factors.Remote` batch ``remote`` on ``store`` (one per store, shared by the
+    crossings on it). Its index in :attr:`TeamGraph.crossings` is its channel in the edge ids."""
+
+    batch: str
+    slot: int
+    store: str
+    remote: str
+
+
+def remote_batch(store: str) -> str:
+    """The name of the batch of other robots' factors on ``store`` (``observed_by`` on the markers)."""
+    return "observed_by" if store == "t_WM" else f"observed_by_{store}"
 
 
 class TeamGraph:
@@ -113,6 +153,8 @@ class TeamGraph:
         if group not in POINT_DIM:
             raise ValueError(f"the team's pose group must be SE2 or SE3, not {group!r}")
         self.group, self.config, self.formulation = group, config, formulation
+        #: the factor slots that cross robot boundaries, in channel order (:meth:`add_crossing`)
+        self.crossings: list[Crossing] = []
         self.T_BS0 = np.asarray(T_BS0)
         d = self.d = POINT_DIM[group]
         N = self.N = robots
@@ -134,7 +176,7 @@ class TeamGraph:
             g.add_batch("odometry", factors.Between(group), ["T_WB", "T_WB"])
         if formulation == "restructured":
             g.add_batch("range_bearing", factors.RangeBearing(d), ["T_WS", "t_WM"], robust=config.robust)
-            g.add_batch("observed_by", factors.Remote(P), ["t_WM"])
+            self.add_crossing("range_bearing", 1)
             g.add_batch("sensor_calibration", factors.SensorCalibration(group), ["T_WS", "T_WB", "T_BS"])
             g.add_batch("marker_calibration", factors.MarkerCalibration(d), ["t_WM", "T_WB", "t_BM"])
         elif formulation == "four_variable":
@@ -147,6 +189,8 @@ class TeamGraph:
         g.add_batch("marker_prior", factors.Prior(P), ["t_BM"])
         g.add_batch("landmark_prior", factors.Prior(P), ["landmark"])
         self.A = 0 if tags is None else np.shape(tags[0])[1]
+        if self.A > EDGE_LIMITS["target_tag"]:
+            raise ValueError(f"a robot has {self.A} tags; edge ids name at most {EDGE_LIMITS['target_tag']}")
         if self.A:
             g.add_store("t_BA", Rn(d + 1))
             g.add_store("t_WA", Rn(d + 1))
@@ -334,6 +378,44 @@ class TeamGraph:
             idx[new] = created[inverse]
         return idx
 
+    def poses(self, k: int, observer: np.ndarray, target: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        """Store indices ``(M,)`` of the targets' ``T_WB(k)``; another robot's is mirrored, first placed at
+        ``guess (M, *G)``."""
+
+        def put(rows: np.ndarray, idx: np.ndarray) -> None:
+            self._tables[0, target[rows], k] = idx
+
+        return self._crossing(self.wb[target, k], target, "T_WB", target, guess, put)
+
+    def add_crossing(self, batch: str, slot: int) -> int:
+        """Declare slot ``slot`` of ``batch`` a :class:`Crossing` (its variable may be another robot's), with
+        the :class:`~swarmcal.factors.Remote` batch on its store; returns its channel."""
+        if len(self.crossings) >= EDGE_LIMITS["channel"]:
+            raise ValueError(f"edge ids name at most {EDGE_LIMITS['channel']} crossings")
+        store = self.graph.batches[batch].edges[slot].store
+        remote = remote_batch(store.name)
+        if remote not in self.graph.batches:
+            self.graph.add_batch(remote, factors.Remote(store.group), [store.name])
+        self.crossings.append(Crossing(batch, slot, store.name, remote))
+        return len(self.crossings) - 1
+
+    def edge_ids(self, batch: str, k: int, observer: np.ndarray, target: np.ndarray, observer_tag: np.ndarray | int = 0,
+                 target_tag: np.ndarray | int = 0) -> np.ndarray:
+        """:func:`edge_id` s ``(M,)`` of step ``k``'s factors of ``batch`` (the crossing it is declared as)."""
+        channel = [c.batch for c in self.crossings].index(batch)
+        return edge_id(k, observer, target, channel, observer_tag, target_tag)
+
+    def variables_of(self, store: str, robot: np.ndarray, k: np.ndarray, tag: np.ndarray | int = 0) -> np.ndarray:
+        """Store indices ``(M,)`` of ``store``'s per-step variables of ``robot (M,)`` at steps ``k (M,)`` (a
+        crossing's target: ``T_WB``, ``t_WM``, or the world point of tag ``tag (M,)``, ``t_WA``); -1 where
+        there is none (a tag the robot does not have, a step not in its tables)."""
+        rows = np.flatnonzero(np.array(self._table_stores()) == store)
+        robot, k, tag = np.broadcast_arrays(np.asarray(robot), np.asarray(k), np.asarray(tag))
+        ok = (tag >= 0) & (tag < len(rows)) & (k >= 0) & (k < self.steps_added)
+        out = np.full(robot.shape, -1, dtype=np.int64)
+        out[ok] = self._tables[rows[tag[ok]], robot[ok], k[ok]]
+        return out
+
     def landmark_of(self, observer: np.ndarray, landmark: np.ndarray) -> np.ndarray:
         """Store indices ``(M,)`` of landmarks ``landmark (M,)`` as observer ``observer (M,)`` holds them
         (per-robot anchors ``lm (N, L)``, or shared ``lm (L,)``)."""
@@ -355,7 +437,7 @@ class TeamGraph:
         elif lanes is not None:
             raise ValueError("lanes are carried by joint marginalisation only")
         variables: dict[str, list[np.ndarray]] = {}
-        mirrors = [("t_WM", self.wm[~self.local, k])] + ([("t_WA", self.wa[~self.local, :, k].ravel())] if self.A else [])
+        mirrors = [(name, self._tables[i, ~self.local, k]) for i, name in enumerate(self._table_stores())]
         for name, idx in removed + mirrors:
             variables.setdefault(name, []).append(idx[idx >= 0])
         remap = self.graph.marginalise({name: np.concatenate(idx) for name, idx in variables.items()}, joint)
@@ -475,7 +557,8 @@ class TeamGraph:
         return float(TeamGraph.moves(self, before).max(initial=0.0))
 
     def moves(self, before: np.ndarray) -> np.ndarray:
-        """``d^T Lambda d`` ``(n,)`` over the ``T_WB`` beliefs, ``d`` each pose's move from ``before (n, *G)``:
+        """``d^T Lambda d`` ``(n_own,)`` over the ``T_WB`` beliefs held here (not the mirrors of other robots'
+        poses), ``d`` each pose's move from ``before (n, *G)``:
         the rotation's log and the translation ``R_0^T (t_1 - t_0)``, :meth:`Group.minus` to first order
         (its error is second order in ``d``, negligible against a tolerance on ``d``)."""
         st, k = self.graph.stores["T_WB"], self.d
@@ -486,7 +569,9 @@ class TeamGraph:
         d = np.empty((n, self.group.tangent_dim))
         np.matmul((X[:, :k, k] - before[:, :k, k])[:, None, :], before[:, :k, :k], out=d[:, None, :k])
         d[:, k:] = self.group.rotation_group.minus(X[:, :k, :k], before[:, :k, :k]).reshape(n, -1)
-        return np.einsum("ni,ni->n", d, np.matmul(st.belief_lam[:n], d[..., None])[..., 0])
+        out = np.einsum("ni,ni->n", d, np.matmul(st.belief_lam[:n], d[..., None])[..., 0])
+        mirrors = st.remote[:n]
+        return out[~mirrors] if mirrors.any() else out
 
     # -- queries --------------------------------------------------------------------------
     def T_WB(self, k: int) -> np.ndarray:
