@@ -435,7 +435,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
         print(summary(run.metrics, solver.output))
         return 0
     est = run.estimate
-    write_estimate(est, out, {"solver": "gbp-zenoh", "robots": stats, **fault_report(run)})
+    write_estimate(est, out, {"solver": "gbp-zenoh", "robots": stats, **fault_report(run)}, tags=ds.tags)
     from swarmcal.ros.commands import ros_outputs
 
     ros_outputs(a, out, est, times, ds.groundtruth)

@@ -120,6 +120,12 @@ class Tags:
             slot[mine] = np.arange(len(mine))
         return slot
 
+    def only(self, robot: int) -> "Tags":
+        """The tags of robot ``robot`` as a one-robot team's (robot index 0), in the file's order."""
+        rows = np.flatnonzero(self.robot == robot)
+        return Tags(np.zeros(len(rows), dtype=np.int64), [self.ids[r] for r in rows], self.position[rows],
+                    self.sigma[rows], self.offset_sigma[rows])
+
 
 @dataclass
 class Dataset:

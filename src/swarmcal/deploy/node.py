@@ -620,7 +620,7 @@ class RobotNode:
         for t in range(done, ds.steps + 1):
             poses[t] = SE3.compose(poses[t - 1], ds.odometry[i, t - 1])
         T_BS, t_BM = self.team.calibration()
-        est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM)
+        est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM, tags=self.team.tag_values())
         if self.steps_added == ds.steps + 1:
             pam = None if self.pam is None else self.pam.marginals
             self.covariance_cost = team_covariance(est, self.team, cov[None], self.covariance if pam is None else "pam",
@@ -902,6 +902,11 @@ def gather(parts: list[Estimate], dataset: Dataset) -> Estimate:
         vals = [getattr(p, name) for p in ps]
         return None if any(v is None for v in vals) else np.concatenate(vals)
 
-    return Estimate(robots=list(dataset.robots), poses=cat("poses"), T_BS=cat("T_BS"), t_BM=cat("t_BM"),
+    tags = None   # the robots' tags back in the dataset's order
+    if dataset.tags is not None and all(p.tags is not None for p in ps):
+        tags = np.empty((len(dataset.tags.ids), 4))
+        for i, p in enumerate(ps):
+            tags[dataset.tags.robot == i] = p.tags
+    return Estimate(robots=list(dataset.robots), poses=cat("poses"), T_BS=cat("T_BS"), t_BM=cat("t_BM"), tags=tags,
                     pose_sigma=cat("pose_sigma"), bs_sigma=cat("bs_sigma"), bm_sigma=cat("bm_sigma"),
                     pose_cov=cat("pose_cov"), bs_cov=cat("bs_cov"), bm_cov=cat("bm_cov"))

@@ -169,6 +169,9 @@ class PamPhase:
         the robots outside the phase said last, as priors (:meth:`_summaries`)."""
         node, K = self.node, self.K
         g = node.graph
+        others = [c.batch for c in node.team.crossings if c.batch != "range_bearing" and g.batches[c.batch].n]
+        if others:
+            raise PamAborted(f"the phase couples range-bearing crossings only, not {', '.join(others)}")
         self.draws = OwnerDraws(node.config.seed) if self.lanes is None else self.lanes
         cols, M, G = local_system(g, True, (self.draws, K), messages=False)
         rb = g.batches["range_bearing"]

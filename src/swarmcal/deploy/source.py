@@ -70,7 +70,8 @@ def write_robot(node, out: Path) -> None:
     TUM trajectory of the configured output and :data:`ROBOT_FILE` with every output for the gatherer."""
     out.mkdir(parents=True, exist_ok=True)
     if node.ds is not None:
-        write_estimate(node.estimate(), out)
+        tags = node.ds.tags
+        write_estimate(node.estimate(), out, tags=None if tags is None else tags.only(node.i))
         return
     run = node.result()
     xyt = {name: SE2.as_xytheta(getattr(run, name)[0]) if getattr(run, name) is not None else None

@@ -290,5 +290,6 @@ def _read_robot_estimate(path: Path, ds: Dataset, robot: str) -> Estimate:
                               bm_sigma=ds.bm_sigma[i:i + 1], odometry=ds.odometry[i:i + 1],
                               odometry_sigma=ds.odometry_sigma[i:i + 1], meas_t=ds.meas_t[:0],
                               meas_observer=ds.meas_observer[:0], meas_target=ds.meas_target[:0],
-                              meas_z=ds.meas_z[:0], meas_sigma=ds.meas_sigma[:0], groundtruth=None)
+                              meas_z=ds.meas_z[:0], meas_sigma=ds.meas_sigma[:0], groundtruth=None,
+                              tags=None if ds.tags is None else ds.tags.only(i), observations={})
     return read_estimate(path, one)

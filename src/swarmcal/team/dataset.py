@@ -69,11 +69,13 @@ class Team(TeamGraph):
             sensor.add(self, t, self.observations[sensor.name].at(slice(bounds[t], bounds[t + 1])))
 
     def tag_values(self) -> np.ndarray | None:
-        """``(A, 4)`` the dataset's tags' current calibration [t_BA, offset] (all robots local), None without tags."""
+        """``(A_local, 4)`` the current calibration [t_BA, offset] of the local robots' tags, in the dataset's
+        order (:attr:`~swarmcal.io.Dataset.tags`), None without tags."""
         tags = self.ds.tags
-        if tags is None or not self.local.all():
+        if tags is None:
             return None
-        idx = self.ba[tags.robot, tags.slots(self.N)]
+        mine = self.local[tags.robot]
+        idx = self.ba[tags.robot[mine], tags.slots(self.N)[mine]]
         return self.graph.stores["t_BA"].values[idx].copy()
 
     def _positions(self, t: int) -> np.ndarray:
