@@ -196,3 +196,81 @@ def test_robot_processes_with_a_window_carry_its_lanes(tmp_path):
         done, given_up = s["reasons"].get("lane phase", 0), s["reasons"].get("lane phase given up", 0)
         assert done + given_up == ds3.steps + 1 and done > given_up, s["reasons"]
     assert np.all(np.linalg.eigvalsh(est.bm_cov) > 0) and np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
+
+
+# -- every sensor over the wire ----------------------------------------------------------------------------
+
+NEW_SENSORS = ("range", "bearing", "relative_pose")
+
+
+def test_edge_ids_name_the_crossing_and_keep_range_bearings():
+    """An edge id holds its crossing (channel), step, robots and tags; range-bearing's (channel 0, no tags)
+    are wire schema 3's ``(t << 32) | (observer << 16) | target``."""
+    from swarmcal.team import edge_fields, edge_id
+
+    t, o, g = np.array([0, 7, 2**24 - 1]), np.array([3, 0, 65535]), np.array([1, 65535, 0])
+    old = (t.astype(np.uint64) << np.uint64(32)) | (o.astype(np.uint64) << np.uint64(16)) | g.astype(np.uint64)
+    np.testing.assert_array_equal(edge_id(t, o, g), old)
+    f = edge_fields(edge_id(t, o, g, channel=[15, 1, 2], observer_tag=[3, 0, 1], target_tag=[2, 3, 0]))
+    assert [f[k].tolist() for k in ("t", "observer", "target", "channel", "observer_tag", "target_tag")] == [
+        t.tolist(), o.tolist(), g.tolist(), [15, 1, 2], [3, 0, 1], [2, 3, 0]]
+
+
+@pytest.mark.parametrize("sensor", NEW_SENSORS)
+def test_every_sensor_crosses_the_wire(sensor):
+    """Each catalogue sensor's crossing, whatever its variable (range: the target tag's world point and
+    offset in R^4; bearing: the marker in R^3; relative pose: the target's pose in SE(3)), goes over the
+    encoded boundary messages as range-bearing's does: with float64 records every iteration the nodes reach
+    the union graph's GBP solution, tags included; every record is applied, none refused."""
+    from swarmcal.deploy.messages import var_kind
+
+    ds = simulate(SimConfig(robots=3, steps=4, seed=1, sensors=(sensor,)))
+    union = solve(ds, SolverConfig(iters_per_step=10, batch=True, batch_iterations=300)).estimate
+    team = InProcessTeam(ds, CFG, wire=FULL)
+    est = team.run(settle=300)
+    np.testing.assert_allclose(positions(est), positions(union), atol=1e-6)
+    np.testing.assert_allclose(est.T_BS, union.T_BS, atol=1e-6)
+    if sensor == "range":
+        np.testing.assert_allclose(est.tags, union.tags, atol=1e-6)
+    node = team.nodes[0]
+    crossing = node.team.crossings[-1]
+    assert crossing.batch == sensor and node.graph.batches[crossing.remote].n > 0
+    assert {b.vk for b in node.boundary} == {var_kind(node.graph.stores[crossing.store].group)}
+    stats = [n.stats for n in team.nodes]
+    assert all(s.records_applied > 0 and s.invalid_records == 0 and s.invalid_batches == 0 for s in stats)
+
+
+def test_a_record_of_another_crossing_kind_is_refused_not_raised():
+    """A record naming a crossing the team lacks, or another variable kind than its crossing's, is dropped and
+    counted; the good records of the batch are applied."""
+    from swarmcal.team import edge_id
+
+    ds = simulate(SimConfig(robots=3, steps=2, seed=1, sensors=("range",)))
+    team = _warm(ds)
+    victim, sender = team.nodes[0], team.nodes[1]
+    good = [p for r, p in sender.outgoing(time.time_ns()) if r == victim.id][0]
+    rec = decode_batch(good).records
+    r4 = rec[VarKind.R4]
+    wrong = EdgeRecords(VarKind.R3, edge_id([1, 1], [0, 1], [1, 0], channel=[1, 5]), np.zeros((2, 3)),
+                        np.zeros((2, 3)), np.zeros((2, 3, 3)))   # range's channel with R^3; a channel it lacks
+    payload = encode_batch(decode_batch(good).kind, sender.id, victim.id, time.time_ns(), np.zeros(3), [r4, wrong])
+    before = victim.stats.records_applied, victim.stats.invalid_records
+    victim.receive_many([(sender.id, payload)])
+    assert victim.stats.invalid_records - before[1] == 2
+    assert victim.stats.records_applied - before[0] == len(r4) > 0
+
+
+def test_robot_processes_solve_every_sensor_as_in_process(tmp_path):
+    """Over Zenoh, robot processes on a version-2 dataset with range (tags), bearing and relative-pose sensors
+    end at the in-process solve; the covariance phase, which couples range-bearing crossings only, gives up
+    and says why (the estimate keeps the local covariances)."""
+    ds3 = simulate(SimConfig(robots=3, steps=3, seed=2, sensors=NEW_SENSORS))
+    write_dataset(ds3, tmp_path / "ds")
+    ref = solve(ds3, SolverConfig()).estimate
+    est, stats = launch_swarm(tmp_path / "ds", tmp_path / "out", timeout=180, extra=["--settle", "3"])
+    np.testing.assert_allclose(positions(est), positions(ref), atol=1e-5)
+    np.testing.assert_allclose(est.T_BS, ref.T_BS, atol=1e-5)
+    np.testing.assert_allclose(est.tags, ref.tags, atol=1e-5)
+    for s in stats:
+        assert s["records_applied"] > 0 and s["invalid_records"] == 0, s
+        assert "range-bearing crossings only" in s["covariance"]["phase"]["fallback"], s["covariance"]

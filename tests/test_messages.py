@@ -82,9 +82,11 @@ def test_one_kind_and_empty_batches():
 
 def test_sizes():
     assert RECORD_SIZE[Encoding.F8] == {VarKind.SE3: 8 + 96 + 48 + 168, VarKind.R3: 8 + 24 + 24 + 48,
-                                        VarKind.SE2: 8 + 48 + 24 + 48, VarKind.R2: 8 + 16 + 16 + 24}
+                                        VarKind.SE2: 8 + 48 + 24 + 48, VarKind.R2: 8 + 16 + 16 + 24,
+                                        VarKind.R4: 8 + 32 + 32 + 80}
     assert RECORD_SIZE[Encoding.F4] == {VarKind.SE3: 8 + 48 + 24 + 84, VarKind.R3: 8 + 12 + 12 + 24,
-                                        VarKind.SE2: 8 + 24 + 12 + 24, VarKind.R2: 8 + 8 + 8 + 12}
+                                        VarKind.SE2: 8 + 24 + 12 + 24, VarKind.R2: 8 + 8 + 8 + 12,
+                                        VarKind.R4: 8 + 16 + 16 + 40}
     header = 30 + len("robot_1") + len("robot-2.b")
     assert len(encode([])) == header
     for enc in Encoding:
@@ -177,6 +179,7 @@ def good() -> bytes:
     (lambda d: b"XXXX" + d[4:], "bad magic"),
     (lambda d: patched(d, 4, b"\x01"), "unsupported schema version 1"),   # the schema before SE(2)
     (lambda d: patched(d, 4, b"\x02"), "unsupported schema version 2"),   # float64 only, f8 position
+    (lambda d: patched(d, 4, b"\x03"), "unsupported schema version 3"),   # no R^4, range-bearing's edge ids only
     (lambda d: patched(d, 5, b"\x03"), "unknown batch kind 3"),
     (lambda d: patched(d, 8, b"/"), "bad sender id"),
     (lambda d: patched(d, 6, b"\x00"), "bad sender id"),
@@ -190,7 +193,7 @@ def good() -> bytes:
     (lambda d: patched(d, header_offsets(d)["first"], b"\x07"), "unknown variable kind"),
     (lambda d: patched(d, header_offsets(d)["first"] + 1, struct.pack("<I", 2**32 - 1)), "truncated"),
     (lambda d: patched(d, header_offsets(d)["sections"], b"\x03"), "truncated"),
-], ids=["magic", "version", "version-2", "kind", "sender-char", "sender-empty", "truncated-1", "truncated-header",
+], ids=["magic", "version", "version-2", "version-3", "kind", "sender-char", "sender-empty", "truncated-1", "truncated-header",
         "empty", "trailing", "nan-position", "encoding", "not-compressed", "var-kind", "huge-K", "extra-section"])
 def test_header_errors_reject_the_batch(good, mutate, reason):
     with pytest.raises(InvalidMessage, match=reason):
