@@ -54,7 +54,24 @@ def saved(ds, tmp_path):
 
 def test_resume_continues_bit_for_bit(ds, saved):
     """A robot restored into a fresh node and the team going on equals a team never interrupted."""
-    team, node, folder = saved
+    resumes_bit_for_bit(ds, *saved)
+
+
+def test_resume_with_every_sensor_continues_bit_for_bit(tmp_path):
+    """So does a robot of a team with range (tags), bearing and relative-pose sensors: its state carries the
+    remote factors and mirrors of every crossing, and the sent-message tables of every boundary (a pose's)."""
+    ds = simulate(SimConfig(robots=3, steps=6, seed=3, sensors=("range", "bearing", "relative_pose")))
+    team = InProcessTeam(ds, CFG)
+    run(team, range(4))
+    node = team.nodes[1]
+    assert all(len(sent.ids) for sent in node.sent[1:])   # (range-bearing's own crossing has no rows here)
+    S.write_state(tmp_path, *node.state())
+    resumes_bit_for_bit(ds, team, node, tmp_path)
+
+
+def resumes_bit_for_bit(ds, team: InProcessTeam, node: RobotNode, folder) -> None:
+    """Restore ``node`` (saved in ``folder`` after step 3) into a fresh node of ``team`` and check the team
+    going on against one never interrupted."""
     fresh = RobotNode(ds, node.id, CFG)
     assert _resume(fresh, folder, node.id) == {"resumed_from_step": 4}
     assert fresh.steps_added == 4 and fresh.stats.iterations == node.stats.iterations
