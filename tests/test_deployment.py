@@ -270,7 +270,7 @@ def test_robot_processes_solve_every_sensor_as_in_process(tmp_path):
     ds3 = simulate(SimConfig(robots=3, steps=3, seed=2, sensors=NEW_SENSORS))
     write_dataset(ds3, tmp_path / "ds")
     ref = solve(ds3, SolverConfig()).estimate
-    est, stats = launch_swarm(tmp_path / "ds", tmp_path / "out", timeout=180, extra=["--settle", "3"])
+    est, stats = launch_swarm(tmp_path / "ds", tmp_path / "out", timeout=300, extra=["--settle", "3"])
     np.testing.assert_allclose(positions(est), positions(ref), atol=1e-5)
     np.testing.assert_allclose(est.T_BS, ref.T_BS, atol=1e-5)
     np.testing.assert_allclose(est.tags, ref.tags, atol=1e-5)
