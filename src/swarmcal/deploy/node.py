@@ -137,9 +137,8 @@ class Boundary:
 
 class Sent:
     """The last message sent on each edge of one :class:`Boundary`, by edge id: ``ids (k,)`` sorted, the
-    message's mean ``mean (k, d)`` (in the tangent at its point, plus the point for R^n: the mean itself; a
-    pose's mean move is measured in the tangent at the point it was sent with), its information
-    ``lam (k, d, d)``, the iteration ``at (k,)``."""
+    message's mean ``mean (k, *shape)`` (its point moved by ``Lambda^-1 eta``: an element of the variable's
+    group ``group``), its information ``lam (k, d, d)``, the iteration ``at (k,)``."""
 
     _ARRAYS = (("ids", np.uint64), ("mean", np.float64), ("lam", np.float64), ("at", np.int64))
 
