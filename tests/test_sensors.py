@@ -33,8 +33,8 @@ def _check(factor, values, z, rtol=1e-5, atol=1e-6, eps=1e-6) -> None:
 def test_range_jacobians(dim: int) -> None:
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(5, dim + 1)), rng.normal(size=(5, dim + 1))
-    _check(Range(dim), (a, b), rng.normal(size=(5, 1)))
-    _check(LandmarkRange(dim), (a, b[:, :dim]), rng.normal(size=(5, 1)))
+    _check(Range(dim), (a, b), rng.normal(size=(5, 1 + dim)))
+    _check(LandmarkRange(dim), (a, b[:, :dim]), rng.normal(size=(5, 1 + dim)))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -43,8 +43,8 @@ def test_range_near_and_at_zero_range(dim: int) -> None:
     a = rng.normal(size=(4, dim + 1))
     b = a.copy()
     b[:, :dim] += 1e-4 * rng.normal(size=(4, dim))   # 0.1 mm apart: differentiable, steep
-    _check(Range(dim), (a, b), np.zeros((4, 1)), rtol=1e-4, atol=1e-6, eps=1e-9)
-    r, J = Range(dim).linearize((a, a.copy()), np.zeros((4, 1)))   # coincident: no derivative exists
+    _check(Range(dim), (a, b), np.zeros((4, 1 + dim)), rtol=1e-4, atol=1e-6, eps=1e-9)
+    r, J = Range(dim).linearize((a, a.copy()), np.zeros((4, 1 + dim)))   # coincident: no derivative exists
     assert np.isfinite(r).all() and all(np.isfinite(j).all() for j in J)
     np.testing.assert_allclose(r[:, 0], 2 * a[:, dim])
 
@@ -192,3 +192,46 @@ def test_landmark_ranges(tmp_path) -> None:
     np.testing.assert_array_equal(back.observations["range"].landmark, ds.observations["range"].landmark)
     est = solve(back, SolverConfig()).estimate
     assert evaluate(est, gt)["T_WB_ate_m"] < evaluate(back.initial_guess(), gt)["T_WB_ate_m"]
+
+
+def test_dcs_threshold_is_the_same_quantile_at_every_dimension() -> None:
+    from scipy.stats import chi2
+
+    from swarmcal.gbp import dcs_threshold, robust_weight
+
+    assert dcs_threshold(10.0, 3) == 10.0
+    for dim in (1, 2, 6):
+        assert chi2.sf(dcs_threshold(10.0, dim), dim) == pytest.approx(chi2.sf(10.0, 3), rel=1e-9)
+    phi6 = dcs_threshold(10.0, 6)
+    assert robust_weight(np.array([phi6]), "dcs", 10.0, dim=6)[0] == 1.0
+
+
+def test_gbp_equals_lm_with_dcs_on_six_dof_relative_poses() -> None:
+    """The case that met the 6-dof residuals with the 3-dof threshold: GBP (with dropout) and LM settled in
+    different modes of the robust cost (1.09x); at the same chi-square quantile they agree."""
+    ds = simulate(SimConfig(robots=6, steps=5, seed=1, sensors=("relative_pose",)))
+    gbp = evaluate(solve(ds, SolverConfig()).estimate, ds.groundtruth)
+    lm = evaluate(solve_with(ds, "lm", SolverConfig()).estimate, ds.groundtruth)
+    assert gbp["T_WB_ate_m"] == pytest.approx(lm["T_WB_ate_m"], rel=1e-3)
+
+
+def test_estimate_mcap_has_a_frame_per_antenna(tmp_path) -> None:
+    """``swarmcal solve`` on a UWB dataset: every antenna is a ``/tf_static`` frame ``<id>/<tag>`` at its
+    estimated lever arm, and ``tags.csv`` holds the same."""
+    pytest.importorskip("rosbags")
+    from rosbags.highlevel import AnyReader
+
+    from swarmcal.cli import main
+
+    write_dataset(simulate(SimConfig(robots=3, steps=3, seed=0, sensors=("range",))), tmp_path / "ds")
+    assert main(["solve", str(tmp_path / "ds"), "--out", str(tmp_path / "est"), "--quiet"]) == 0
+    ds = read_dataset(tmp_path / "ds")
+    est = read_estimate(tmp_path / "est", ds)
+    frames = {}
+    with AnyReader([tmp_path / "est" / "estimate.mcap"]) as reader:
+        for conn, _, raw in reader.messages(connections=[c for c in reader.connections if c.topic == "/tf_static"]):
+            for tf in reader.deserialize(raw, conn.msgtype).transforms:
+                frames[(tf.header.frame_id, tf.child_frame_id)] = tf.transform.translation
+    for k, (robot, tag) in enumerate(zip(ds.tags.robot, ds.tags.ids)):
+        p = frames[(f"{ds.robots[robot]}/base_link", f"{ds.robots[robot]}/{tag}")]
+        np.testing.assert_allclose([p.x, p.y, p.z], est.tags[k, :3], atol=1e-12)

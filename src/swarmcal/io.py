@@ -1,4 +1,4 @@
-"""The swarmcal dataset / estimate format (``shared/spec/dataset-format.md``, version 1, 3D).
+"""The swarmcal dataset / estimate format (``docs/format.md``, version 1, 3D).
 
 Robot ``i`` is ``robots[i]``; poses are ``(..., 4, 4)`` homogeneous matrices, ``T_AB``
 being the pose of frame B in frame A. Readers accept ``name.csv`` or ``name.csv.gz``,
@@ -982,7 +982,7 @@ def write_estimate(est: Estimate, path: str | Path, solver_stats: dict | None = 
     if solver_stats is None:
         stats.unlink(missing_ok=True)
     else:
-        stats.write_text(json.dumps(json_safe(solver_stats), indent=1, default=str) + "\n", encoding="utf-8")
+        stats.write_text(json.dumps(json_safe(versioned(solver_stats)), indent=1, default=str) + "\n", encoding="utf-8")
 
 
 def _sigmas_from_covariances(est: Estimate) -> Estimate:
@@ -993,6 +993,13 @@ def _sigmas_from_covariances(est: Estimate) -> Estimate:
         if C is not None:
             changes[sigma_attr] = np.sqrt(np.maximum(np.diagonal(C, axis1=-2, axis2=-1), 0.0))
     return replace(est, **changes) if changes else est
+
+
+def versioned(doc: dict) -> dict:
+    """``doc`` with the version of swarmcal that wrote it (``swarmcal_version``), for a run's JSON files."""
+    from swarmcal import __version__
+
+    return {"swarmcal_version": __version__, **doc}
 
 
 def json_safe(obj):

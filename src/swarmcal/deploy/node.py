@@ -619,7 +619,7 @@ class RobotNode:
         for t in range(done, ds.steps + 1):
             poses[t] = SE3.compose(poses[t - 1], ds.odometry[i, t - 1])
         T_BS, t_BM = self.team.calibration()
-        est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM, tags=self.team.tag_values())
+        est = Estimate(robots=[self.id], poses=poses[None], T_BS=T_BS, t_BM=t_BM, tags=self.team.local_tags())
         if self.steps_added == ds.steps + 1:
             pam = None if self.pam is None else self.pam.marginals
             self.covariance_cost = team_covariance(est, self.team, cov[None], self.covariance if pam is None else "pam",

@@ -105,6 +105,14 @@ class MrclamLog:
     skipped_barcodes: dict[int, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     unread: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: point sensors on the robots (UWB antennas; :class:`swarmcal.io.Tags` with ``robot`` the
+    #: robots' subject numbers, positions (A, 2)), None without
+    tags: object = None
+    #: ranges at their own times (``t``, ``source``, ``target`` ids of tags or landmarks, ``range``,
+    #: ``sigma`` (NaN: fitted), as :class:`swarmcal.ros.bag.RangeData`), None without
+    ranges: object = None
+    #: the landmarks' ids as ranges name them -> their subject numbers
+    landmark_names: dict[str, int] = field(default_factory=dict)
 
     @property
     def team(self) -> list[int]:

@@ -25,6 +25,27 @@ from swarmcal.lie import SE3, Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
+def fitted_sigma(t: np.ndarray, r: np.ndarray, pair: np.ndarray) -> np.ndarray:
+    """The noise of each pair's ranges ``(P,)`` from the data alone: each range against the line through
+    its two neighbours in time, ``e_i = r_i - (b r_(i-1) + a r_(i+1))`` with the interpolation weights
+    ``a + b = 1`` (unbiased where the motion is smooth over three ranges), ``Var e_i = sigma^2 (1 + a^2 +
+    b^2)``, and its robust spread (1.4826 MAD) over the pair; ``pair (M,)`` each range's pair index (NaN
+    for a pair of fewer than 5 ranges)."""
+    out = np.full(int(pair.max(initial=-1)) + 1, np.nan)
+    for p in range(len(out)):
+        rows = np.flatnonzero(pair == p)
+        rows = rows[np.argsort(t[rows], kind="stable")]
+        tt, rr = t[rows], r[rows]
+        span = tt[2:] - tt[:-2]
+        ok = span > 0
+        if ok.sum() < 3:
+            continue
+        a = (tt[1:-1] - tt[:-2])[ok] / span[ok]
+        e = (rr[1:-1][ok] - ((1 - a) * rr[:-2][ok] + a * rr[2:][ok])) / np.sqrt(1 + a * a + (1 - a) ** 2)
+        out[p] = 1.4826 * np.median(np.abs(e - np.median(e)))
+    return out
+
+
 def _distance(a: np.ndarray, b: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """``|a - b| (B,)`` and its derivative ``(B, n)`` w.r.t. ``a`` (that w.r.t. ``b`` is its negative); at
     ``a = b``, where none exists, the derivative is 0."""
@@ -36,7 +57,8 @@ def _distance(a: np.ndarray, b: np.ndarray, jacobians: bool) -> tuple[np.ndarray
 @dataclasses.dataclass(frozen=True)
 class Range(Factor):
     """UWB range between two tags: slots ``(a_W, a_W)`` in R^(dim+1) (world point, offset); measurement
-    ``(B, 1)`` m; ``r = |t_o - t_g| + b_o + b_g - z``."""
+    ``(B, 1 + dim)``: the range ``z`` (m) and ``w (dim,)``, the motion of ``t_o - t_g`` from the step
+    time to the measurement's (0 at the step time); ``r = |t_o - t_g + w| + b_o + b_g - z``."""
 
     dim: int
 
@@ -53,49 +75,28 @@ class Range(Factor):
 
     @property
     def measurement_shape(self) -> tuple[int, ...]:
-        return (1,)
+        return (1 + self.dim,)
 
     def _evaluate(self, values, measurement, jacobians):
         a, b = values
         d = self.dim
-        rho, u = _distance(a[..., :d], b[..., :d], jacobians)
-        r = (rho + a[..., d] + b[..., d])[..., None] - measurement
+        rho, u = _distance(a[..., :d] + measurement[..., 1:], b[..., :d], jacobians)
+        r = (rho + a[..., d] + np.sum(b[..., d:], axis=-1))[..., None] - measurement[..., :1]
         if not jacobians:
             return r, None
         one = np.ones(rho.shape + (1,))
-        return r, [np.concatenate([u, one], -1)[..., None, :], np.concatenate([-u, one], -1)[..., None, :]]
+        J_b = np.concatenate([-u, one], -1) if b.shape[-1] > d else -u
+        return r, [np.concatenate([u, one], -1)[..., None, :], J_b[..., None, :]]
 
 
 @dataclasses.dataclass(frozen=True)
-class LandmarkRange(Factor):
+class LandmarkRange(Range):
     """UWB range from a tag to a landmark (an anchor): slots ``(a_W: R^(dim+1), t_WL: R^dim)``;
-    measurement ``(B, 1)`` m; ``r = |t_o - t_WL| + b_o - z``."""
-
-    dim: int
-
-    def __post_init__(self) -> None:
-        _pose_group(self.dim)
+    measurement as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
 
     @property
     def variable_groups(self) -> tuple[Group, ...]:
         return (Rn(self.dim + 1), Rn(self.dim))
-
-    @property
-    def residual_dim(self) -> int:
-        return 1
-
-    @property
-    def measurement_shape(self) -> tuple[int, ...]:
-        return (1,)
-
-    def _evaluate(self, values, measurement, jacobians):
-        a, landmark = values
-        d = self.dim
-        rho, u = _distance(a[..., :d], landmark, jacobians)
-        r = (rho + a[..., d])[..., None] - measurement
-        if not jacobians:
-            return r, None
-        return r, [np.concatenate([u, np.ones(rho.shape + (1,))], -1)[..., None, :], -u[..., None, :]]
 
 
 @register
@@ -165,14 +166,16 @@ class RangeSensor(Sensor):
         if not len(obs):
             return
         mine = team.tag_points(k, obs.observer, obs.observer_tag)
+        shift = np.zeros((len(obs), team.d)) if obs.shift is None else obs.shift
+        z = np.concatenate([obs.z[:, :1], shift], axis=1)
         to_robot = obs.target >= 0
         if to_robot.any():
             r = obs.at(to_robot)
             guess = team.graph.stores["t_WA"].values[mine[to_robot]]
             team.graph.add_factors("range", [mine[to_robot], team.tag_points(k, r.target, r.target_tag, guess)],
-                                   r.z, r.sigma, team.robot[r.observer],
+                                   z[to_robot], r.sigma, team.robot[r.observer],
                                    team.edge_ids("range", k, r.observer, r.target, r.observer_tag, r.target_tag))
         if (~to_robot).any():
             r = obs.at(~to_robot)
             team.graph.add_factors("landmark_range", [mine[~to_robot], team.landmark_of(r.observer, r.landmark)],
-                                   r.z, r.sigma, team.robot[r.observer])
+                                   z[~to_robot], r.sigma, team.robot[r.observer])
