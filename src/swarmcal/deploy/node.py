@@ -241,6 +241,8 @@ class RobotNode:
             self.steps = source.steps
         self.graph = self.team.graph
         self.roster = frozenset(self.robots).intersection(self.robots if roster is None else roster)
+        if self.team.A > EDGE_LIMITS["target_tag"]:
+            raise ValueError(f"a robot has {self.team.A} tags; edge ids name at most {EDGE_LIMITS['target_tag']}")
         #: what crosses the network (:class:`Boundary`), each with its :class:`Sent` table
         self.boundary = Boundary.of(self.team)
         self._crossed = {(c.batch, c.slot) for c in self.team.crossings}

@@ -189,8 +189,6 @@ class TeamGraph:
         g.add_batch("marker_prior", factors.Prior(P), ["t_BM"])
         g.add_batch("landmark_prior", factors.Prior(P), ["landmark"])
         self.A = 0 if tags is None else np.shape(tags[0])[1]
-        if self.A > EDGE_LIMITS["target_tag"]:
-            raise ValueError(f"a robot has {self.A} tags; edge ids name at most {EDGE_LIMITS['target_tag']}")
         if self.A:
             g.add_store("t_BA", Rn(d + 1))
             g.add_store("t_WA", Rn(d + 1))
