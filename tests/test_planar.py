@@ -407,7 +407,7 @@ def test_convergence_check_measures_the_move_in_standard_deviations(group):
     rng = np.random.default_rng(4)
     n, D = 40, group.tangent_dim
     A = rng.normal(size=(n, D, D))
-    st = SimpleNamespace(n=n, belief_lam=A @ np.swapaxes(A, 1, 2) + np.eye(D))
+    st = SimpleNamespace(n=n, belief_lam=A @ np.swapaxes(A, 1, 2) + np.eye(D), remote=np.zeros(n, dtype=bool))
     team = SimpleNamespace(d=group.dim, group=group, graph=SimpleNamespace(stores={"T_WB": st}))
     before = group.random(rng, (n,))
     for scale in (0.01, 0.1):
