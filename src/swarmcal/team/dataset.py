@@ -67,8 +67,11 @@ class Team(TeamGraph):
             bounds = self._bounds[sensor.name]
             sensor.add(self, t, self.observations[sensor.name].at(slice(bounds[t], bounds[t + 1])))
 
-    def _tags(self) -> np.ndarray | None:
-        return None if self.ds.tags is None or not self.local.all() else self.tag_values(self.ds.tags)
+    def local_tags(self) -> np.ndarray | None:
+        """``(A_local, 4)`` the current calibration [t_BA, offset] of the local robots' tags, in the dataset's
+        order (:attr:`~swarmcal.io.Dataset.tags`), None without tags."""
+        tags = self.ds.tags
+        return None if tags is None else self.tag_values(tags)[self.local[tags.robot]]
 
     def _positions(self, t: int) -> np.ndarray:
         """Robot positions ``(N, d)`` for the radio range: the truth where known, else the estimate."""
@@ -85,7 +88,7 @@ class Team(TeamGraph):
         for t in range(done, ds.steps + 1):
             poses[:, t] = self.group.compose(poses[:, t - 1], ds.odometry[m, t - 1])
         T_BS, t_BM = self.calibration()
-        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self._tags())
+        est = Estimate(robots=[ds.robots[i] for i in m], poses=poses, T_BS=T_BS, t_BM=t_BM, tags=self.local_tags())
         if with_sigma and done == ds.steps + 1:
             cov = self.graph.stores["T_WB"].covariance()[self.wb[m, :done]]
             add_sigmas(est, cov, self, self.config.calibrate)
@@ -95,7 +98,7 @@ class Team(TeamGraph):
         """The estimate of a solve ``result`` (:func:`~swarmcal.team.solve.run`) for ``output``."""
         T_BS, t_BM = self.calibration()
         est = Estimate(robots=[self.ds.robots[i] for i in self.mine], poses=result.poses(output).copy(),
-                       T_BS=T_BS, t_BM=t_BM, tags=self._tags())
+                       T_BS=T_BS, t_BM=t_BM, tags=self.local_tags())
         self.covariance_cost = team_covariance(est, self, result.covariance(output), self.config.covariance,
                                                self.config.seed, output, result.marginals)
         return est
