@@ -269,7 +269,9 @@ def cmd_solve(a: argparse.Namespace) -> int:
         from swarmcal.ros.commands import solve_bag
 
         return solve_bag(a, lambda ds, times, out: _solve_dataset(ds, a, times),
-                         lambda: _solver_config(a, PlanarConfig))
+                         lambda: _solver_config(a, PlanarConfig, clock_offsets=a.clock_offsets))
+    if a.duration is not None:
+        raise CliError("--duration applies to a 2D bag (--topics)")
     return _solve_dataset(read_dataset(Path(a.dataset)), a)
 
 
@@ -522,7 +524,8 @@ def _planar_config(a: argparse.Namespace) -> PlanarConfig:
 
     return _solver_config(a, PlanarConfig, subsample=a.subsample, odometry_calibration=a.odometry_calib,
                           calib_noise=a.calib_noise, noise=a.noise, landmarks=a.landmarks, start=a.start_prior,
-                          range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg)
+                          range_sigma=a.range_sigma, bearing_sigma_deg=a.bearing_sigma_deg,
+                          **({"clock_offsets": a.clock_offsets} if hasattr(a, "clock_offsets") else {}))
 
 
 def cmd_mrclam(a: argparse.Namespace) -> int:
@@ -578,6 +581,12 @@ def _add_mrclam_model_args(s: argparse.ArgumentParser) -> None:
                    help="solver step, s (default %(default)s)")
 
 
+def _add_clock_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--clock-offsets", choices=["estimate", "off"], default="estimate",
+                   help="2D: estimate each robot's clock offset against the first robot's (default) or take the "
+                        "clocks as one (docs/time.md)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="swarmcal", description=(
         "Distributed multi-robot localisation and extrinsic auto-calibration with Gaussian Belief "
@@ -611,6 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_solver_args(s)
     s.add_argument("--quiet", action="store_true", help="no progress bar or table")
     add_ros_args(s)
+    _add_clock_args(s)
+    s.add_argument("--duration", type=positive_float, metavar="S", help="2D bag: only the first S seconds")
     s.set_defaults(func=cmd_solve)
 
     from swarmcal.experiments import EXPERIMENTS
@@ -697,6 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_mrclam_model_args(s)
+    _add_clock_args(s)
     _add_solver_args(s)   # --seed also draws the calibration noise and the noise fit's hold-out
     add_ros_args(s, topics=False)
     s.set_defaults(func=cmd_mrclam)

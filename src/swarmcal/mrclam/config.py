@@ -15,6 +15,7 @@ NoiseMode = Literal["paper", "fitted", "given"]
 LandmarkMode = Literal["anchors", "unknown"]
 StartMode = Literal["auto", "groundtruth", "landmarks"]
 StepCovariances = Literal["written", "all"]
+ClockMode = Literal["estimate", "off"]
 
 DEG = math.pi / 180.0
 #: Odometry sigma per 1 s step (x, y, theta) of the paper.
@@ -39,6 +40,14 @@ ODOMETRY_GRADIENT_STEP = (0.02, 0.01)
 ODOMETRY_RECENTRE_STEPS = 30
 #: ... and :func:`batch_reference` re-linearises all of them and solves again this many times.
 ODOMETRY_RECENTRE_SOLVES = 2
+#: Clock offsets (docs/time.md): the prior std (s) of a robot's offset where TOPICS.toml gives none.
+CLOCK_OFFSET_STD = 1.0
+#: The coarse search's grid step (s) and robust cost cap (m): a detection off by more counts as this much.
+CLOCK_SEARCH_STEP = 0.02
+CLOCK_SEARCH_CAP = 0.5
+#: ... and the detection noise (m) its cost is scaled by against the offsets' priors (dataset 6's fitted
+#: range sigma, ~0.25 m, which also holds the pilot's position error)
+CLOCK_SEARCH_SIGMA = 0.25
 #: Floors and ceilings of fitted range-bearing sigmas (m, rad). The ceiling guards against a
 #: pilot whose calibration has not converged: on dataset 1 (cameras apparently yawed by up to
 #: ~10 deg) the uncapped fit gave 7.6-15.7 deg bearing sigmas, and the solve with them fitted
@@ -66,6 +75,10 @@ class PlanarConfig(SolverConfig):
     * ``landmarks`` "anchors" | "unknown"; ``start`` "auto" | "groundtruth" | "landmarks";
     * ``shift_measurements`` / ``shift_target`` / ``merge_detections``: the detection
       preprocessing (package docstring);
+    * ``clock_offsets`` "estimate" | "off": each robot's clock offset (s) against the first robot's,
+      estimated online (:mod:`swarmcal.mrclam.clock`, docs/time.md) with the prior std ``clock_offset_std``
+      (one for all, or one per robot), started by a coarse search over ``[-clock_search, clock_search]``
+      s on a landmark-only pilot of the first ``clock_search_seconds``;
     * ``seed`` also draws the calibration noise and the fit's held-out detections;
     * ``step_covariances``: the outputs whose covariances ``covariance`` computes as the steps go
       (:class:`~swarmcal.team.Recorder`): "written", only those of ``output`` (with the smoothed output
@@ -100,6 +113,10 @@ class PlanarConfig(SolverConfig):
     range_bearing_sigma: list | None = None
     #: with ``noise="given"``: the odometry's (x m, y m, theta rad) sigmas per step (None: the paper's)
     odometry_sigma: list | None = None
+    clock_offsets: ClockMode = "off"
+    clock_offset_std: float | list = CLOCK_OFFSET_STD
+    clock_search: float = 0.0
+    clock_search_seconds: float = 240.0
     #: "written": the method's covariances for ``output`` only, the beliefs' for the others, whose local
     #: solve at every step took 6 of 28 s CPU on dataset 6 (docs/performance.md); "all": for every output
     step_covariances: StepCovariances = "written"
@@ -107,7 +124,8 @@ class PlanarConfig(SolverConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         checks = {"noise": ("paper", "fitted", "given"), "landmarks": ("anchors", "unknown"),
-                  "start": ("auto", "groundtruth", "landmarks"), "step_covariances": ("written", "all")}
+                  "start": ("auto", "groundtruth", "landmarks"), "step_covariances": ("written", "all"),
+                  "clock_offsets": ("estimate", "off")}
         for name, allowed in checks.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
@@ -115,6 +133,11 @@ class PlanarConfig(SolverConfig):
             raise ValueError("noise 'given' needs range_bearing_sigma (each robot's range and bearing sigmas)")
         if not self.subsample > 0:
             raise ValueError(f"subsample must be positive, got {self.subsample}")
+        if not (np.asarray(self.clock_offset_std, dtype=float) > 0).all():
+            raise ValueError(f"clock_offset_std must be positive (s), got {self.clock_offset_std!r}")
+        if not (self.clock_search >= 0 and self.clock_search_seconds > 0):
+            raise ValueError(f"clock_search must be >= 0 and clock_search_seconds > 0, got {self.clock_search!r}, "
+                             f"{self.clock_search_seconds!r}")
         if self.odometry_sigma is not None:
             sigma = np.asarray(self.odometry_sigma, dtype=float)
             if self.noise != "given" or sigma.shape != (3,) or not (sigma > 0).all():

@@ -51,15 +51,19 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
         raise ValueError(f"no {trajectory!r} trajectory in this result; expected one of "
                          f"{', '.join(t for t in OUTPUTS if t != 'smoothed' or result.poses_smoothed is not None)}")
     names = robot_ids(result)
+    stamps = result.team_times()
     for i, name in enumerate(names):
         ok = np.isfinite(poses[i]).all(-1)
         path = out / f"{name}.tum"
-        write_tum(path, result.times[ok], se3_of_xytheta(poses[i][ok]))
+        write_tum(path, stamps[i, ok], se3_of_xytheta(poses[i][ok]))
         paths.append(path)
     path = out / "calibration.csv"
-    lines = ["robot,bs_x,bs_y,bs_theta,bm_x,bm_y"]
+    lines = ["robot,bs_x,bs_y,bs_theta,bm_x,bm_y,clock_offset_s,clock_offset_sigma_s"]
+    zeros = np.zeros(len(names))
+    offset = zeros if result.clock_offset is None else result.clock_offset
+    sigma = zeros if result.clock_offset_sigma is None else result.clock_offset_sigma
     for i, name in enumerate(names):
-        lines.append(",".join([name] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i])]))
+        lines.append(",".join([name] + [repr(float(v)) for v in (*result.T_BS[i], *result.t_BM[i], offset[i], sigma[i])]))
     path.write_text("\n".join(lines) + "\n")
     paths.append(path)
     if result.tags is not None:   # the format's tags.csv in 2D: the lever arm (x, y) and the range offset
@@ -76,7 +80,8 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
            "odometry_delay_s_turn_scale": result.odometry_calibration,
            "metrics": result.metrics if result.metrics is not None else "unscored",
            "settings": asdict(result.config), "range_bearing_sigma": result.noise.range_bearing,
-           "odometry_sigma": result.noise.odometry, "noise_correlation_time": result.noise.tau, "stats": stats}
+           "odometry_sigma": result.noise.odometry, "noise_correlation_time": result.noise.tau,
+           "clock_offsets": clock_report(result), "stats": stats}
     path = out / "metrics.json"
     path.write_text(json.dumps(json_safe(versioned(doc)), indent=1) + "\n")
     paths.append(path)
@@ -86,6 +91,16 @@ def write_mrclam_estimate(result: PlanarResult, out_dir: str | os.PathLike, plot
 
     paths += [p for p in planar_ros_outputs(result, out, trajectory) if p not in paths]
     return paths
+
+
+def clock_report(result: PlanarResult) -> dict | None:
+    """``metrics.json``'s ``clock_offsets`` (None when not estimated): per robot id the final offset and its
+    std (s), and the offsets after each step ``(K, N)`` with the steps' times (s, the team clock's)."""
+    if result.clock_offset_history is None:
+        return None
+    return {"robots": robot_ids(result), "offset_s": result.clock_offset, "sigma_s": result.clock_offset_sigma,
+            "step_time_s": result.times[:len(result.clock_offset_history)], "per_step_s": result.clock_offset_history,
+            "search": result.stats.get("clock_search")}
 
 
 def plot_trajectories(result: PlanarResult, path: str | os.PathLike, trajectory: str = "filter") -> Path:

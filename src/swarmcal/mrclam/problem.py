@@ -63,6 +63,12 @@ class PlanarProblem:
     tags: object = None
     ranges: object = None
     range_motion: np.ndarray | None = None
+    #: the robots' ground-truth logs (:class:`~swarmcal.mrclam.reader.GroundTruth`, team time; None where
+    #: none), from which :func:`swarmcal.mrclam.clock.at_offsets` samples ``groundtruth`` at a robot's clock
+    truth: list | None = None
+    #: each robot's clock offset (s) that ``groundtruth`` and ``start`` were sampled at, and the initial
+    #: value of its estimate (:mod:`swarmcal.mrclam.clock`)
+    clock_offset: np.ndarray | None = None
 
     @property
     def has_groundtruth(self) -> bool:
@@ -244,7 +250,9 @@ def prepare(log: MrclamLog, config: PlanarConfig) -> PlanarProblem:
                          landmark_subjects=lm.subject.copy(), landmark_positions=lm.position.copy(),
                          landmark_std=lm.std.copy(), T_BS0=T_BS0, t_BM0=t_BM0, start=start,
                          start_sigma=start_sigma, start_source=source, detections=det, skipped=skipped,
-                         tags=tags, ranges=ranges, range_motion=range_motion)
+                         tags=tags, ranges=ranges, range_motion=range_motion,
+                         truth=[log.robots[s].groundtruth if s in log.robots else None for s in robots],
+                         clock_offset=np.zeros(N))
 
 
 #: Range noise (m) where neither the input nor the data's own fit gives one (a pair of too few ranges).

@@ -13,6 +13,7 @@ import numpy as np
 from swarmcal.evaluation import planar_errors
 from swarmcal.lie import SE2, wrap_angle
 from swarmcal.mrclam.config import DEG, FITTED_ODOMETRY_HEADING_FLOOR, ODOMETRY_RECENTRE_SOLVES, PlanarConfig
+from swarmcal.mrclam.clock import at_offsets, search_offsets
 from swarmcal.mrclam.noise import (NoiseModel, _robust_scale, correlation_time, fit_noise, landmark_residuals,
                                   odometry_heading_sigma)
 from swarmcal.mrclam.problem import PlanarProblem, _compose, prepare
@@ -63,6 +64,16 @@ class PlanarResult:
     #: :class:`~swarmcal.io.Tags`, robot indices)
     tags: np.ndarray | None = None
     tag_list: object = None
+    #: clock offsets (s, robot index order; the first robot's 0, docs/time.md): the final estimate ``(N,)``,
+    #: its beliefs' std ``(N,)`` and the estimate after each step ``(K, N)``; zeros and None when not estimated
+    clock_offset: np.ndarray | None = None
+    clock_offset_sigma: np.ndarray | None = None
+    clock_offset_history: np.ndarray | None = None
+
+    def team_times(self) -> np.ndarray:
+        """``(N, K)``: the team time (s) of each robot's step poses, ``times - clock_offset[i]``."""
+        d = np.zeros(len(self.robots)) if self.clock_offset is None else np.nan_to_num(self.clock_offset)
+        return self.times[None, :] - d[:, None]
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """``(times (K,), x y theta (K, 3))`` of robot subject ``robot``."""
@@ -106,7 +117,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
     N = len(problem.robots)
     team = PlanarTeam(problem, config, noise, local=local)
     W = config.window
-    run = run_team(team, K, config, progress, problem.name, outputs=covariance_outputs(config))
+    run = run_team(team, K, config, progress, problem.name, outputs=covariance_outputs(config),
+                   on_step=(lambda t, k: t.record_clock()) if team.clocked else None)
 
     def xytheta(poses: np.ndarray | None) -> np.ndarray | None:   # (n_local, K, 3, 3) -> (N, K, 3)
         if poses is None:
@@ -118,7 +130,8 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
     poses, lagged, smoothed = xytheta(run.filter), xytheta(run.lagged), xytheta(run.smoothed)
     step_time, rss, iters, wall = run.step_time_s, run.rss_mib, run.iterations, run.wall_time_s
     T_BS, t_BM = (_scatter(a, team.mine, N) for a in team.calibration_xytheta())
-    p = problem
+    offset, offset_sigma = (_scatter(a, team.mine, N) for a in team.clock_offsets())
+    p = at_offsets(problem, offset) if team.clocked else problem   # the truth at each robot's clock
     res, obs = landmark_residuals(p, _pad(lagged, len(p.times)), T_BS, np.arange(K))
     ok = np.isfinite(res).all(axis=1)
     residual_scale = [[_robust_scale(res[ok & (obs == i), 0]), math.degrees(_robust_scale(res[ok & (obs == i), 1]))]
@@ -152,7 +165,32 @@ def solve_problem(problem: PlanarProblem, config: PlanarConfig, noise: NoiseMode
                         odometry_calibration=_scatter(team.odometry_calibration(), team.mine, N),
                         pose_covariance={"filter": run.filter_cov, "lagged": run.lagged_cov}
                         | ({} if run.smoothed_cov is None else {"smoothed": run.smoothed_cov}),
-                        tags=None if p.tags is None else team.tag_values(p.tags), tag_list=p.tags)
+                        tags=None if p.tags is None else team.tag_values(p.tags), tag_list=p.tags,
+                        clock_offset=offset, clock_offset_sigma=offset_sigma,
+                        clock_offset_history=np.array(team.clock_history) if team.clocked else None)
+
+
+def clock_start(problem: PlanarProblem, config: PlanarConfig, steps: int | None = None) -> tuple[PlanarProblem, dict]:
+    """The problem at the coarse clock offsets of :func:`~swarmcal.mrclam.clock.search_offsets` (its ground
+    truth and start at each robot's clock, the offsets' initial values) and the search's report: a pilot
+    solve of the first ``config.clock_search_seconds`` with the landmark detections only (the paper's
+    noise, smoothed), whose trajectories no clock offset shapes, then the
+    search over ``[-clock_search, clock_search]`` s. ``clock_search = 0``: no search, the offsets start at 0."""
+    if config.clock_search == 0:
+        return at_offsets(problem, np.zeros(len(problem.robots))), {"reach_s": 0.0}
+    t0 = time.perf_counter()
+    K = len(problem.times) if steps is None else min(steps, len(problem.times))
+    pilot_steps = max(2, min(K, int(round(config.clock_search_seconds / config.subsample)) + 1))
+    det = problem.detections
+    schedule = replace(config, covariance="beliefs", final_iters=0, clock_offsets="off")
+    pilot = solve_problem(replace(problem, detections=det.select(~det.is_robot)), schedule,
+                          NoiseModel.paper(len(problem.robots), config.subsample), steps=pilot_steps)
+    poses = pilot.poses_lagged if pilot.poses_smoothed is None else pilot.poses_smoothed
+    d, report = search_offsets(problem, poses, pilot_steps, config.clock_search,
+                               np.broadcast_to(np.asarray(config.clock_offset_std, dtype=float), (len(problem.robots),)))
+    report["time_s"] = time.perf_counter() - t0
+    report["offsets_s"] = d.tolist()
+    return at_offsets(problem, d), report
 
 
 def covariance_outputs(config: PlanarConfig) -> tuple[str, ...]:
@@ -250,6 +288,9 @@ def fit_and_solve(problem: PlanarProblem, config: PlanarConfig, progress: Callab
     """:func:`noise_model` (its odometry sigmas replaced by ``odometry_sigma (3,)`` when given), then
     :func:`solve_problem`; the fit's time is in ``stats["fit_time_s"]`` and in ``wall_time_s``."""
     t0 = time.perf_counter()
+    search = None
+    if config.clock_offsets == "estimate":
+        problem, search = clock_start(problem, config, steps)
     noise = noise_model(problem, config, steps)
     if odometry_sigma is not None:
         noise.odometry = np.asarray(odometry_sigma, dtype=float)
@@ -258,6 +299,8 @@ def fit_and_solve(problem: PlanarProblem, config: PlanarConfig, progress: Callab
     result.stats["fit_time_s"] = fit_time
     result.stats["wall_time_s"] += fit_time
     result.stats["reader_warnings"] = list(warnings)
+    if search is not None:
+        result.stats["clock_search"] = search
     return result
 
 

@@ -12,10 +12,12 @@ from swarmcal.factors import range_bearing, range_bearing_point
 from swarmcal.lie import SE2
 from swarmcal.mrclam.config import (CALIBRATION_NOISE, ODOMETRY_CALIBRATION_SIGMA, ODOMETRY_RECENTRE_STEPS,
                                     PlanarConfig)
+from swarmcal.mrclam.clock import marker_motion
 from swarmcal.mrclam.noise import NoiseModel
 from swarmcal.mrclam.problem import (PlanarProblem, _act, calibrated_commands, motion_between,
                                      odometry_at, shift_to_step)
 from swarmcal import sensors
+from swarmcal.sensors.clock import ClockRangeBearing
 from swarmcal.team import TeamGraph, edge_id
 from swarmcal.team.graph import tag_priors
 
@@ -44,9 +46,23 @@ class PlanarTeam(TeamGraph):
                 [odometry_calibration[:, 0], np.log(odometry_calibration[:, 1])])
             odo = (c0, ODOMETRY_CALIBRATION_SIGMA)
         ranging = problem.ranges is not None
+        clock = None
+        if config.clock_offsets == "estimate":
+            if local is not None and not np.all(local):
+                raise ValueError("clock_offsets='estimate' needs the whole team in one graph (a robot's process "
+                                 "would need the offsets in its boundary messages)")
+            sigma = np.broadcast_to(np.asarray(config.clock_offset_std, dtype=float), (N,)).copy()
+            sigma[0] = 0.0                                    # the first robot's clock is the team's
+            d0 = np.zeros(N) if problem.clock_offset is None else problem.clock_offset
+            clock = (d0, sigma)
         super().__init__(SE2, N, config, SE2.from_xytheta(bs0), bm0, prior, local=local,
                          odometry_calibration=odo, landmarks=L, tags=tag_priors(problem.tags, N, 2),
-                         sensors=[sensors.get("range")] if ranging else [])
+                         sensors=[sensors.get("range")] if ranging else [], clock_offsets=clock)
+        if self.clocked:
+            self.graph.add_batch("clock_range_bearing", ClockRangeBearing(2), ["T_WS", "t_WM", "clock_offset",
+                                                                              "clock_offset"], robust=config.robust)
+        #: per step added: the clock offsets ``(N,)`` s after its iterations (:meth:`record_clock`)
+        self.clock_history: list[np.ndarray] = []
         self._range_bounds = problem.ranges.step_bounds(len(problem.times)) if ranging else None
         if config.landmarks == "anchors":   # every robot its own copy of the surveyed map
             owner = np.repeat(self.mine, L)
@@ -173,7 +189,9 @@ class PlanarTeam(TeamGraph):
             z, delta_target = self._shift_calibrated(k, sel, z, delta_target)
         sigma = self.noise.range_bearing[obs]
         ws = self.ws[obs, k]
-        if rob.any():
+        if rob.any() and self.clocked:
+            self._add_clocked(k, sel[rob], z[rob], sigma[rob])
+        elif rob.any():
             o, t = obs[rob], tgt[rob]
             zr = z[rob]
             if self.config.shift_target:
@@ -202,6 +220,45 @@ class PlanarTeam(TeamGraph):
                 var = self.lm[t]
             self.add_landmark_range_bearing(k, o, var, z[lmk], sigma[lmk])
             self.used["landmark"] += int(lmk.sum())
+
+    def _add_clocked(self, k: int, rows: np.ndarray, z: np.ndarray, sigma: np.ndarray) -> None:
+        """Robot-to-robot detections ``rows`` of step ``k`` (``z (M, 2)`` moved to the step time for the
+        observer's motion) as :class:`~swarmcal.sensors.clock.ClockRangeBearing` factors: the target's marker
+        moved by its commands from its step time to its clock time ``s + delta0`` (``delta0`` the current
+        estimates' ``d_g - d_o``) at its current heading, its velocity there for the first-order rest."""
+        d, s = self.p.detections, self.graph.stores
+        o, g = d.observer[rows], d.target[rows]
+        off = s["clock_offset"].values[:, 0]
+        delta0 = off[self.co[g]] - off[self.co[o]]
+        t0 = self.p.times[k]
+        move, vel = np.zeros((len(rows), 2)), np.zeros((len(rows), 2))
+        bm0 = self.p.t_BM0[g]
+        for j in np.unique(g):
+            sel = g == j
+            t = d.time[rows[sel]] + delta0[sel]
+            odom = self._commands(j, t0, max(t0, float(t.max())), float(t.min()))
+            move[sel], vel[sel] = marker_motion(odom, t0, t, bm0[sel])
+        theta_g = SE2.as_xytheta(s["T_WB"].values[self.wb[g, k]])[:, 2]
+        theta_s = SE2.as_xytheta(s["T_WS"].values[self.ws[o, k]])[:, 2]
+        if self.config.shift_target:   # the shift at delta0, into the measurement (in S(k))
+            z = range_bearing(range_bearing_point(z) - _act(np.column_stack([np.zeros((len(o), 2)), theta_g - theta_s]),
+                                                            move))
+        v_W = _act(np.column_stack([np.zeros((len(o), 2)), theta_g]), vel)
+        self.graph.add_factors("clock_range_bearing", [self.ws[o, k], self.wm[g, k], self.co[o], self.co[g]],
+                               ClockRangeBearing.pack(z, v_W, delta0), sigma, self.robot[o], edge_id(k, o, g))
+        self.used["robot"] += len(rows)
+
+    def _commands(self, i: int, t0: float, t1: float, t_min: float | None = None):
+        """Robot ``i``'s commands around ``[min(t0, t_min), t1]``, at the current odometry calibration when it
+        is estimated."""
+        if not self.config.odometry_calibration:
+            return self.p.commands[i]
+        c = self.graph.stores["odometry_calibration"].values[self.oc[i]]
+        return calibrated_commands(self.p.commands[i], c, min(t0, t_min if t_min is not None else t0), t1)
+
+    def record_clock(self) -> None:
+        """Append the current clock offsets ``(N,)`` to :attr:`clock_history` (the driver's ``on_step``)."""
+        self.clock_history.append(self.clock_offsets()[0])
 
     def _calibrated_motion(self, i: int, t0: float, t1: np.ndarray) -> np.ndarray:
         """Robot ``i``'s motion ``(M, 3)`` from ``t0`` to each ``t1 (M,)`` by its commands at the current

@@ -35,7 +35,24 @@ def add_convert_parser(sub) -> None:
     s.add_argument("--step", type=positive_float, default=1.0, help="graph step written into TOPICS.toml, s (default "
                                                           "%(default)s; dataset: also the seconds between its steps)")
     s.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap", help="rosbag2 storage (default %(default)s)")
+    s.add_argument("--clock-offset", action="append", type=robot_value, default=[], metavar="ROBOT=S",
+                   help="mrclam: record everything ROBOT records (odometry, detections) on a clock S s ahead of the "
+                        "team's (ground truth stays in team time); repeatable (docs/time.md)")
+    s.add_argument("--clock-drift", action="append", type=robot_value, default=[], metavar="ROBOT=PPM",
+                   help="mrclam: ROBOT's clock also runs PPM parts per million fast from the log's start; repeatable")
     s.set_defaults(func=cmd_convert)
+
+
+def robot_value(text: str) -> tuple[str, float]:
+    """``ROBOT=NUMBER`` -> (robot id, float), for argparse (a bad one exits 2 naming it)."""
+    rid, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = float("nan")
+    if not sep or not rid or not np.isfinite(number):
+        raise argparse.ArgumentTypeError(f"expected ROBOT=NUMBER (e.g. Robot2=0.4), got {text!r}")
+    return rid, number
 
 
 def cmd_convert(a: argparse.Namespace) -> int:
@@ -47,11 +64,20 @@ def cmd_convert(a: argparse.Namespace) -> int:
         from swarmcal.mrclam.reader import read_mrclam
         from swarmcal.ros.convert import mrclam_to_bag
 
+        from swarmcal.ros.convert import clock_error
+
         log = read_mrclam(Path(a.source), allow_missing_robots=True)
         for w in log.warnings:
             print(f"swarmcal: note: {w}", file=sys.stderr)
-        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage)
+        offsets, drift = dict(a.clock_offset), dict(a.clock_drift)
+        problem = clock_error(log, offsets, drift)
+        if problem:
+            raise TopicsError(f"--clock-offset / --clock-drift: {problem}")
+        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, clock_offsets=offsets,
+                               clock_drift_ppm=drift)
     else:
+        if a.clock_offset or a.clock_drift:
+            raise TopicsError("--clock-offset / --clock-drift apply to 'convert mrclam'")
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag
 
@@ -147,7 +173,10 @@ def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
         raise TopicsError(f"--solver {a.solver}: a 2D bag is solved by GBP (the MR.CLAM model); the "
                           "centralised solvers take 3D bags and datasets")
     config = planar_config(topics, solver_2d())
-    result = solve_planar(log, topics, config, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet))
+    duration = getattr(a, "duration", None)
+    steps = None if duration is None else int(duration / config.subsample + 1e-9) + 1
+    result = solve_planar(log, topics, config, progress=lambda it, total, desc: progress(it, total, desc, not a.quiet),
+                          steps=steps)
     paths = write_mrclam_estimate(result, out, plot=importlib.util.find_spec("matplotlib") is not None)
     print(f"{log.name}: {result.stats['steps']} steps in {result.stats['wall_time_s']:.1f} s -> {out}")
     print(summary(result.metrics, result.config.output, [r.id for r in topics.robots]))

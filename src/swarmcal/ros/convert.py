@@ -7,7 +7,10 @@ the subject seen, ``RobotK`` or ``landmarkK``; the translation is the point at (
 ``/RobotK/groundtruth`` PoseStamped in ``map``. TOPICS.toml lists the landmarks with their
 surveyed position and std and starts each robot at its ground truth where it has one. The
 detections of barcodes absent from ``Barcodes.dat`` are not in the log (the reader drops and
-counts them), so they are not in the bag either.
+counts them), so they are not in the bag either. ``clock_offsets`` / ``clock_drift_ppm`` put a robot's
+recordings on its own clock (issue 28, docs/time.md): its odometry and detections (header.stamp and
+record time) at ``t + S + ppm 1e-6 (t - t_0)`` (``t_0`` the log's first odometry time); ground truth stays
+in the team's (the log's) time.
 
 A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/odom``
 nav_msgs/Odometry (the odometry composed from the identity, frame ``<id>/odom``),
@@ -54,9 +57,30 @@ def _pose7(T: np.ndarray) -> np.ndarray:
     return np.concatenate([SE3.translation(T), SO3.as_quaternion(SE3.rotation(T))], axis=-1)
 
 
-def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, storage: str = "mcap") -> TopicMap:
+def clock_error(log: MrclamLog, offsets: dict[str, float], drift_ppm: dict[str, float]) -> str | None:
+    """Why ``offsets`` / ``drift_ppm`` (robot id -> s, ppm) cannot apply to ``log`` (a robot it lacks, a
+    non-finite value), or None."""
+    ids = [f"Robot{k}" for k in sorted(log.robots)]
+    for what, values in (("clock offset", offsets), ("clock drift", drift_ppm)):
+        for rid, v in values.items():
+            if rid not in ids:
+                return f"{what} of {rid}: no such robot in {log.name}; it has {', '.join(ids)}"
+            if not np.isfinite(v):
+                return f"{what} of {rid}: {v!r} is not a finite number"
+    return None
+
+
+def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, storage: str = "mcap",
+                  clock_offsets: dict[str, float] | None = None,
+                  clock_drift_ppm: dict[str, float] | None = None) -> TopicMap:
     """Write ``log`` as the rosbag2 directory ``out`` (must not exist; ``storage`` "mcap" or "sqlite3")
-    with ``out/TOPICS.toml``."""
+    with ``out/TOPICS.toml``; ``clock_offsets`` (robot id -> s) and ``clock_drift_ppm`` (robot id -> ppm)
+    put those robots' odometry and detections on their own clocks (module docstring)."""
+    offsets, drift = dict(clock_offsets or {}), dict(clock_drift_ppm or {})
+    problem = clock_error(log, offsets, drift)
+    if problem:
+        raise ValueError(problem)
+    t_first = min(r.odometry.t[0] for r in log.robots.values())
     out = Path(out)
     subject_name = {s: f"Robot{s}" for s in log.robots}
     subject_name.update({int(s): f"landmark{int(s)}" for s in log.landmarks.subject})
@@ -65,13 +89,17 @@ def mrclam_to_bag(log: MrclamLog, out: str | os.PathLike, step: float = 1.0, sto
         for k, r in sorted(log.robots.items()):
             rid = f"Robot{k}"
             od = r.odometry
-            for t, v, w in zip(od.t.tolist(), od.v.tolist(), od.w.tolist()):
+
+            def clock(t: np.ndarray, rid: str = rid) -> np.ndarray:   # team time -> this robot's clock
+                return t + offsets.get(rid, 0.0) + 1e-6 * drift.get(rid, 0.0) * (t - t_first)
+
+            for t, v, w in zip(clock(od.t).tolist(), od.v.tolist(), od.w.tolist()):
                 bag.write_raw(f"/{rid}/cmd_vel", TWIST, t,
                               encode_twist_stamped(t, f"{rid}/base_link", (v, 0.0, 0.0, 0.0, 0.0, w)))
             ms = r.measurements
             child = [subject_name.get(int(s), f"subject{int(s)}") for s in ms.subject]
             pts = np.stack([ms.range * np.cos(ms.bearing), ms.range * np.sin(ms.bearing), np.zeros(len(ms.t))], -1)
-            _write_detections(bag, f"/{rid}/detections", f"{rid}/sensor", ms.t, child, pts)
+            _write_detections(bag, f"/{rid}/detections", f"{rid}/sensor", clock(ms.t), child, pts)
             gt_topic = None
             if r.groundtruth is not None:
                 gt_topic = f"/{rid}/groundtruth"

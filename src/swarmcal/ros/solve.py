@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from swarmcal.mrclam.config import (START_SIGMA_GROUNDTRUTH, START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN,
+from swarmcal.mrclam.config import (CLOCK_OFFSET_STD, START_SIGMA_GROUNDTRUTH, START_SIGMA_LANDMARKS, START_SIGMA_LANDMARKS_UNKNOWN,
                                     PlanarConfig)
 from swarmcal.mrclam.problem import landmark_start, prepare
 from swarmcal.mrclam.reader import MrclamError, MrclamLog
@@ -24,8 +24,14 @@ from swarmcal.ros.topics import TopicMap, TopicsError
 
 
 def planar_config(topics: TopicMap, base: PlanarConfig | None = None) -> PlanarConfig:
-    """``base`` (default: the MR.CLAM defaults) with the bag's step, noise and start mode."""
-    cfg = replace(base or PlanarConfig(), subsample=topics.step)
+    """``base`` (default: the MR.CLAM defaults) with the bag's step, noise, start mode and clock offsets'
+    prior stds (``[[robot]] clock_offset_std``, :data:`~swarmcal.mrclam.config.CLOCK_OFFSET_STD` where absent)."""
+    from swarmcal.ros.bag import subject_numbers
+
+    subjects = subject_numbers(topics)[0]     # the problem's robots are these, sorted
+    std = [CLOCK_OFFSET_STD if r.clock_offset_std is None else r.clock_offset_std
+           for _, r in sorted(zip(subjects, topics.robots), key=lambda x: x[0])]
+    cfg = replace(base or PlanarConfig(), subsample=topics.step, clock_offset_std=std)
     n = topics.noise
     if n.given:
         cfg = replace(cfg, noise="paper", range_sigma=n.range,

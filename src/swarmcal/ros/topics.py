@@ -18,6 +18,8 @@ The schema (``docs/ros2.md`` documents it for users and other tools)::
     detections = "/Robot1/detections"    # optional tf2_msgs/TFMessage
     groundtruth = "/Robot1/groundtruth"  # optional geometry_msgs/PoseStamped
     start = "groundtruth"                # | "landmarks" | [x, y, theta] | [x, y, z, qx, qy, qz, qw]
+    clock_offset_std = 1.0               # optional (2D): prior std of this robot's clock offset, s (default 1;
+                                         # the first robot's clock is the team's, its offset 0)
     [[robot.tag]]            # optional point sensors on the robot (a UWB antenna)
     id = "Robot1_uwb"        # unique among tags, landmarks and robots
     position = [0.0, 0.0]    # prior t_BA in the base frame, m
@@ -91,13 +93,15 @@ class Landmark:
 
 @dataclass(frozen=True)
 class Robot:
-    """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,)."""
+    """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,);
+    ``clock_offset_std``: the prior std (s) of its clock offset (None: the default, docs/time.md)."""
 
     id: str
     odometry: str
     detections: str | None
     groundtruth: str | None
     start: str | np.ndarray
+    clock_offset_std: float | None = None
 
 
 @dataclass(frozen=True)
@@ -231,7 +235,7 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
     robots, tags, tag_keys = [], [], []
     for j, r in enumerate(_tables(source, doc, "robot")):
         where = f"robot[{j}]"
-        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "tag"})
+        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "tag", "clock_offset_std"})
         _required(source, where, r, ("id", "odometry"))
         rid = _string(source, f"{where}.id", r["id"])
         if not ROBOT_ID.fullmatch(rid):
@@ -252,7 +256,9 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
                 if abs(np.linalg.norm(q) - 1.0) > 1e-3:
                     raise _fail(source, f"{where}.start", f"quaternion has norm {np.linalg.norm(q)!r}, expected 1")
         robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics.get("detections"),
-                            groundtruth=topics.get("groundtruth"), start=start))
+                            groundtruth=topics.get("groundtruth"), start=start,
+                            clock_offset_std=_number(source, f"{where}.clock_offset_std", r["clock_offset_std"],
+                                                     positive=True) if "clock_offset_std" in r else None))
         for k, tg in enumerate(_tables(source, r, "tag", f"{where}.tag")):
             at = f"{where}.tag[{k}]"
             _unknown(source, f"{at}.", tg, {"id", "position", "std", "offset_std"})
@@ -377,6 +383,8 @@ def format_topics(topics: TopicMap) -> str:
         lines += ["", "[[robot]]", f"id = {_toml_value(r.id)}"]
         lines += [f"{role} = {_toml_value(getattr(r, role))}" for role in ROBOT_ROLES if getattr(r, role) is not None]
         lines.append(f"start = {_toml_value(r.start)}")
+        if r.clock_offset_std is not None:
+            lines.append(f"clock_offset_std = {_toml_value(r.clock_offset_std)}")
         for tag in (t for t in topics.tags if t.robot == r.id):
             lines += ["", "[[robot.tag]]", f"id = {_toml_value(tag.id)}", f"position = {_toml_value(tag.position)}",
                       f"std = {_toml_value(tag.std)}"]

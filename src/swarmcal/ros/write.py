@@ -48,7 +48,9 @@ class Trajectories:
     axes, or None; ``T_BS (N, 4, 4)``, ``t_BM (N, 3)``; ``online (N, K, 4, 4)``: each step's pose
     as the robots knew it at that step (None: unknown); ``groundtruth (N, K, 4, 4)`` NaN where
     unknown, or None; ``landmarks (L, 3)`` surveyed markers or None; ``dimension`` 2 or 3;
-    ``tags``: each antenna's ``(robot index, tag id, t_BA (3,))``, or None.
+    ``tags``: each antenna's ``(robot index, tag id, t_BA (3,))``, or None; ``clock_offset (N,)`` s: robot
+    ``i``'s step ``k`` is at team time ``times[k] - clock_offset[i]`` (its clock ran ahead; None: all 0),
+    the stamp its poses are written with.
     """
 
     names: list[str]
@@ -62,6 +64,12 @@ class Trajectories:
     landmarks: np.ndarray | None = None
     dimension: int = 3
     tags: list[tuple[int, str, np.ndarray]] | None = None
+    clock_offset: np.ndarray | None = None
+
+    def robot_times(self) -> np.ndarray:
+        """``(N, K)``: the team time (s) of each robot's poses."""
+        d = np.zeros(len(self.names)) if self.clock_offset is None else np.asarray(self.clock_offset, dtype=float)
+        return np.asarray(self.times, dtype=float)[None, :] - d[:, None]
 
 
 def tag_frames(tags, values: np.ndarray | None) -> list[tuple[int, str, np.ndarray]] | None:
@@ -123,7 +131,8 @@ def planar_trajectories(result, trajectory: str | None = None, names: list[str] 
         covariance=None if cov is None else planar_covariance_ros(poses, cov),
         online=planar_se3(result.poses), groundtruth=planar_se3(gt) if np.isfinite(gt).any() else None,
         landmarks=np.concatenate([lm, np.zeros((len(lm), 1))], axis=1) if len(lm) else None, dimension=2,
-        tags=tag_frames(getattr(result, "tag_list", None), getattr(result, "tags", None)))
+        tags=tag_frames(getattr(result, "tag_list", None), getattr(result, "tags", None)),
+        clock_offset=None if getattr(result, "clock_offset", None) is None else np.nan_to_num(result.clock_offset))
 
 
 def estimate_trajectories(est, times: np.ndarray | None = None, groundtruth=None, tags=None) -> Trajectories:
@@ -287,24 +296,25 @@ def write_estimate_mcap(path: str | os.PathLike, traj: Trajectories) -> Path:
         raise ValueError(f"{path}: the estimate has no finite pose")
     Q = np.zeros(ok.shape + (4,))
     Q[ok] = SO3.as_quaternion(traj.T_WB[ok][:, :3, :3])     # all at once, not one per message
+    stamp = traj.robot_times()                                # (N, K) each robot's poses in team time
     with BagWriter(path, single_file=True) as bag:
         m = bag.msgs
-        t0 = float(traj.times[steps[0]])
+        t0 = float(stamp[:, steps[0]].min())
         bag.write_calibration(t0, traj.names, traj.T_BS, traj.t_BM, traj.tags)
         for k in steps:
-            t = float(traj.times[k])
+            t = float(stamp[ok[:, k], k].min())
             bag.write(TF_TOPIC, "tf2_msgs/msg/TFMessage", t,
-                      m.tf([m.transform(t, MAP_FRAME, f"{rid}/base_link", traj.T_WB[i, k], Q[i, k])
+                      m.tf([m.transform(float(stamp[i, k]), MAP_FRAME, f"{rid}/base_link", traj.T_WB[i, k], Q[i, k])
                             for i, rid in enumerate(traj.names) if ok[i, k]]))
             for i, rid in enumerate(traj.names):
                 if ok[i, k]:
                     cov = np.zeros((6, 6)) if traj.covariance is None else traj.covariance[i, k]
-                    bag.write(f"/{rid}/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", t,
-                              m.pose_covariance(t, MAP_FRAME, traj.T_WB[i, k], cov, Q[i, k]))
-        t_end = float(traj.times[steps[-1]])
+                    bag.write(f"/{rid}/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", float(stamp[i, k]),
+                              m.pose_covariance(float(stamp[i, k]), MAP_FRAME, traj.T_WB[i, k], cov, Q[i, k]))
+        t_end = float(stamp[:, steps[-1]].max())
         for i, rid in enumerate(traj.names):
             bag.write(f"/{rid}/path", "nav_msgs/msg/Path", t_end,
-                      m.path(t_end, MAP_FRAME, traj.times[ok[i]], traj.T_WB[i, ok[i]], Q[i, ok[i]]))
+                      m.path(t_end, MAP_FRAME, stamp[i, ok[i]], traj.T_WB[i, ok[i]], Q[i, ok[i]]))
     return path
 
 
@@ -313,10 +323,11 @@ def write_ros_estimate(out: str | os.PathLike, traj: Trajectories) -> list[Path]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
+    stamp = traj.robot_times()
     for i, rid in enumerate(traj.names):
         ok = np.isfinite(traj.T_WB[i]).all(axis=(-2, -1))
         path = out / f"{rid}.tum"
-        write_tum(path, traj.times[ok], traj.T_WB[i, ok])
+        write_tum(path, stamp[i, ok], traj.T_WB[i, ok])
         paths.append(path)
     if rosbags_available():
         paths.append(write_estimate_mcap(out / "estimate.mcap", traj))

@@ -97,7 +97,8 @@ class TeamGraph:
                  owners: np.ndarray | None = None, local: np.ndarray | None = None,
                  odometry_calibration: tuple[np.ndarray, np.ndarray] | None = None,
                  landmarks: int = 0, formulation: Formulation = "restructured",
-                 tags: tuple[np.ndarray, np.ndarray] | None = None, sensors: Sequence[Sensor] = ()) -> None:
+                 tags: tuple[np.ndarray, np.ndarray] | None = None, sensors: Sequence[Sensor] = (),
+                 clock_offsets: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """``T_BS0 (N, *G)``, ``t_BM0 (N, d)``: initial calibration; ``calibration_prior``: ``(T_BS mean,
         sigma (N, dof), t_BM mean, sigma (N, d))`` (priors only with ``config.calibrate``);
         ``owners (N,)``: the process owning robot ``i``'s sub-graph (default: itself; zeros: one
@@ -109,7 +110,10 @@ class TeamGraph:
         ``T_WS`` / ``t_WM``: what the centralised baselines solve; no window); ``tags``: ``(a_B prior
         mean (N, A, d+1), sigma (N, A, d+1))`` of ``A`` tags per robot (lever arm and range offset,
         :class:`~swarmcal.factors.TagCalibration`); ``sensors``: the catalogue's sensors whose factor
-        batches the graph holds (:mod:`swarmcal.sensors`) beside range-bearing's own."""
+        batches the graph holds (:mod:`swarmcal.sensors`) beside range-bearing's own; ``clock_offsets``:
+        ``(initial (N,), prior sigma (N,))`` s to estimate each robot's clock offset ``d_i`` (a static R^1
+        variable ``clock_offset``, :mod:`swarmcal.sensors.clock`) with a prior at 0; a sigma of 0 holds
+        that robot's at its initial value (the team clock's robot)."""
         if group not in POINT_DIM:
             raise ValueError(f"the team's pose group must be SE2 or SE3, not {group!r}")
         self.group, self.config, self.formulation = group, config, formulation
@@ -152,11 +156,15 @@ class TeamGraph:
             g.add_store("t_WA", Rn(d + 1))
             g.add_batch("tag_calibration", factors.TagCalibration(d), ["t_WA", "T_WB", "t_BA"])
             g.add_batch("tag_prior", factors.Prior(Rn(d + 1)), ["t_BA"])
+        self.clocked = clock_offsets is not None
+        if self.clocked:
+            g.add_store("clock_offset", Rn(1))
+            g.add_batch("clock_offset_prior", factors.Prior(Rn(1)), ["clock_offset"])
         self.sensors = tuple(sensors)
         for sensor in self.sensors:
             sensor.declare(self)
         kept = ["T_WB", "T_BS", "t_BM"] + (["odometry_calibration"] if self.calibrated_odometry else [])
-        kept += ["t_BA"] * self.A
+        kept += ["t_BA"] * self.A + (["clock_offset"] if self.clocked else [])
         g.add_batch("marginal", factors.Marginal(tuple(g.stores[k].group for k in kept)), kept)
         s, m, r = g.stores, self.mine, self.robot[self.mine]
         fixed = not config.calibrate
@@ -177,6 +185,14 @@ class TeamGraph:
             self.ba[m] = s["t_BA"].add(a0.reshape(-1, d + 1), owner=np.repeat(r, self.A)).reshape(-1, self.A)
             g.add_factors("tag_prior", [self.ba[m].ravel()], a0.reshape(-1, d + 1), a_sigma.reshape(-1, d + 1),
                           np.repeat(r, self.A))
+        self.co = np.full(N, -1)
+        if self.clocked:
+            d0, d_sigma = (np.asarray(a, dtype=float).reshape(N)[m] for a in clock_offsets)
+            held = ~(d_sigma > 0)
+            self.co[m] = s["clock_offset"].add(d0[:, None], owner=r, fixed=held)
+            if (~held).any():
+                g.add_factors("clock_offset_prior", [self.co[m][~held]], np.zeros((int((~held).sum()), 1)),
+                              d_sigma[~held, None], r[~held])
         self.lm = np.full(landmarks, -1)
         self._tables = np.full((3 + self.A, N, 16), -1)   # wb, ws, wm, wa per tag with room to grow
         self.comm = CommunicationModel(config.comm_failure, config.comm_range, np.random.default_rng(config.seed + 1))
@@ -216,7 +232,8 @@ class TeamGraph:
         m = self.mine
         slots = [("T_BS", self.bs[m]), ("t_BM", self.bm[m])]
         slots += [("odometry_calibration", self.oc[m])] if self.calibrated_odometry else []
-        return slots + [("t_BA", self.ba[m, j]) for j in range(self.A)]
+        return (slots + [("t_BA", self.ba[m, j]) for j in range(self.A)]
+                + ([("clock_offset", self.co[m])] if self.clocked else []))
 
     def add_poses(self, k: int, T_WB: np.ndarray) -> None:
         """New variables of step ``k`` for the local robots at ``T_WB (n_local, *G)``, with their
@@ -378,7 +395,8 @@ class TeamGraph:
         return remap
 
     #: the static index tables and their stores
-    _STATIC_TABLES = (("T_BS", "bs"), ("t_BM", "bm"), ("landmark", "lm"), ("odometry_calibration", "oc"), ("t_BA", "ba"))
+    _STATIC_TABLES = (("T_BS", "bs"), ("t_BM", "bm"), ("landmark", "lm"), ("odometry_calibration", "oc"), ("t_BA", "ba"),
+                      ("clock_offset", "co"))
 
     def _table_stores(self) -> list[str]:
         """The store of each row of the per-step tables: ``T_WB``, ``T_WS``, ``t_WM``, then ``t_WA`` per tag."""
@@ -510,6 +528,16 @@ class TeamGraph:
         """``T_BS (n_local, *G)``, ``t_BM (n_local, d)`` of the local robots."""
         s, m = self.graph.stores, self.mine
         return s["T_BS"].values[self.bs[m]].copy(), s["t_BM"].values[self.bm[m]].copy()
+
+    def clock_offsets(self) -> tuple[np.ndarray, np.ndarray]:
+        """The local robots' clock offsets ``(n_local,)`` s and their beliefs' standard deviations ``(n_local,)``
+        s (0 for one held fixed); zeros without clock offsets."""
+        if not self.clocked:
+            return np.zeros(len(self.mine)), np.zeros(len(self.mine))
+        st, idx = self.graph.stores["clock_offset"], self.co[self.mine]
+        lam = st.belief_lam[idx][:, 0, 0]
+        sigma = np.where(st.fixed[idx] | ~(lam > 0), 0.0, 1.0 / np.sqrt(np.maximum(lam, 1e-300)))
+        return st.values[idx][:, 0].copy(), sigma
 
     def tag_values(self, tags) -> np.ndarray:
         """``(A, d+1)`` the current calibration [t_BA, range offset] of the tags of
