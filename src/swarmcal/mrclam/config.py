@@ -48,6 +48,8 @@ CLOCK_SEARCH_CAP = 0.5
 #: ... and the detection noise (m) its cost is scaled by against the offsets' priors (dataset 6's fitted
 #: range sigma, ~0.25 m, which also holds the pilot's position error)
 CLOCK_SEARCH_SIGMA = 0.25
+#: ... and the std (s) taken for the offsets it finds (the first-pose priors at the ground truth widen by it)
+CLOCK_SEARCH_STD = 0.1
 #: Floors and ceilings of fitted range-bearing sigmas (m, rad). The ceiling guards against a
 #: pilot whose calibration has not converged: on dataset 1 (cameras apparently yawed by up to
 #: ~10 deg) the uncapped fit gave 7.6-15.7 deg bearing sigmas, and the solve with them fitted

@@ -12,8 +12,8 @@ import numpy as np
 
 from swarmcal.evaluation import planar_errors
 from swarmcal.lie import SE2, wrap_angle
-from swarmcal.mrclam.config import DEG, FITTED_ODOMETRY_HEADING_FLOOR, ODOMETRY_RECENTRE_SOLVES, PlanarConfig
-from swarmcal.mrclam.clock import at_offsets, search_offsets
+from swarmcal.mrclam.config import CLOCK_SEARCH_STD, DEG, FITTED_ODOMETRY_HEADING_FLOOR, ODOMETRY_RECENTRE_SOLVES, PlanarConfig
+from swarmcal.mrclam.clock import at_offsets, command_at, search_offsets
 from swarmcal.mrclam.noise import (NoiseModel, _robust_scale, correlation_time, fit_noise, landmark_residuals,
                                   odometry_heading_sigma)
 from swarmcal.mrclam.problem import PlanarProblem, _compose, prepare
@@ -176,8 +176,9 @@ def clock_start(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     solve of the first ``config.clock_search_seconds`` with the landmark detections only (the paper's
     noise, smoothed), whose trajectories no clock offset shapes, then the
     search over ``[-clock_search, clock_search]`` s. ``clock_search = 0``: no search, the offsets start at 0."""
+    std = np.broadcast_to(np.asarray(config.clock_offset_std, dtype=float), (len(problem.robots),))
     if config.clock_search == 0:
-        return at_offsets(problem, np.zeros(len(problem.robots))), {"reach_s": 0.0}
+        return start_spread(at_offsets(problem, np.zeros(len(problem.robots))), std), {"reach_s": 0.0}
     t0 = time.perf_counter()
     K = len(problem.times) if steps is None else min(steps, len(problem.times))
     pilot_steps = max(2, min(K, int(round(config.clock_search_seconds / config.subsample)) + 1))
@@ -186,11 +187,23 @@ def clock_start(problem: PlanarProblem, config: PlanarConfig, steps: int | None 
     pilot = solve_problem(replace(problem, detections=det.select(~det.is_robot)), schedule,
                           NoiseModel.paper(len(problem.robots), config.subsample), steps=pilot_steps)
     poses = pilot.poses_lagged if pilot.poses_smoothed is None else pilot.poses_smoothed
-    d, report = search_offsets(problem, poses, pilot_steps, config.clock_search,
-                               np.broadcast_to(np.asarray(config.clock_offset_std, dtype=float), (len(problem.robots),)))
+    d, report = search_offsets(problem, poses, pilot_steps, config.clock_search, std)
     report["time_s"] = time.perf_counter() - t0
     report["offsets_s"] = d.tolist()
-    return at_offsets(problem, d), report
+    return start_spread(at_offsets(problem, d), np.minimum(std, CLOCK_SEARCH_STD)), report
+
+
+def start_spread(problem: PlanarProblem, std: np.ndarray) -> PlanarProblem:
+    """``problem`` with the first-pose prior of each robot started at its ground truth widened by its motion
+    over its clock offset's uncertainty ``std (N,)`` s: the truth is in team time, the pose at the robot's
+    clock, so the prior's position sigma grows by ``|v| std`` and its heading sigma by ``|w| std`` (``v``,
+    ``w`` its commands at the first step; the first robot's clock is the team's)."""
+    sigma = problem.start_sigma.copy()
+    for i in range(1, len(problem.robots)):
+        if problem.start_source[i] == "groundtruth" and problem.commands[i] is not None:
+            v, w = command_at(problem.commands[i], problem.times[:1])
+            sigma[i] = np.hypot(sigma[i], [abs(v[0]) * std[i], abs(w[0]) * std[i]])
+    return replace(problem, start_sigma=sigma)
 
 
 def covariance_outputs(config: PlanarConfig) -> tuple[str, ...]:
