@@ -108,3 +108,51 @@ def test_the_coarse_search_finds_offsets_beyond_the_gradients_reach() -> None:
     np.testing.assert_allclose(problem.clock_offset, [0.0, 1.7, -1.9], atol=0.1)
     est = solve_mrclam(_team_log(offset), config)
     np.testing.assert_allclose(est.clock_offset, [0.0, 1.7, -1.9], atol=0.03)
+
+
+# --------------------------------------------------------------------------- the converter and TOPICS.toml
+
+def test_topics_clock_offset_std_reads_writes_and_refuses_a_bad_one() -> None:
+    pytest.importorskip("rosbags")
+    from test_ros import GOOD
+    from swarmcal.ros.topics import TopicsError, format_topics, parse_topics
+
+    text = GOOD.replace('start = "groundtruth"', 'start = "groundtruth"\nclock_offset_std = 0.5', 1)
+    t = parse_topics(text)
+    assert [r.clock_offset_std for r in t.robots] == [0.5, None]
+    assert [r.clock_offset_std for r in parse_topics(format_topics(t)).robots] == [0.5, None]
+    with pytest.raises(TopicsError, match=r"robot\[0\]\.clock_offset_std"):
+        parse_topics(text.replace("clock_offset_std = 0.5", "clock_offset_std = -1"), "T.toml")
+
+
+def test_convert_puts_a_robots_recordings_on_its_clock(tmp_path, capsys) -> None:
+    pytest.importorskip("rosbags")
+    from test_ros import DATASET6, _slice_mrclam
+    from swarmcal.cli import main
+    from swarmcal.ros.bag import read_bag
+    from swarmcal.ros.topics import read_topics
+
+    if not DATASET6.is_dir():
+        pytest.skip("MR.CLAM data not found")
+    _slice_mrclam(DATASET6, tmp_path / "dat", 25.0)
+    bags = {}
+    for name, extra in (("plain", []), ("shifted", ["--clock-offset", "Robot2=0.4", "--clock-offset", "Robot3=-1.5",
+                                                    "--clock-drift", "Robot3=100"])):
+        assert main(["convert", "mrclam", str(tmp_path / "dat"), "--out", str(tmp_path / name)] + extra) == 0
+        bags[name] = read_bag(tmp_path / name, read_topics(tmp_path / name / "TOPICS.toml"))
+    a, b = bags["plain"].topics, bags["shifted"].topics
+    t0 = min(a[f"/Robot{k}/cmd_vel"].t[0] for k in range(1, 6))
+    for topic in ("cmd_vel", "detections"):
+        np.testing.assert_allclose(b[f"/Robot2/{topic}"].t, a[f"/Robot2/{topic}"].t + 0.4, atol=1e-9)
+        t = a[f"/Robot3/{topic}"].t
+        np.testing.assert_allclose(b[f"/Robot3/{topic}"].t, t - 1.5 + 1e-4 * (t - t0), atol=1e-9)
+        np.testing.assert_array_equal(b[f"/Robot1/{topic}"].t, a[f"/Robot1/{topic}"].t)
+    for k in (2, 3):   # ground truth stays in team time
+        np.testing.assert_array_equal(b[f"/Robot{k}/groundtruth"].t, a[f"/Robot{k}/groundtruth"].t)
+    capsys.readouterr()
+    for bad, words in (("Robot9=1", ["Robot9", "no such robot"]), ("Robot2=abc", ["--clock-offset", "ROBOT=NUMBER"]),
+                       ("Robot2", ["ROBOT=NUMBER"]), ("Robot2=nan", ["ROBOT=NUMBER"])):
+        assert main(["convert", "mrclam", str(tmp_path / "dat"), "--out", str(tmp_path / "bad"), "--clock-offset", bad]) == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), err
+        assert not (tmp_path / "bad").exists()
