@@ -94,6 +94,17 @@ at the delays of dataset 6), and the detections are moved to the step time by th
 commands at the current estimate of ``c`` when they are added (exact integration, not first
 order). ``c`` is kept by the sliding window like ``T_BS``.
 
+Clock offsets (``clock_offsets``, issue 28, docs/time.md)
+---------------------------------------------------------
+Robot ``i``'s clock may read team time ``+ d_i`` (the team clock is the first robot's, ``d_0 = 0``); its
+own data share its clock, so its step-k pose sits at its clock time ``t_k`` (team time ``t_k - d_i``).
+With ``clock_offsets="estimate"`` each robot gets ``d_i`` in R^1 (a ``Prior`` at 0, std
+``clock_offset_std``; the first robot's held at 0), its robot-to-robot detections become
+:class:`~swarmcal.sensors.clock.ClockRangeBearing` on ``(T_WS(k), t_WM_g(k), d_o, d_g)``: the target's
+marker moved by its commands to its clock time ``s + d_g - d_o`` at the estimates when the factor is
+added, and to first order along its velocity beyond; ``d`` is kept by the window like ``T_BS``. Ground
+truth stays in team time and is compared at ``t_k - d_i`` (:func:`~swarmcal.mrclam.clock.at_offsets`).
+
 Sliding window
 --------------
 With ``window = W`` the graph holds the last ``W`` steps: before step ``k`` is added, the
