@@ -38,6 +38,7 @@ def test_clock_range_bearing_jacobians_match_finite_differences(dim: int) -> Non
 
 
 TRUE_OFFSET = {1: 0.0, 2: 0.4, 3: -0.6}
+T0 = 100.0   # the log's start (s; a bag holds no negative times)
 LANDMARKS = np.array([[5.0, 0.0], [-4.0, 4.0], [0.0, -5.0], [3.0, 4.0]])
 
 
@@ -56,7 +57,8 @@ def _team_log(offset: dict[int, float], seed: int = 0, duration: float = 70.0, r
         x = np.concatenate([[k - 2.0], (k - 2.0) + np.cumsum(v * np.cos(theta[:-1]) * dt)])
         y = np.concatenate([[0.0], np.cumsum(v * np.sin(theta[:-1]) * dt)])
         truth.append((x, y, np.unwrap(theta)))
-        robots[k] = (Odometry(t=t + offset[k], v=np.full(len(t), v), w=w), GroundTruth(t, x, y, np.angle(np.exp(1j * theta))))
+        robots[k] = (Odometry(t=T0 + t + offset[k], v=np.full(len(t), v), w=w),
+                     GroundTruth(T0 + t, x, y, np.angle(np.exp(1j * theta))))
 
     def pose(k: int, when: float) -> np.ndarray:
         return np.array([np.interp(when, t, a) for a in truth[k - 1]])
@@ -71,7 +73,7 @@ def _team_log(offset: dict[int, float], seed: int = 0, duration: float = 70.0, r
                 c, s = np.cos(o[2]), np.sin(o[2])
                 d = target - o[:2]
                 p = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-                rows.append((when + offset[k], subject, np.linalg.norm(p) + rng.normal(0, 0.03),
+                rows.append((T0 + when + offset[k], subject, np.linalg.norm(p) + rng.normal(0, 0.03),
                              np.arctan2(p[1], p[0]) + rng.normal(0, np.deg2rad(1.0))))
         tm, subj, rng_, brg = (np.array(c) for c in zip(*rows))
         odom, gt = robots[k]
@@ -84,7 +86,11 @@ def _config(**kw) -> PlanarConfig:
     return PlanarConfig(noise="paper", range_sigma=0.03, bearing_sigma_deg=1.0, **kw)
 
 
-def test_gbp_recovers_clock_offsets_from_zero_and_the_truth_is_scored_at_them() -> None:
+def test_gbp_recovers_clock_offsets_from_zero_and_the_truth_is_scored_at_them(tmp_path) -> None:
+    import json
+
+    from swarmcal.mrclam.output import write_mrclam_estimate
+
     log = _team_log(TRUE_OFFSET)
     est = solve_mrclam(log, _config(clock_offsets="estimate"))
     truth = np.array([TRUE_OFFSET[k] for k in est.robots])
@@ -96,6 +102,23 @@ def test_gbp_recovers_clock_offsets_from_zero_and_the_truth_is_scored_at_them() 
     same = solve_mrclam(_team_log({1: 0.0, 2: 0.0, 3: 0.0}), _config(clock_offsets="off"))
     ate = {name: r.metrics["smoothed_T_WB_ate_m"] for name, r in (("est", est), ("off", off), ("same", same))}
     assert ate["est"] < 1.2 * ate["same"] and ate["off"] > 2 * ate["est"], ate
+    # written in team time: each robot's poses at t_k - d_k, the offsets in calibration.csv and metrics.json
+    write_mrclam_estimate(est, tmp_path, plot=False)
+    for i in range(3):
+        tum = np.loadtxt(tmp_path / f"Robot{i + 1}.tum")
+        np.testing.assert_allclose(tum[:, 0], est.times - est.clock_offset[i], atol=1e-9)
+    rows = [line.split(",") for line in (tmp_path / "calibration.csv").read_text().split()]
+    assert rows[0][-2:] == ["clock_offset_s", "clock_offset_sigma_s"]
+    np.testing.assert_allclose([float(r[-2]) for r in rows[1:]], est.clock_offset)
+    clock = json.loads((tmp_path / "metrics.json").read_text())["clock_offsets"]
+    assert np.shape(clock["per_step_s"]) == (len(est.times), 3) and clock["robots"] == ["Robot1", "Robot2", "Robot3"]
+    if (tmp_path / "estimate.mcap").exists():   # with rosbags: /tf stamped per robot in team time
+        from rosbags.highlevel import AnyReader
+
+        with AnyReader([tmp_path / "estimate.mcap"]) as reader:
+            conns = [c for c in reader.connections if c.topic == "/Robot2/pose"]
+            stamps = [reader.deserialize(raw, c.msgtype).header.stamp for c, _, raw in reader.messages(connections=conns)]
+        np.testing.assert_allclose([s.sec + 1e-9 * s.nanosec for s in stamps], est.team_times()[1], atol=1e-6)
 
 
 def test_the_coarse_search_finds_offsets_beyond_the_gradients_reach() -> None:
