@@ -434,9 +434,9 @@ def test_write_estimate(tmp_path):
     np.testing.assert_allclose(row[1:3], res.poses_smoothed[1, 3, :2])   # the default output
     np.testing.assert_allclose(2 * math.atan2(row[6], row[7]), res.poses_smoothed[1, 3, 2], atol=1e-9)
     csv = (tmp_path / "EST" / "calibration.csv").read_text().splitlines()
-    assert csv[0] == "robot,bs_x,bs_y,bs_theta,bm_x,bm_y" and [r.split(",")[0] for r in csv[1:]] == [
+    assert csv[0] == "robot,bs_x,bs_y,bs_theta,bm_x,bm_y,clock_offset_s,clock_offset_sigma_s" and [r.split(",")[0] for r in csv[1:]] == [
         "Robot1", "Robot2", "Robot3"]
-    assert [float(v) for v in csv[2].split(",")[1:]] == [*res.T_BS[1], *res.t_BM[1]]
+    assert [float(v) for v in csv[2].split(",")[1:6]] == [*res.T_BS[1], *res.t_BM[1]]
     doc = json.loads((tmp_path / "EST" / "metrics.json").read_text())
     assert doc["metrics"]["T_WB_ate_m"] == pytest.approx(res.metrics["T_WB_ate_m"])
     assert doc["stats"]["noise_source"] == "fitted"
