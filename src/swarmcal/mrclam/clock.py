@@ -44,10 +44,10 @@ def command_at(odom, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(inside, odom.v[i], 0.0), np.where(inside, odom.w[i], 0.0)
 
 
-def marker_motion(odom, t0: float, t: np.ndarray, t_BM: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A marker ``t_BM (M, 2)`` on a robot driven by ``odom``: its displacement ``(M, 2)`` from ``t0`` to
-    ``t (M,)`` and its velocity ``(M, 2)`` m/s at ``t``, both in the base frame at ``t0``."""
-    delta = motion_between(odom, np.full(len(t), t0), t)
+def marker_motion(odom, t0: float | np.ndarray, t: np.ndarray, t_BM: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A marker ``t_BM (M, 2)`` on a robot driven by ``odom``: its displacement ``(M, 2)`` from ``t0`` (scalar
+    or ``(M,)``) to ``t (M,)`` and its velocity ``(M, 2)`` m/s at ``t``, both in the base frame at ``t0``."""
+    delta = motion_between(odom, np.broadcast_to(np.asarray(t0, dtype=float), t.shape).copy(), t)
     v, w = command_at(odom, t)
     c, s = np.cos(delta[:, 2]), np.sin(delta[:, 2])
     vb = np.stack([v - w * t_BM[:, 1], w * t_BM[:, 0]], axis=-1)          # in B(t)

@@ -19,6 +19,7 @@ from swarmcal.mrclam.problem import (PlanarProblem, _act, calibrated_commands, m
 from swarmcal import sensors
 from swarmcal.sensors.clock import ClockRangeBearing
 from swarmcal.team import TeamGraph, edge_id
+from swarmcal.team.graph import split_edge_id
 from swarmcal.team.graph import tag_priors
 
 
@@ -63,6 +64,8 @@ class PlanarTeam(TeamGraph):
                                                                               "clock_offset"], robust=config.robust)
         #: per step added: the clock offsets ``(N,)`` s after its iterations (:meth:`record_clock`)
         self.clock_history: list[np.ndarray] = []
+        #: per clock range-bearing factor's edge id: its detections' (row, z moved for the observer) in order
+        self._clocked: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._range_bounds = problem.ranges.step_bounds(len(problem.times)) if ranging else None
         if config.landmarks == "anchors":   # every robot its own copy of the surveyed map
             owner = np.repeat(self.mine, L)
@@ -101,6 +104,8 @@ class PlanarTeam(TeamGraph):
                               self.noise.odometry)
         else:
             self.add_odometry(k, SE2.from_xytheta(p.odometry[m, k - 1]), self.noise.odometry)
+        if self.clocked:
+            self.recentre_clock()
         self._add_detections(k)
         if self._range_bounds is not None:
             self._add_ranges(k)
@@ -223,38 +228,64 @@ class PlanarTeam(TeamGraph):
 
     def _add_clocked(self, k: int, rows: np.ndarray, z: np.ndarray, sigma: np.ndarray) -> None:
         """Robot-to-robot detections ``rows`` of step ``k`` (``z (M, 2)`` moved to the step time for the
-        observer's motion) as :class:`~swarmcal.sensors.clock.ClockRangeBearing` factors: the target's marker
-        moved by its commands from its step time to its clock time ``s + delta0`` (``delta0`` the current
-        estimates' ``d_g - d_o``) at its current heading, its velocity there for the first-order rest."""
+        observer's motion) as :class:`~swarmcal.sensors.clock.ClockRangeBearing` factors
+        (:meth:`_clock_measurement`); :meth:`recentre_clock` rebuilds them as the offsets move."""
+        d = self.p.detections
+        o, g = d.observer[rows], d.target[rows]
+        eid = edge_id(k, o, g)
+        for e, r, zz in zip(eid.tolist(), rows.tolist(), z):
+            self._clocked.setdefault(e, []).append((r, zz))
+        self.graph.add_factors("clock_range_bearing", [self.ws[o, k], self.wm[g, k], self.co[o], self.co[g]],
+                               self._clock_measurement(np.full(len(rows), k), rows, z), sigma, self.robot[o], eid)
+        self.used["robot"] += len(rows)
+
+    def _clock_measurement(self, k: np.ndarray, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The :class:`~swarmcal.sensors.clock.ClockRangeBearing` measurements ``(M, 5)`` of detections ``rows
+        (M,)`` of steps ``k (M,)`` at the current estimates: the target's marker moved by its commands from its
+        step time to its clock time ``s + delta0`` (``delta0`` the current ``d_g - d_o``) at its current
+        heading, into ``z (M, 2)``; its velocity there for the first-order rest."""
         d, s = self.p.detections, self.graph.stores
         o, g = d.observer[rows], d.target[rows]
         off = s["clock_offset"].values[:, 0]
         delta0 = off[self.co[g]] - off[self.co[o]]
-        t0 = self.p.times[k]
+        t0, t = self.p.times[k], d.time[rows] + delta0
         move, vel = np.zeros((len(rows), 2)), np.zeros((len(rows), 2))
         bm0 = self.p.t_BM0[g]
         for j in np.unique(g):
             sel = g == j
-            t = d.time[rows[sel]] + delta0[sel]
-            odom = self._commands(j, t0, max(t0, float(t.max())), float(t.min()))
-            move[sel], vel[sel] = marker_motion(odom, t0, t, bm0[sel])
+            odom = self._commands(j, float(min(t0[sel].min(), t[sel].min())), float(max(t0[sel].max(), t[sel].max())))
+            move[sel], vel[sel] = marker_motion(odom, t0[sel], t[sel], bm0[sel])
         theta_g = SE2.as_xytheta(s["T_WB"].values[self.wb[g, k]])[:, 2]
         theta_s = SE2.as_xytheta(s["T_WS"].values[self.ws[o, k]])[:, 2]
         if self.config.shift_target:   # the shift at delta0, into the measurement (in S(k))
             z = range_bearing(range_bearing_point(z) - _act(np.column_stack([np.zeros((len(o), 2)), theta_g - theta_s]),
                                                             move))
         v_W = _act(np.column_stack([np.zeros((len(o), 2)), theta_g]), vel)
-        self.graph.add_factors("clock_range_bearing", [self.ws[o, k], self.wm[g, k], self.co[o], self.co[g]],
-                               ClockRangeBearing.pack(z, v_W, delta0), sigma, self.robot[o], edge_id(k, o, g))
-        self.used["robot"] += len(rows)
+        return ClockRangeBearing.pack(z, v_W, delta0)
 
-    def _commands(self, i: int, t0: float, t1: float, t_min: float | None = None):
-        """Robot ``i``'s commands around ``[min(t0, t_min), t1]``, at the current odometry calibration when it
-        is estimated."""
+    def recentre_clock(self) -> None:
+        """Rebuild every clock range-bearing factor of the window at the current offsets and headings (the
+        factor is first order in the offsets about its ``delta0``), so that a step leaves the window
+        linearised where the offsets are now, not where they were when it entered."""
+        b = self.graph.batches["clock_range_bearing"]
+        n = b.n
+        if not n:
+            return
+        tags = b.tag[:n].tolist()
+        seen: dict[int, int] = {}
+        rows, z = np.empty(n, dtype=np.int64), np.empty((n, 2))
+        for i, e in enumerate(tags):        # rows of one edge id keep their order through compaction
+            j = seen.get(e, 0)
+            seen[e] = j + 1
+            rows[i], z[i] = self._clocked[e][j]
+        b.meas[:n] = self._clock_measurement(split_edge_id(np.asarray(tags, dtype=np.uint64))[0], rows, z)
+
+    def _commands(self, i: int, t0: float, t1: float):
+        """Robot ``i``'s commands around ``[t0, t1]``, at the current odometry calibration when it is estimated."""
         if not self.config.odometry_calibration:
             return self.p.commands[i]
         c = self.graph.stores["odometry_calibration"].values[self.oc[i]]
-        return calibrated_commands(self.p.commands[i], c, min(t0, t_min if t_min is not None else t0), t1)
+        return calibrated_commands(self.p.commands[i], c, t0, t1)
 
     def record_clock(self) -> None:
         """Append the current clock offsets ``(N,)`` to :attr:`clock_history` (the driver's ``on_step``)."""
