@@ -161,6 +161,8 @@ def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
     topics, data = load_bag(a.dataset, a.topics)
     out = Path(a.out)
     if topics.dimension == 3:
+        if getattr(a, "duration", None) is not None:
+            raise TopicsError(f"{topics.source}: --duration applies to 2D bags")
         return solve_3d(*bag_dataset(topics, data), out)
     from swarmcal.mrclam.output import write_mrclam_estimate, summary
     from swarmcal.ros.bag import planar_log
