@@ -22,8 +22,8 @@ import dataclasses
 
 import numpy as np
 
-from swarmcal.factors import Factor, _pose_group, _range_bearing, _range_bearing_minus, _to_local
-from swarmcal.lie import Group, Rn
+from swarmcal.factors import Factor, _pose_group, _range_bearing, _to_local
+from swarmcal.lie import Group, Rn, wrap_angle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +65,8 @@ class ClockRangeBearing(Factor):
         z, v_W, delta0 = measurement[..., :n], measurement[..., n:2 * n], measurement[..., 2 * n:]
         p, dp_dT, dp_dt = _to_local(_pose_group(n), T_WS, t_WM + v_W * (d_g - d_o - delta0), jacobians)
         h, dh_dp = _range_bearing(p, jacobians)
-        r = _range_bearing_minus(h, z)
+        r = h - z
+        r[..., 1:] = wrap_angle(r[..., 1:])                # <R, SO(2)[, SO(2)]>, as RangeBearing's
         if not jacobians:
             return r, None
         dh_dt = dh_dp @ dp_dt
