@@ -8,6 +8,7 @@ import math
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
@@ -15,8 +16,8 @@ import numpy as np
 
 from swarmcal.evaluation import evaluate
 from swarmcal.mrclam.reader import MrclamError
-from swarmcal.io import (DatasetError, json_safe, read_dataset, read_estimate, versioned, write_dataset,
-                         write_estimate)
+from swarmcal.io import (DatasetError, json_safe, lift, lifted, read_dataset, read_estimate, versioned,
+                         write_dataset, write_estimate)
 from swarmcal.progress import progress
 from swarmcal.sim import SimConfig, simulate
 
@@ -94,6 +95,8 @@ def _add_sim_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--robots", type=positive_int, default=d.robots, help="number of robots N (default %(default)s)")
     g.add_argument("--steps", type=nonnegative_int, default=d.steps, help="number of motions T (default %(default)s)")
     g.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default %(default)s)")
+    g.add_argument("--dim", type=number(int, 2, 3), default=d.dim, help=(
+        "3: the paper's team in space (SE(3)); 2: in the plane (SE(2), a 2D dataset) (default %(default)s)"))
     g.add_argument("--world-size", type=nonnegative_float, default=d.world_size, help="side of the start cube, m")
     g.add_argument("--outliers", type=fraction, default=0.0, help="fraction of range-bearing outliers (0..1)")
     g.add_argument("--range-sigma", type=nonnegative_float, default=d.range_sigma, help="range noise, m")
@@ -131,7 +134,7 @@ def _sim_config(a: argparse.Namespace) -> SimConfig:
                      calib_sensor_sigma_t=a.calib_sensor_sigma_t,
                      calib_sensor_sigma_r=np.deg2rad(a.calib_sensor_sigma_deg),
                      calib_marker_sigma_t=a.calib_marker_sigma_t, sensors=a.sensors, uwb_sigma=a.uwb_sigma,
-                     nlos_fraction=a.nlos)
+                     nlos_fraction=a.nlos, dim=a.dim)
 
 
 def cmd_simulate(a: argparse.Namespace) -> int:
@@ -259,7 +262,9 @@ def _solve_to(ds, out: Path, a: argparse.Namespace, times: np.ndarray | None = N
     write_estimate(result.estimate, out, result.stats, tags=ds.tags)
     from swarmcal.ros.commands import ros_outputs
 
-    ros_outputs(a, out, result.estimate, times, ds.groundtruth, ds.tags)  # <id>.tum, estimate.mcap, --rerun
+    gt = ds.groundtruth
+    ros_outputs(a, out, lifted(result.estimate), times,   # <id>.tum, estimate.mcap, --rerun (in 3D)
+                None if gt is None else replace(gt, poses=lift(gt.poses)), ds.tags)
     return result.stats
 
 
@@ -323,7 +328,8 @@ def _lm_marginals(ds, a: argparse.Namespace):
     None above :data:`~swarmcal.baselines.DIRECT_LIMIT` columns."""
     from swarmcal.baselines import DIRECT_LIMIT, solve_with
 
-    columns = len(ds.robots) * (6 * (ds.steps + 1) + 9)
+    D = ds.group.tangent_dim
+    columns = len(ds.robots) * (D * (ds.steps + 2) + ds.dim)
     if columns > DIRECT_LIMIT:
         print(f"LM exact marginals skipped: {columns} columns > {DIRECT_LIMIT}")
         return None
@@ -422,6 +428,14 @@ def _check_duration(a: argparse.Namespace, fmt: str) -> None:
         raise CliError("--duration applies to a MR.CLAM folder")
 
 
+def _deployable(dataset: Path, fmt: str) -> None:
+    """Rejects a 2D dataset for the robot processes (:mod:`swarmcal.deploy` runs the 3D team)."""
+    meta = dataset / "meta.json"
+    if fmt == "dataset" and meta.is_file() and json.loads(meta.read_text(encoding="utf-8-sig")).get("dim", 3) == 2:
+        raise CliError(f"{dataset}: a 2D dataset (dim 2): 'swarmcal robot' and 'swarmcal swarm' run 3D datasets; "
+                       f"solve it with 'swarmcal solve'")
+
+
 def cmd_robot(a: argparse.Namespace) -> int:
     from swarmcal.deploy.process import RobotProcessConfig, read_solver_config, run_robot
 
@@ -429,6 +443,7 @@ def cmd_robot(a: argparse.Namespace) -> int:
 
     with input_stage():
         fmt = a.format or source_io.detect_format(a.dataset)
+        _deployable(Path(a.dataset), fmt)
         if a.solver_config:
             solver = read_solver_config(Path(a.solver_config), source_io.config_class(fmt))
         else:
@@ -466,6 +481,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     dataset, times, ds = Path(a.dataset), None, None
     with input_stage():
         fmt = "dataset" if getattr(a, "topics", None) else a.format or source_io.detect_format(dataset)
+        _deployable(dataset, fmt)
     if getattr(a, "topics", None):  # a 3D ROS 2 bag: its dataset goes to EST/input/
         from swarmcal.ros.commands import swarm_input
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from swarmcal import io
 from swarmcal.factors import SINGULAR, Factor, _pose_group
-from swarmcal.lie import SE3, Group, Rn
+from swarmcal.lie import Group, Rn
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
@@ -81,43 +81,22 @@ class Range(Factor):
         a, b = values
         d = self.dim
         rho, u = _distance(a[..., :d] + measurement[..., 1:], b[..., :d], jacobians)
-        r = (rho + a[..., d] + b[..., d])[..., None] - measurement[..., :1]
+        r = (rho + a[..., d] + np.sum(b[..., d:], axis=-1))[..., None] - measurement[..., :1]
         if not jacobians:
             return r, None
         one = np.ones(rho.shape + (1,))
-        return r, [np.concatenate([u, one], -1)[..., None, :], np.concatenate([-u, one], -1)[..., None, :]]
+        J_b = np.concatenate([-u, one], -1) if b.shape[-1] > d else -u
+        return r, [np.concatenate([u, one], -1)[..., None, :], J_b[..., None, :]]
 
 
 @dataclasses.dataclass(frozen=True)
-class LandmarkRange(Factor):
+class LandmarkRange(Range):
     """UWB range from a tag to a landmark (an anchor): slots ``(a_W: R^(dim+1), t_WL: R^dim)``;
-    measurement ``(B, 1 + dim)`` as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
-
-    dim: int
-
-    def __post_init__(self) -> None:
-        _pose_group(self.dim)
+    measurement as :class:`Range`'s; ``r = |t_o - t_WL + w| + b_o - z``."""
 
     @property
     def variable_groups(self) -> tuple[Group, ...]:
         return (Rn(self.dim + 1), Rn(self.dim))
-
-    @property
-    def residual_dim(self) -> int:
-        return 1
-
-    @property
-    def measurement_shape(self) -> tuple[int, ...]:
-        return (1 + self.dim,)
-
-    def _evaluate(self, values, measurement, jacobians):
-        a, landmark = values
-        d = self.dim
-        rho, u = _distance(a[..., :d] + measurement[..., 1:], landmark, jacobians)
-        r = (rho + a[..., d])[..., None] - measurement[..., :1]
-        if not jacobians:
-            return r, None
-        return r, [np.concatenate([u, np.ones(rho.shape + (1,))], -1)[..., None, :], -u[..., None, :]]
 
 
 @register
@@ -144,13 +123,13 @@ class RangeSensor(Sensor):
 
     def simulate(self, c, ds: io.Dataset, rng: np.random.Generator) -> None:
         """Add one tag per robot (``ds.tags``, its truth) and the UWB ranges of :class:`~swarmcal.sim.SimConfig`."""
-        gt, N = ds.groundtruth, len(ds.robots)
-        lever = rng.normal(0.0, c.true_tag_sigma_t, (N, 3))
+        gt, N, d = ds.groundtruth, len(ds.robots), ds.dim
+        lever = rng.normal(0.0, c.true_tag_sigma_t, (N, d))
         offset = rng.normal(0.0, c.true_tag_offset_sigma, N)
         gt.tags = np.column_stack([lever, offset])
-        ds.tags = io.Tags(np.arange(N), [f"{r}_uwb" for r in ds.robots], lever + rng.normal(0.0, c.calib_tag_sigma_t, (N, 3)),
+        ds.tags = io.Tags(np.arange(N), [f"{r}_uwb" for r in ds.robots], lever + rng.normal(0.0, c.calib_tag_sigma_t, (N, d)),
                           np.full(N, c.calib_tag_sigma_t), np.full(N, c.calib_tag_offset_sigma))
-        p = SE3.act(gt.poses, lever[:, None])                       # (N, T+1, 3) the antennas in W
+        p = ds.group.act(gt.poses, lever[:, None])                  # (N, T+1, d) the antennas in W
         dist = np.linalg.norm(p[:, None] - p[None], axis=-1)          # (N, N, T+1)
         dist[np.arange(N), np.arange(N)] = np.inf
         dist[dist > c.uwb_max_range] = np.inf
