@@ -41,7 +41,24 @@ def add_convert_parser(sub) -> None:
     s.add_argument("--range-sigma", type=positive_float, metavar="M",
                    help="--sensors range: the sigma written for every range topic, m (default: none, fitted from "
                         "the ranges' second differences, which misses the camera's correlated errors: docs/sensors.md)")
+    s.add_argument("--clock-offset", action="append", type=robot_value, default=[], metavar="ROBOT=S",
+                   help="mrclam: record everything ROBOT records (odometry, detections) on a clock S s ahead of the "
+                        "team's (ground truth stays in team time); repeatable (docs/time.md)")
+    s.add_argument("--clock-drift", action="append", type=robot_value, default=[], metavar="ROBOT=PPM",
+                   help="mrclam: ROBOT's clock also runs PPM parts per million fast from the log's start; repeatable")
     s.set_defaults(func=cmd_convert)
+
+
+def robot_value(text: str) -> tuple[str, float]:
+    """``ROBOT=NUMBER`` -> (robot id, float), for argparse (a bad one exits 2 naming it)."""
+    rid, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = float("nan")
+    if not sep or not rid or not np.isfinite(number):
+        raise argparse.ArgumentTypeError(f"expected ROBOT=NUMBER (e.g. Robot2=0.4), got {text!r}")
+    return rid, number
 
 
 def cmd_convert(a: argparse.Namespace) -> int:
@@ -53,16 +70,25 @@ def cmd_convert(a: argparse.Namespace) -> int:
         from swarmcal.mrclam.reader import read_mrclam
         from swarmcal.ros.convert import mrclam_to_bag
 
+        from swarmcal.ros.convert import clock_error
+
         log = read_mrclam(Path(a.source), allow_missing_robots=True)
         for w in log.warnings:
             print(f"swarmcal: note: {w}", file=sys.stderr)
+        offsets, drift = dict(a.clock_offset), dict(a.clock_drift)
+        problem = clock_error(log, offsets, drift)
+        if problem:
+            raise TopicsError(f"--clock-offset / --clock-drift: {problem}")
         if a.range_sigma is not None and a.sensors != "range":
             raise TopicsError("--range-sigma: only with --sensors range")
-        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors, range_sigma=a.range_sigma)
+        topics = mrclam_to_bag(log, out, step=a.step, storage=a.storage, sensors=a.sensors, range_sigma=a.range_sigma,
+                               clock_offsets=offsets, clock_drift_ppm=drift)
     else:
         if a.sensors != "range_bearing" or a.range_sigma is not None:
             raise TopicsError("--sensors range, --range-sigma: only for 'convert mrclam'; a dataset is written as "
                               "it is")
+        if a.clock_offset or a.clock_drift:
+            raise TopicsError("--clock-offset / --clock-drift apply to 'convert mrclam'")
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag
 

@@ -19,6 +19,8 @@ The schema (``docs/ros2.md`` documents it for users and other tools)::
     groundtruth = "/Robot1/groundtruth"  # optional geometry_msgs/PoseStamped
     start = "groundtruth"                # | "landmarks" | [x, y, theta] | [x, y, z, qx, qy, qz, qw]
     start_std = [1.0, 90.0]              # optional, 2D with a pose start: its prior std [m, deg]; default 0.01 m, 1 deg
+    clock_offset_std = 1.0               # optional (2D): prior std of this robot's clock offset, s (default 1;
+                                         # the first robot's clock is the team's, its offset 0)
     [[robot.tag]]            # optional point sensors on the robot (a UWB antenna)
     id = "Robot1_uwb"        # unique among tags, landmarks and robots
     position = [0.0, 0.0]    # prior t_BA in the base frame, m
@@ -93,7 +95,8 @@ class Landmark:
 @dataclass(frozen=True)
 class Robot:
     """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,);
-    ``start_std`` (m, rad) the prior std of a 2D pose start (None: the default, 0.01 m and 1 deg)."""
+    ``start_std`` (m, rad) the prior std of a 2D pose start (None: the default, 0.01 m and 1 deg).
+    ``clock_offset_std``: the prior std (s) of its clock offset (None: the default, docs/time.md)."""
 
     id: str
     odometry: str
@@ -101,6 +104,7 @@ class Robot:
     groundtruth: str | None
     start: str | np.ndarray
     start_std: tuple[float, float] | None = None
+    clock_offset_std: float | None = None
 
 
 @dataclass(frozen=True)
@@ -234,7 +238,7 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
     robots, tags, tag_keys = [], [], []
     for j, r in enumerate(_tables(source, doc, "robot")):
         where = f"robot[{j}]"
-        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "start_std", "tag"})
+        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "start_std", "tag", "clock_offset_std"})
         _required(source, where, r, ("id", "odometry"))
         rid = _string(source, f"{where}.id", r["id"])
         if not ROBOT_ID.fullmatch(rid):
@@ -261,7 +265,9 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
             m, deg = _vector(source, f"{where}.start_std", r["start_std"], (2,), positive=True)
             start_std = (float(m), math.radians(deg))
         robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics.get("detections"),
-                            groundtruth=topics.get("groundtruth"), start=start, start_std=start_std))
+                            groundtruth=topics.get("groundtruth"), start=start, start_std=start_std,
+                            clock_offset_std=_number(source, f"{where}.clock_offset_std", r["clock_offset_std"],
+                                                     positive=True) if "clock_offset_std" in r else None))
         for k, tg in enumerate(_tables(source, r, "tag", f"{where}.tag")):
             at = f"{where}.tag[{k}]"
             _unknown(source, f"{at}.", tg, {"id", "position", "std", "offset_std"})
@@ -388,6 +394,8 @@ def format_topics(topics: TopicMap) -> str:
         lines.append(f"start = {_toml_value(r.start)}")
         if r.start_std is not None:
             lines.append(f"start_std = {_toml_value([r.start_std[0], math.degrees(r.start_std[1])])}")
+        if r.clock_offset_std is not None:
+            lines.append(f"clock_offset_std = {_toml_value(r.clock_offset_std)}")
         for tag in (t for t in topics.tags if t.robot == r.id):
             lines += ["", "[[robot.tag]]", f"id = {_toml_value(tag.id)}", f"position = {_toml_value(tag.position)}",
                       f"std = {_toml_value(tag.std)}"]
