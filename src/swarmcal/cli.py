@@ -597,10 +597,10 @@ def _add_mrclam_model_args(s: argparse.ArgumentParser) -> None:
                    help="solver step, s (default %(default)s)")
 
 
-def _add_clock_args(s: argparse.ArgumentParser) -> None:
-    s.add_argument("--clock-offsets", choices=["estimate", "off"], default="estimate",
-                   help="2D: estimate each robot's clock offset against the first robot's (default) or take the "
-                        "clocks as one (docs/time.md)")
+def _add_clock_args(s: argparse.ArgumentParser, default: str = "estimate") -> None:
+    s.add_argument("--clock-offsets", choices=["estimate", "off"], default=default,
+                   help="2D: estimate each robot's clock offset against the first robot's or take the clocks as "
+                        "one (default %(default)s; docs/time.md)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -639,7 +639,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar or table")
     add_ros_args(s)
     _add_clock_args(s)
-    s.add_argument("--duration", type=positive_float, metavar="S", help="2D bag: only the first S seconds")
     s.set_defaults(func=cmd_solve)
 
     from swarmcal.experiments import EXPERIMENTS
@@ -726,7 +725,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plot", action="store_true", help="do not write trajectories.png")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_mrclam_model_args(s)
-    _add_clock_args(s)
+    from swarmcal.mrclam.config import PlanarConfig
+
+    _add_clock_args(s, PlanarConfig.clock_offsets)   # MR.CLAM logs share one clock
     _add_solver_args(s)   # --seed also draws the calibration noise and the noise fit's hold-out
     add_ros_args(s, topics=False)
     s.set_defaults(func=cmd_mrclam)
