@@ -1,9 +1,18 @@
-"""Membership from Zenoh liveliness tokens: a peer that leaves has its edges cut, one that returns has them back."""
+"""Membership from Zenoh liveliness tokens: a peer that leaves has its edges cut, one that returns has them back.
+
+The tests over real Zenoh sessions run on plain TCP and on mutual TLS with the access control on
+(certificates of a team CA made here, :mod:`swarmcal.deploy.security`), as ``swarmcal robot --tls`` runs.
+"""
 
 from __future__ import annotations
 
+import select
+import signal
 import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,12 +24,44 @@ from swarmcal.sim import SimConfig, simulate
 from swarmcal.team import SolverConfig
 
 CFG = SolverConfig(iters_per_step=5)
+pytestmark = pytest.mark.timeout(90)
+ROSTER = ("r000", "r001", "r002")
 
 
-def free_endpoint() -> str:
+def free_endpoint(scheme: str = "tcp") -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        return f"{scheme}/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory) -> Path:
+    """A team CA and certificates for the robots these tests use (``swarmcal keys init`` / ``issue``)."""
+    pytest.importorskip("cryptography")
+    from swarmcal.deploy.security import init_ca, issue_robot
+
+    d = tmp_path_factory.mktemp("keys") / "team"
+    init_ca(d, "default")
+    for r in ROSTER:
+        issue_robot(d, r)
+    return d
+
+
+@pytest.fixture(params=["tcp", "tls"])
+def scheme(request) -> str:
+    pytest.importorskip("zenoh")
+    return request.param
+
+
+def link(robot: str, scheme: str, keys: Path, **endpoints):
+    """A robot's ZenohTransport as ``swarmcal robot`` opens it: over ``tls`` with its certificate and
+    the access control of the team r000-r002 (:func:`~swarmcal.deploy.security.secure_link`)."""
+    from swarmcal.deploy.security import secure_link
+    from swarmcal.deploy.transport import ZenohTransport
+
+    tls, acl = secure_link(keys, "default", robot, ROSTER) if scheme == "tls" else (None, None)
+    return ZenohTransport(robot, connect=endpoints.get("connect", []), listen=endpoints.get("listen", []),
+                          tls=tls, extra_config=acl)
 
 
 @pytest.fixture(scope="module")
@@ -97,24 +138,21 @@ def test_a_returning_peer_is_sent_every_record_again(ds):
     assert _records_to(a, b) == every_b and _records_to(a, c) < every_c
 
 
-def test_leave_and_return_cut_and_restore_edges(ds):
+def test_leave_and_return_cut_and_restore_edges(ds, scheme, keys):
     """Over real Zenoh sessions: b's token goes with its session, a cuts b's edges; b returns, they are back."""
-    pytest.importorskip("zenoh")
-    from swarmcal.deploy.transport import ZenohTransport
-
     team = _stepped_team(ds)
     a_node, b_node = team.nodes[0], team.nodes[1]
     assert _batches_from(b_node, a_node), "the fixture must have edges between a and b"
-    ea = free_endpoint()
+    ea = free_endpoint(scheme)
     members = Membership(time.time())
 
-    def settle(want, timeout=5.0):
+    def settle(want, timeout=10.0):
         return watch_until(members, a, want, timeout)
 
-    with ZenohTransport(a_node.id, listen=[ea]) as a:
+    with link(a_node.id, scheme, keys, listen=[ea]) as a:
         a.watch("alive")
         a.announce("alive")
-        b = ZenohTransport(b_node.id, connect=[ea])
+        b = link(b_node.id, scheme, keys, connect=[ea])
         b.announce("alive")
         assert settle(lambda: b_node.id in members.alive)
         b.close()                                              # b leaves (or dies): its token vanishes
@@ -128,7 +166,7 @@ def test_leave_and_return_cut_and_restore_edges(ds):
         for n, st in a_node.graph.stores.items():
             np.testing.assert_array_equal(st.values[: st.n], before[n])
         applied = a_node.stats.records_applied
-        with ZenohTransport(b_node.id, connect=[ea]) as b_again:  # b comes back
+        with link(b_node.id, scheme, keys, connect=[ea]) as b_again:  # b comes back
             b_again.announce("alive")
             assert settle(lambda: b_node.id in members.alive and not members.left)
             a_node.blocked = members.left
@@ -136,3 +174,73 @@ def test_leave_and_return_cut_and_restore_edges(ds):
                 a_node.receive(b_node.id, p)
             assert a_node.stats.records_applied > applied      # restored
     assert [e["event"] for e in members.events if e["robot"] == b_node.id] == ["join", "leave", "join"]
+
+
+#: a robot in its own process, its link opened as :func:`link` does: announces itself, watches the
+#: others' tokens, prints who it sees alive (a line per change); killed, it never closes its session
+_ROBOT = """
+import sys, time
+from swarmcal.deploy.security import secure_link
+from swarmcal.deploy.transport import ZenohTransport
+robot, scheme, keys, roster, *connect = sys.argv[1:]
+tls, acl = secure_link(keys, "default", robot, roster.split(",")) if scheme == "tls" else (None, None)
+with ZenohTransport(robot, connect=connect, tls=tls, extra_config=acl) as me:
+    me.watch("alive")
+    me.announce("alive")
+    alive, seen = set(), None
+    while True:
+        for ev in me.presence():
+            (alive.add if ev.present else alive.discard)(ev.robot)
+        if alive != seen:
+            seen = set(alive)
+            print(" ".join(sorted(seen)), flush=True)
+        time.sleep(0.02)
+"""
+
+
+def _sees(proc: subprocess.Popen, want: set[str], timeout: float = 45.0) -> bool:
+    """Whether ``proc`` (running :data:`_ROBOT`) reports seeing exactly ``want`` alive within ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], max(deadline - time.monotonic(), 0))
+        if not ready:
+            break
+        line = proc.stdout.readline()
+        if not line:
+            return False   # it ended
+        if set(line.split()) == want:
+            return True
+    return False
+
+
+def test_a_late_joiner_is_seen_and_sees_the_team_and_a_killed_robot_leaves(scheme, keys):
+    """r000 and r001 are up; r002 joins late in its own process, connecting to both (as ``swarm`` connects
+    each robot to the earlier ones): both see it join and it sees both (the tokens already there).
+    Killed (SIGKILL: no goodbye, its session never closed), it leaves: both see its token go, only its."""
+    e0, e1 = free_endpoint(scheme), free_endpoint(scheme)
+    members = {"r000": Membership(time.time()), "r001": Membership(time.time())}
+    with link("r000", scheme, keys, listen=[e0]) as r0, link("r001", scheme, keys, listen=[e1], connect=[e0]) as r1:
+        links = {"r000": r0, "r001": r1}
+        for r in links.values():
+            r.watch("alive")
+            r.announce("alive")
+
+        def everyone(want) -> bool:
+            return all(watch_until(members[r], links[r], lambda r=r: want(members[r]), 10.0) for r in links)
+
+        assert everyone(lambda m: len(m.alive) == 1)
+        late = subprocess.Popen([sys.executable, "-c", _ROBOT, "r002", scheme, str(keys), ",".join(ROSTER), e0, e1],
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            assert _sees(late, {"r000", "r001"}), "the late joiner sees the team"
+            assert everyone(lambda m: "r002" in m.alive)
+            late.send_signal(signal.SIGKILL)
+            late.wait(10)
+            assert everyone(lambda m: "r002" in m.left)
+        finally:
+            late.kill()
+            late.wait()
+            late.stdout.close()
+        for r, m in members.items():
+            assert m.alive == {"r000", "r001"} - {r} and m.left == {"r002"}
+            assert [e["event"] for e in m.events if e["robot"] == "r002"] == ["join", "leave"]

@@ -289,9 +289,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
         plain = [ep for ep in cfg.connect + cfg.listen if not ep.startswith("tls/")]
         if plain:
             raise ValueError(f"with TLS every endpoint must be tls/...: {', '.join(plain)}")
-        tls = security.robot_tls(cfg.tls_dir, cfg.robot_id)
+        tls, acl = security.secure_link(cfg.tls_dir, cfg.team, cfg.robot_id, roster.robots)
         roster.check_certificate(cfg.robot_id, Path(tls.certificate))
-        acl = {"access_control": security.access_control(cfg.team, cfg.robot_id, roster.robots)}
     node = RobotNode(source, cfg.robot_id, solver, cfg.drop_probability, roster=roster.robots)
     resumed = _resume(node, cfg.state_dir, cfg.robot_id) if cfg.state_dir is not None else {}
     stop = {"now": False}

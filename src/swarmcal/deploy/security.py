@@ -176,6 +176,12 @@ def read_roster(path: Path) -> Roster:
     return roster
 
 
+def secure_link(directory: Path, team: str, robot_id: str, roster: Iterable[str]) -> tuple[TLSConfig, dict[str, Any]]:
+    """What a robot opens its link with under ``--tls``: its mutual-TLS config from the key folder
+    (:func:`robot_tls`) and the Zenoh config entries of its access control (:func:`access_control`)."""
+    return robot_tls(directory, robot_id), {"access_control": access_control(team, robot_id, roster)}
+
+
 def access_control(team: str, robot_id: str, roster: Iterable[str]) -> dict[str, Any]:
     """Zenoh ``access_control`` of ``robot_id``: default deny; each roster peer, identified by its
     certificate common name, may put only on ``swarmcal/<team>/<robot_id>/from/<its id>``,
