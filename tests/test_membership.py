@@ -229,18 +229,19 @@ def test_a_late_joiner_is_seen_and_sees_the_team_and_a_killed_robot_leaves(schem
             return all(watch_until(members[r], links[r], lambda r=r: want(members[r]), 10.0) for r in links)
 
         assert everyone(lambda m: len(m.alive) == 1)
-        late = subprocess.Popen([sys.executable, "-c", _ROBOT, "r002", scheme, str(keys), ",".join(ROSTER), e0, e1],
-                                stdout=subprocess.PIPE, text=True)
-        try:
-            assert _sees(late, {"r000", "r001"}), "the late joiner sees the team"
-            assert everyone(lambda m: "r002" in m.alive)
-            late.send_signal(signal.SIGKILL)
-            late.wait(10)
-            assert everyone(lambda m: "r002" in m.left)
-        finally:
-            late.kill()
-            late.wait()
-            late.stdout.close()
+        for life in range(2):   # joins late, is killed; restarted, joins again, is killed again
+            late = subprocess.Popen([sys.executable, "-c", _ROBOT, "r002", scheme, str(keys), ",".join(ROSTER), e0, e1],
+                                    stdout=subprocess.PIPE, text=True)
+            try:
+                assert _sees(late, {"r000", "r001"}), f"r002 sees the team (life {life})"
+                assert everyone(lambda m: "r002" in m.alive), f"the team sees r002 (life {life})"
+                late.send_signal(signal.SIGKILL)
+                late.wait(10)
+                assert everyone(lambda m: "r002" in m.left), f"the team sees r002 killed (life {life})"
+            finally:
+                late.kill()
+                late.wait()
+                late.stdout.close()
         for r, m in members.items():
             assert m.alive == {"r000", "r001"} - {r} and m.left == {"r002"}
-            assert [e["event"] for e in m.events if e["robot"] == "r002"] == ["join", "leave"]
+            assert [e["event"] for e in m.events if e["robot"] == "r002"] == ["join", "leave"] * 2

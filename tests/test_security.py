@@ -152,6 +152,32 @@ def test_three_robots_over_mutual_tls_match_plain_tcp(ds, keys, tmp_path):
     np.testing.assert_allclose(tls.t_BM, plain.t_BM, atol=2e-3)
 
 
+@pytest.mark.timeout(240)
+def test_robot_processes_over_mutual_tls_see_a_late_joiner_and_a_killed_robot(keys, tmp_path):
+    """``swarm --tls``: PEER starts late (``--start-delay``), MEMBER is killed (SIGKILL) and restarted
+    from its state; under the access control each robot sees the others join, the killed one leave
+    and come back, as over plain TCP (``test_faults``), and the team ends with every step."""
+    from swarmcal.deploy.swarm import parse_fault, run_swarm
+
+    # 40 s of replay at a leisurely pace (20 iterations a second): the killed robot must be back before its
+    # peers end, and a restart takes seconds (40 with the load average at 30 on 2 cores)
+    ds = simulate(SimConfig(robots=3, steps=40, seed=3))
+    write_dataset(ds, tmp_path / "ds")
+    run = run_swarm(tmp_path / "ds", tmp_path / "out", SolverConfig(iters_per_step=10, final_iters=100),
+                    ["--team", TEAM, "--rate", "1", "--period", "0.05", "--settle", "3"],
+                    [parse_fault(f"kill:{MEMBER}@1+1")],
+                    timeout=200, per_robot={PEER: ["--start-delay", "2"]}, tls_dir=keys, team=TEAM)
+    assert [d["fault"] for d in run.down[MEMBER]] == ["kill"] and run.down[MEMBER][0]["to_s"] is not None
+    stats = {s["robot"]: s for s in run.robots}
+    events = {r: [(e["robot"], e["event"]) for e in s["membership"]] for r, s in stats.items()}
+    for r in (VICTIM, PEER):
+        assert [e for e in events[r] if e[0] == MEMBER] == [(MEMBER, "join"), (MEMBER, "leave"), (MEMBER, "join")], events
+    assert (PEER, "join") in events[VICTIM] and (VICTIM, "join") in events[PEER]
+    assert {VICTIM, PEER} <= {robot for robot, _ in events[MEMBER]}   # the restarted robot sees the team
+    assert all(s["steps_added"] == ds.steps + 1 and s["records_applied"] > 0 for s in run.robots)
+    assert all(s["invalid_batches"] == s["forged_senders"] == s["unknown_senders"] == 0 for s in run.robots)
+
+
 def test_robot_refuses_unpinned_certificate_and_plain_endpoints(ds, keys, tmp_path, capsys):
     write_dataset(ds, tmp_path / "ds")
     write_roster(Roster(TEAM, {VICTIM: fingerprint(keys / f"{PEER}.pem")}), tmp_path / "roster.json")
