@@ -10,9 +10,14 @@ recorded outputs, which are allocated for the whole log at the start; ``--output
 also keeps each eliminated step's conditional (the memory grows by design). Writes
 ``OUT/soak.png`` (RSS and receive queue against time, one line per robot) and
 ``OUT/soak.json``; the last line printed is that JSON: RSS at the start and the end
-(median over robots of the first sample after step 50 and of the last), the growth
+(median over robots of the first sample after step 50 and of the last; the largest growth
+between the two in percent, the issue's bound being +5 %), the growth
 from the first to the last quarter of the run and its least-squares slope per step, the
 largest queue, the state file's size, and the pace.
+
+On a machine too loaded to finish the log, end the robots early with SIGTERM (``kill -TERM`` each
+``swarmcal robot`` process): each writes its ``stats.json`` with the samples it took, and the
+summary and plot cover the steps they reached.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ def summarise(robots: list[dict], warmup_steps: int = 50) -> dict:
             "steps_per_s": round(float(np.median([r["steps_added"] / r["wall_s"] for r in robots])), 2),
             "rss_start_mib": round(float(np.median(start)), 1), "rss_end_mib": round(float(np.median(end)), 1),
             "rss_end_max_mib": round(float(np.max(end)), 1),
+            "rss_growth_pct_max": round(float(np.max(100 * (np.array(end) / np.array(start) - 1))), 2),
             "rss_growth_first_to_last_quarter_mib": round(float(np.median(growth)), 1),
             "rss_slope_kib_per_step": round(float(np.median(slope)), 3) if slope else None,
             "receive_queue_max": int(max(s[:, 2].max() for s in series)),
