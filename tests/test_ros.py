@@ -187,8 +187,9 @@ def mrclam_bag(tmp_path_factory):
     text = (root / "bag" / "TOPICS.toml").read_text()
     head, rest = text.split("\n", 2)[:2], text.split("\n", 2)[2]
     (root / "topics.toml").write_text("\n".join(head) + NOISE + rest)
+    # the .dat files share one clock (swarmcal mrclam's default); a bag's offsets are estimated by default
     assert main(["solve", str(root / "bag"), "--topics", str(root / "topics.toml"), "--out", str(root / "est_bag"),
-                 "--quiet", "--rerun", str(root / "run.rrd")]) == 0
+                 "--quiet", "--rerun", str(root / "run.rrd"), "--clock-offsets", "off"]) == 0
     assert main(["mrclam", str(root / "dat"), "--out", str(root / "est_dat"), "--noise", "paper", "--range-sigma",
                  "0.15", "--bearing-sigma-deg", "2", "--quiet", "--no-plot"]) == 0
     return root

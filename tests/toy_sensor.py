@@ -1,5 +1,7 @@
 """A toy sensor defined only here, to show that a new sensor needs no change outside its own module:
-an altimeter that measures the height of the robot's base in the world, ``z = t_WB.z``."""
+an altimeter that measures the height of the robot's base in the world, ``z = t_WB.z``, published in a
+bag as ``sensor_msgs/Range`` on each robot's TOPICS.toml key ``altitude``. Robot processes load it as a
+plugin: ``SWARMCAL_SENSORS=toy_sensor`` with this folder on ``PYTHONPATH``."""
 
 from __future__ import annotations
 
@@ -10,7 +12,11 @@ import numpy as np
 from swarmcal import io
 from swarmcal.factors import Factor
 from swarmcal.lie import SE3, Group
-from swarmcal.sensors import Observations, Sensor, register
+from swarmcal.ros.cdr import decode_ranges, encode_range
+from swarmcal.sensors import Observations, Sensor, StepGrid, Topic, register
+
+#: the altimeter's noise, m (a bag's Range message carries none)
+SIGMA = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +50,7 @@ class Altimeter(Sensor):
     name = "altimeter"
     file = "altitudes.csv"
     columns = {"t": io.STEP, "observer": io.ROBOT, "altitude": io.NUMBER, "sigma_altitude": io.SIGMA}
+    topic = Topic("altitude", ("sensor_msgs/msg/Range",))
 
     def declare(self, team) -> None:
         team.graph.add_batch("altitude", Altitude(), ["T_WB"], robust=team.config.robust)
@@ -64,5 +71,19 @@ class Altimeter(Sensor):
     def simulate(self, c, ds, rng) -> None:
         gt = ds.groundtruth
         o, t = (a.ravel() for a in np.meshgrid(np.arange(len(ds.robots)), np.arange(ds.steps + 1), indexing="ij"))
-        z = gt.poses[o, t, 2, 3] + rng.normal(0.0, 0.01, len(t))
-        ds.observations[self.name] = Observations(t, o, np.full(len(t), -1), z[:, None], np.full((len(t), 1), 0.01))
+        z = gt.poses[o, t, 2, 3] + rng.normal(0.0, SIGMA, len(t))
+        ds.observations[self.name] = Observations(t, o, np.full(len(t), -1), z[:, None], np.full((len(t), 1), SIGMA))
+
+    def to_messages(self, obs: Observations, robot: str, times: np.ndarray) -> list[tuple[float, str, bytes]]:
+        return [(float(times[k]), self.topic.types[0], encode_range(float(times[k]), f"{robot}/altimeter", float(z)))
+                for k, z in zip(obs.t, obs.z[:, 0])]
+
+    def from_messages(self, robot: int, msgtype: str, raws: list, grid: StepGrid):
+        t, (_, _, z), ok = decode_ranges(raws)
+        k = grid.step_at(t)
+        keep = ok & np.isfinite(z) & (k >= 0)
+        _, first = np.unique(k[keep], return_index=True)      # the first of each step
+        k, z = k[keep][first], z[keep][first].astype(float)
+        skipped = {"undecodable": int((~ok).sum()), "outside": int((ok & ~keep).sum()),
+                   "repeated": int(keep.sum() - len(first))}
+        return Observations(k, np.full(len(k), robot), np.full(len(k), -1), z[:, None], np.full((len(k), 1), SIGMA)), skipped

@@ -755,7 +755,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit status: 0 done, 1 the run failed (a robot process died, a solver gave
     up), 2 bad usage or bad input (the message names the file, the row or the option), 130
     interrupted."""
-    parser = build_parser()
+    try:
+        parser = build_parser()   # its --sensors help reads the catalogue, plugins too
+    except ImportError as exc:
+        print(f"swarmcal: error: {exc}", file=sys.stderr)
+        return 2
     try:
         a = parser.parse_args(argv)
     except SystemExit as exc:   # --help, --version, or a bad option (argparse printed why)

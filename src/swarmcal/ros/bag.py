@@ -15,7 +15,9 @@
   kept), range / azimuth / elevation of the marker point; the factory calibration ``T_BS`` /
   ``t_BM`` from ``/tf_static`` (``<id>/base_link`` to the detections' sensor frame and to
   ``<id>/marker``) where the bag has it, else identity / zero. Landmark detections are skipped
-  and counted (the 3D model has robots only).
+  and counted (the 3D model has robots only). A catalogue sensor's per-robot topic
+  (:attr:`swarmcal.sensors.Sensor.topic`) is read by the sensor itself
+  (:meth:`~swarmcal.sensors.Sensor.from_messages`) into the dataset's observations.
 
 Ranges (``[[range]]`` topics, sensor_msgs/Range) are read, in both dimensions, into one table
 :class:`RangeData` sorted by stamp, for the range sensor's factors; a message that does not decode,
@@ -43,7 +45,8 @@ from swarmcal.lie import SE3, SO3, wrap_angle
 from swarmcal.mrclam.reader import (GroundTruth as PlanarGroundTruth, Landmarks, Measurements, MrclamLog, Odometry,
                                     RobotLog)
 from swarmcal.ros.cdr import decode, decode_many, decode_ranges
-from swarmcal.ros.topics import ODOMETRY, ROLE_TYPES, TF, TWIST, RangeTopic, Robot, TopicMap, TopicsError
+from swarmcal.ros.topics import (ODOMETRY, ROBOT_ROLES, TF, TWIST, RangeTopic, Robot, TopicMap, TopicsError,
+                                 role_types)
 
 #: Sigmas used in 3D where ``[noise]`` and the bag give none (the simulator's defaults).
 DEFAULT_3D = {"range": 0.05, "bearing": math.radians(5.0), "odometry": (0.01, math.radians(1.0)),
@@ -92,13 +95,15 @@ class RangeData:
 
 @dataclass
 class BagData:
-    """The topics a TopicMap names (topic -> data; range topics are in ``ranges``) and
-    ``/tf_static`` transforms (``(parent, child) -> (4, 4)``)."""
+    """The topics a TopicMap names (topic -> data; range topics are in ``ranges``, the catalogue
+    sensors' topics in ``raw``: topic -> (msgtype, CDR payloads)) and ``/tf_static`` transforms
+    (``(parent, child) -> (4, 4)``)."""
 
     path: Path
     topics: dict[str, TopicData]
     static: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
     ranges: RangeData = field(default_factory=RangeData)
+    raw: dict[str, tuple[str, list]] = field(default_factory=dict)
 
     def detections(self, robot: Robot) -> TopicData:
         """The detections of ``robot`` (none when it has no detections topic)."""
@@ -150,14 +155,15 @@ def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
                 if topic not in present:
                     raise TopicsError(f"{path}: topic {topic} ({topics.source}: {key}) is not in the bag; "
                                       f"it has {', '.join(sorted(present)) or 'no topics'}")
-                if present[topic] not in ROLE_TYPES[role]:
+                if present[topic] not in role_types(role):
                     raise TopicsError(f"{path}: topic {topic} ({topics.source}: {key}) has type {present[topic]}, "
-                                      f"expected {' or '.join(ROLE_TYPES[role])}")
+                                      f"expected {' or '.join(role_types(role))}")
             conns = [c for c in reader.connections if c.topic in wanted or (c.topic == "/tf_static"
                                                                             and c.msgtype == TF)]
             for conn, _, raw in reader.messages(connections=conns):
                 (static if conn.topic == "/tf_static" else msgs[conn.topic]).append(raw)
-            data = {t: _collect(present[t], m) for t, m in msgs.items() if wanted[t][1] != "range"}
+            data = {t: _collect(present[t], m) for t, m in msgs.items() if wanted[t][1] in ROBOT_ROLES}
+            raw = {t: (present[t], m) for t, m in msgs.items() if wanted[t][1] not in ROBOT_ROLES + ("range",)}
             static = [decode(TF, raw) for raw in static]
     except TopicsError:
         raise
@@ -173,7 +179,7 @@ def read_bag(path: str | os.PathLike, topics: TopicMap) -> BagData:
     transforms = {(frame, child): _poses(np.array(p[:3]), np.array(p[3:])) for m in static
                   for _, frame, child, p in m}
     return BagData(path=path, topics=data, static=transforms,
-                   ranges=range_data([(rt, msgs[rt.topic]) for rt in topics.ranges]))
+                   ranges=range_data([(rt, msgs[rt.topic]) for rt in topics.ranges]), raw=raw)
 
 
 def range_data(topics: list[tuple[RangeTopic, list]]) -> RangeData:
@@ -354,8 +360,27 @@ def step_times(data: BagData, topics: TopicMap) -> np.ndarray:
     return start + topics.step * np.arange(int(math.floor((end - start) / topics.step + 1e-9)) + 1)
 
 
+def sensor_observations(data: BagData, topics: TopicMap, times: np.ndarray) -> tuple[dict, dict[str, int]]:
+    """The catalogue sensors' observations of a 3D bag (sensor name -> Observations, from the robots'
+    sensor topics) and the messages they left out, by ``"<sensor>: <reason>"``."""
+    from swarmcal import sensors
+
+    grid = sensors.StepGrid(times, topics.step)
+    parts: dict[str, list] = {}
+    skipped: dict[str, int] = {}
+    for key, sensor in sensors.with_topic().items():
+        for i, r in enumerate(topics.robots):
+            if key in r.sensors:
+                obs, left = sensor.from_messages(i, *data.raw[r.sensors[key]], grid)
+                parts.setdefault(sensor.name, []).append(obs)
+                for reason, n in left.items():
+                    skipped[f"{sensor.name}: {reason}"] = skipped.get(f"{sensor.name}: {reason}", 0) + n
+    return {name: sensors.Observations.concat(p) for name, p in parts.items()}, skipped
+
+
 def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, dict[str, int]]:
-    """The bag as a 3D dataset, its step times ``(T+1,)`` s and the skipped-detection counts."""
+    """The bag as a 3D dataset, its step times ``(T+1,)`` s and the skipped counts (detections by
+    reason, the catalogue sensors' messages by ``"<sensor>: <reason>"``)."""
     times = step_times(data, topics)
     N, T = len(topics.robots), len(times) - 1
     index = {r.id: i for i, r in enumerate(topics.robots)}
@@ -418,4 +443,5 @@ def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, di
         meas_sigma=np.broadcast_to(meas_sigma, (M, 3)).copy(),
         groundtruth=GroundTruth(poses=gt, T_BS=np.full((N, 4, 4), np.nan), t_BM=np.full((N, 3), np.nan))
         if np.isfinite(gt).all() else None)
-    return ds, times, skipped
+    ds.observations, left = sensor_observations(data, topics, times)
+    return ds, times, skipped | left

@@ -28,7 +28,9 @@ A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/o
 nav_msgs/Odometry (the odometry composed from the identity, frame ``<id>/odom``),
 ``/<id>/detections`` (from ``<id>/sensor`` to the target's id: the marker point of the range,
 azimuth and elevation), ``/<id>/groundtruth`` when the dataset has it, and ``/tf_static`` with the
-factory calibration. TOPICS.toml starts every robot at its prior mean and gives ``[noise]`` from
+factory calibration; the observations of each catalogue sensor with a per-robot topic
+(:attr:`swarmcal.sensors.Sensor.topic`) on ``/<id>/<key>``, written by the sensor
+(:meth:`~swarmcal.sensors.Sensor.to_messages`). TOPICS.toml starts every robot at its prior mean and gives ``[noise]`` from
 the dataset's first sigmas (the format of TOPICS.toml has one sigma per kind, so a dataset whose
 sigmas vary is written with the first ones).
 """
@@ -40,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarmcal import sensors
 from swarmcal.io import Dataset
 from swarmcal.lie import SE3, SO3
 from swarmcal.mrclam.config import START_SIGMA_LANDMARKS
@@ -174,6 +177,20 @@ def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: 
     return out
 
 
+def _write_sensors(bag: BagWriter, ds: Dataset, i: int, times: np.ndarray) -> dict[str, str]:
+    """Robot ``i``'s observations of every catalogue sensor with a topic, on ``/<id>/<key>``; key -> topic."""
+    rid, out = ds.robots[i], {}
+    for name, obs in ds.observations.items():
+        sensor = sensors.get(name)
+        mine = obs.at(obs.observer == i)
+        if sensor.topic is None or not len(mine):
+            continue
+        out[sensor.topic.key] = topic = f"/{rid}/{sensor.topic.key}"
+        for stamp, msgtype, raw in sensor.to_messages(mine, rid, times):
+            bag.write_raw(topic, msgtype, stamp, raw)
+    return out
+
+
 def dataset_to_bag(ds: Dataset, out: str | os.PathLike, step: float = 1.0, t0: float = 0.0,
                    storage: str = "mcap") -> TopicMap:
     """Write a 3D dataset as the rosbag2 directory ``out`` (must not exist; ``storage`` "mcap" or
@@ -204,7 +221,7 @@ def dataset_to_bag(ds: Dataset, out: str | os.PathLike, step: float = 1.0, t0: f
                     bag.write_raw(gt_topic, POSE, t, encode_pose_stamped(t, "map", p))
             start = _pose7(ds.prior[i][None])[0]
             robots.append(Robot(id=rid, odometry=f"/{rid}/odom", detections=f"/{rid}/detections",
-                                groundtruth=gt_topic, start=start))
+                                groundtruth=gt_topic, start=start, sensors=_write_sensors(bag, ds, i, times)))
     noise = Noise(range=float(ds.meas_sigma[0, 0]) if len(ds.meas_sigma) else None,
                   bearing=float(ds.meas_sigma[0, 1]) if len(ds.meas_sigma) else None,
                   odometry=(float(ds.odometry_sigma[0, 0, 0]), float(ds.odometry_sigma[0, 0, 1]))

@@ -32,6 +32,9 @@ The schema (``docs/ros2.md`` documents it for users and other tools)::
     to = "Robot2_uwb"        # another one (not both landmarks)
     sigma = 0.1              # optional, m; absent: fitted
 
+A sensor of the catalogue with a per-robot topic (:attr:`swarmcal.sensors.Sensor.topic`, 3D bags)
+adds its key to ``[[robot]]``: ``<key> = "/Robot1/<topic>"`` (a plugin's too, once it is loaded).
+
 Parsed with :mod:`tomllib`; every problem raises :class:`TopicsError` naming the file and the
 key (``robot[2].start``) or, for TOML syntax, the line.
 """
@@ -57,6 +60,19 @@ POSE = "geometry_msgs/msg/PoseStamped"
 RANGE = "sensor_msgs/msg/Range"
 ROLE_TYPES: dict[str, tuple[str, ...]] = {"odometry": (TWIST, ODOMETRY), "detections": (TF,), "groundtruth": (POSE,),
                                           "range": (RANGE,)}
+
+
+def role_types(role: str) -> tuple[str, ...]:
+    """The message types accepted for ``role``: one of :data:`ROLE_TYPES` or a catalogue sensor's topic key."""
+    from swarmcal import sensors
+
+    return ROLE_TYPES[role] if role in ROLE_TYPES else sensors.with_topic()[role].topic.types
+
+
+def _sensor_keys() -> set[str]:
+    from swarmcal import sensors
+
+    return set(sensors.with_topic()) - set(ROBOT_ROLES)
 
 #: Default landmark survey std (m) when ``std`` is absent.
 DEFAULT_LANDMARK_STD = 0.01
@@ -96,7 +112,8 @@ class Landmark:
 class Robot:
     """One robot's topics; ``start`` is "groundtruth", "landmarks" or a pose vector (3,) / (7,);
     ``start_std`` (m, rad) the prior std of a 2D pose start (None: the default, 0.01 m and 1 deg).
-    ``clock_offset_std``: the prior std (s) of its clock offset (None: the default, docs/time.md)."""
+    ``clock_offset_std``: the prior std (s) of its clock offset (None: the default, docs/time.md).
+    ``sensors``: the topics of the catalogue's sensors it carries, by their TOPICS.toml key."""
 
     id: str
     odometry: str
@@ -105,6 +122,12 @@ class Robot:
     start: str | np.ndarray
     start_std: tuple[float, float] | None = None
     clock_offset_std: float | None = None
+    sensors: dict[str, str] = field(default_factory=dict)
+
+    def roles(self) -> dict[str, str]:
+        """role or sensor key -> topic of every topic of this robot, in TOML order."""
+        out = {role: getattr(self, role) for role in ROBOT_ROLES if getattr(self, role) is not None}
+        return out | self.sensors
 
 
 @dataclass(frozen=True)
@@ -153,10 +176,8 @@ class TopicMap:
         "odometry")`` or ``("range[2].topic", "range")``; later duplicates are not listed."""
         out: dict[str, tuple[str, str]] = {}
         for j, r in enumerate(self.robots):
-            for role in ROBOT_ROLES:
-                topic = getattr(r, role)
-                if topic is not None:
-                    out.setdefault(topic, (f"robot[{j}].{role}", role))
+            for role, topic in r.roles().items():
+                out.setdefault(topic, (f"robot[{j}].{role}", role))
         for j, rt in enumerate(self.ranges):
             out.setdefault(rt.topic, (f"range[{j}].topic", "range"))
         return out
@@ -238,12 +259,18 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
     robots, tags, tag_keys = [], [], []
     for j, r in enumerate(_tables(source, doc, "robot")):
         where = f"robot[{j}]"
-        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "start_std", "tag", "clock_offset_std"})
+        sensor_keys = _sensor_keys()
+        _unknown(source, f"{where}.", r, {"id", *ROBOT_ROLES, "start", "start_std", "tag", "clock_offset_std",
+                                          *sensor_keys})
         _required(source, where, r, ("id", "odometry"))
         rid = _string(source, f"{where}.id", r["id"])
         if not ROBOT_ID.fullmatch(rid):
             raise _fail(source, f"{where}.id", f"robot id {rid!r} does not match [A-Za-z0-9_.-]+")
         topics = {key: _topic(source, f"{where}.{key}", r[key]) for key in ROBOT_ROLES if key in r}
+        sensor_topics = {key: _topic(source, f"{where}.{key}", r[key]) for key in r if key in sensor_keys}
+        if sensor_topics and dim != 3:
+            raise _fail(source, f"{where}.{next(iter(sensor_topics))}", "a catalogue sensor's topic is read in 3D "
+                        "bags (dimension = 3)")
         start = r.get("start", "groundtruth" if "groundtruth" in r else "landmarks")
         if isinstance(start, str):
             if start not in ("groundtruth", "landmarks"):
@@ -267,7 +294,8 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
         robots.append(Robot(id=rid, odometry=topics["odometry"], detections=topics.get("detections"),
                             groundtruth=topics.get("groundtruth"), start=start, start_std=start_std,
                             clock_offset_std=_number(source, f"{where}.clock_offset_std", r["clock_offset_std"],
-                                                     positive=True) if "clock_offset_std" in r else None))
+                                                     positive=True) if "clock_offset_std" in r else None,
+                            sensors=sensor_topics))
         for k, tg in enumerate(_tables(source, r, "tag", f"{where}.tag")):
             at = f"{where}.tag[{k}]"
             _unknown(source, f"{at}.", tg, {"id", "position", "std", "offset_std"})
@@ -319,8 +347,8 @@ def parse_topics(text: str, source: str = "TOPICS.toml") -> TopicMap:
                    tags=tags, ranges=ranges)
     seen: dict[str, str] = {}
     for j, r in enumerate(robots):
-        for key in ROBOT_ROLES:
-            _once(source, seen, getattr(r, key), f"robot[{j}].{key}")
+        for key, topic in r.roles().items():
+            _once(source, seen, topic, f"robot[{j}].{key}")
     for j, rt in enumerate(ranges):
         _once(source, seen, rt.topic, f"range[{j}].topic")
     return out
@@ -390,7 +418,7 @@ def format_topics(topics: TopicMap) -> str:
                   f"std = {_toml_value(lm.std)}"]
     for r in topics.robots:
         lines += ["", "[[robot]]", f"id = {_toml_value(r.id)}"]
-        lines += [f"{role} = {_toml_value(getattr(r, role))}" for role in ROBOT_ROLES if getattr(r, role) is not None]
+        lines += [f"{role} = {_toml_value(topic)}" for role, topic in r.roles().items()]
         lines.append(f"start = {_toml_value(r.start)}")
         if r.start_std is not None:
             lines.append(f"start_std = {_toml_value([r.start_std[0], math.degrees(r.start_std[1])])}")
