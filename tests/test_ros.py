@@ -458,7 +458,7 @@ def test_3d_bag_reads_back_as_the_dataset(sim_bag, tmp_path, storage):
     topics = read_topics(bag / "TOPICS.toml")
     if storage == "single .mcap file":
         (bag,) = bag.glob("*.mcap")
-    back, times, skipped = dataset_3d(read_bag(bag, topics), topics)
+    back, times, skipped, _ = dataset_3d(read_bag(bag, topics), topics)
     np.testing.assert_allclose(times, 1000.0 + 0.5 * np.arange(ds.steps + 1))
     assert back.robots == ds.robots and back.steps == ds.steps and not any(skipped.values())
     for name in ("prior", "T_BS", "t_BM", "odometry", "odometry_sigma", "meas_z", "meas_sigma", "prior_sigma",

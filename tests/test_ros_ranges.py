@@ -307,9 +307,50 @@ def test_a_3d_map_with_ranges_and_no_detections_reads_into_the_dataset(tmp_path)
             .replace("[1.0, 0.0, 0.0]", "[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]"))
     topics = parse_topics(text)
     data = read_bag(tmp_path / "bag", topics)
-    ds, times, skipped = dataset_3d(data, topics)
+    ds, times, skipped, notes = dataset_3d(data, topics)
     assert len(ds.meas_t) == 0 and sum(skipped.values()) == 0 and len(times) == 12
     assert len(data.ranges.t) == 5
+    # the five ranges, each the nearest of its pair to a step (none thinned), at the step
+    assert ds.tags.ids == ["A_uwb", "B_uwb"] and ds.landmarks.ids == ["LC0", "LC1"]
+    np.testing.assert_allclose(ds.tags.offset_sigma, [0.2, 0.0])
+    np.testing.assert_allclose(ds.landmarks.sigma, [0.5, 0.01])
+    r = ds.observations["range"]
+    assert r.t.tolist() == [1, 2, 2, 4, 8] and r.observer.tolist() == [0] * 5
+    assert r.target.tolist() == [1, 1, -1, -1, 1] and r.landmark.tolist() == [-1, -1, 0, 0, -1]
+    np.testing.assert_allclose(r.z[:, 0], [2.9, 3.0, 1.5, 1.4, 3.2], rtol=1e-6)
+    np.testing.assert_allclose(r.sigma[:, 0], 0.1)        # given (LC0), default (A-B: too few to fit)
+    assert notes == ["5 ranges kept, of each pair the nearest to each step, at the step: |dt| median 0.000 s, "
+                     "max 0.250 s"]
+
+
+def test_a_3d_range_bag_solves_like_its_dataset(tmp_path):
+    """A simulated 3D UWB dataset written as a bag (tags, [[range]] topics at the step times) reads back
+    to the same ranges and solves to the same estimate."""
+    from swarmcal.cli import main
+    from swarmcal.io import read_dataset, read_estimate, write_dataset
+    from swarmcal.ros.bag import dataset_3d, read_bag
+
+    ds_dir, bag = tmp_path / "ds", tmp_path / "bag"
+    assert main(["simulate", "--out", str(ds_dir), "--robots", "4", "--steps", "6", "--sensors", "range",
+                 "--quiet", "--seed", "2"]) == 0
+    ds = read_dataset(ds_dir)
+    ds.odometry_sigma[:] = ds.odometry_sigma[0, 0]      # one sigma per kind, as TOPICS.toml holds
+    write_dataset(ds, ds_dir)
+    assert main(["convert", "dataset", str(ds_dir), "--out", str(bag)]) == 0
+    topics = read_topics(bag / "TOPICS.toml")
+    back, _, skipped, _ = dataset_3d(read_bag(bag, topics), topics)
+    want, got = ds.observations["range"], back.observations["range"]
+    order = lambda o: np.lexsort((o.target, o.observer, o.t))   # noqa: E731
+    for name in ("t", "observer", "target", "landmark", "observer_tag", "target_tag"):
+        assert np.array_equal(getattr(got, name)[order(got)], getattr(want, name)[order(want)]), name
+    np.testing.assert_allclose(got.z[order(got)], want.z[order(want)], rtol=1e-6)   # float32 ranges
+    np.testing.assert_allclose(back.tags.position, ds.tags.position)
+    assert not any(skipped.values())
+    for d, extra in (("est_ds", []), ("est_bag", ["--topics", str(bag / "TOPICS.toml")])):
+        assert main(["solve", str(ds_dir if d == "est_ds" else bag), "--out", str(tmp_path / d), "--quiet"] + extra) == 0
+    a, b = (read_estimate(tmp_path / d, ds) for d in ("est_ds", "est_bag"))
+    assert np.abs(a.poses[..., :3, 3] - b.poses[..., :3, 3]).max() < 1e-3
+    np.testing.assert_allclose(a.T_BS, b.T_BS, atol=1e-9)     # the factory T_BS through /tf_static
 
 
 def test_odometry_with_one_stamp_is_refused(tmp_path):

@@ -60,7 +60,7 @@ def test_toy_sensor_through_the_bag_reader_and_the_zenoh_node(tmp_path, monkeypa
     assert main(["convert", "dataset", str(ds_dir), "--out", str(bag)]) == 0
     topics = read_topics(bag / "TOPICS.toml")
     assert [r.sensors for r in topics.robots] == [{"altitude": f"/{r}/altitude"} for r in ds.robots]
-    back, _, skipped = dataset_3d(read_bag(bag, topics), topics)
+    back, _, skipped, _ = dataset_3d(read_bag(bag, topics), topics)
     alt, want = back.observations["altimeter"], ds.observations["altimeter"]
     assert np.array_equal(alt.t, want.t) and np.array_equal(alt.observer, want.observer)
     assert np.allclose(alt.z, want.z, atol=1e-5)       # float32 on the wire

@@ -13,8 +13,8 @@
   (Odometry: constant body twist between reports; TwistStamped: the twists integrated),
   detections attached to the step at or before them (the first of each (step, observer, target)
   kept), range / azimuth / elevation of the marker point; the factory calibration ``T_BS`` /
-  ``t_BM`` from ``/tf_static`` (``<id>/base_link`` to the detections' sensor frame and to
-  ``<id>/marker``) where the bag has it, else identity / zero. Landmark detections are skipped
+  ``t_BM`` from ``/tf_static`` (``<id>/base_link`` to the detections' sensor frame (none: ``<id>/sensor``) and
+  to ``<id>/marker``) where the bag has it, else identity / zero. Landmark detections are skipped
   and counted (the 3D model has robots only). A catalogue sensor's per-robot topic
   (:attr:`swarmcal.sensors.Sensor.topic`) is read by the sensor itself
   (:meth:`~swarmcal.sensors.Sensor.from_messages`) into the dataset's observations.
@@ -22,7 +22,10 @@
 Ranges (``[[range]]`` topics, sensor_msgs/Range) are read, in both dimensions, into one table
 :class:`RangeData` sorted by stamp, for the range sensor's factors; a message that does not decode,
 is not finite or lies outside [min_range, max_range] (where min_range < max_range: many drivers
-leave both 0) is skipped and counted by reason.
+leave both 0) is skipped and counted by reason. 2D attaches every range at its own time (the MR.CLAM
+model). 3D (:func:`ranges_3d`) keeps, of each pair of ends, the range nearest each step time, taken at
+the step (a dataset's ``ranges.csv`` holds one range per step and pair, at the step); the others are
+counted as thinned, and the time error is reported.
 
 Times are the messages' ``header.stamp`` (s); the bag's record times are not used. The step
 grid runs every ``step`` s from the latest first odometry stamp over the robots to the earliest
@@ -40,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmcal.factors import range_bearing
-from swarmcal.io import Dataset, GroundTruth, Tags
+from swarmcal.io import Dataset, GroundTruth, Landmarks as WorldLandmarks, Tags
 from swarmcal.lie import SE3, SO3, wrap_angle
 from swarmcal.mrclam.reader import (GroundTruth as PlanarGroundTruth, Landmarks, Measurements, MrclamLog, Odometry,
                                     RobotLog)
@@ -378,9 +381,70 @@ def sensor_observations(data: BagData, topics: TopicMap, times: np.ndarray) -> t
     return {name: sensors.Observations.concat(p) for name, p in parts.items()}, skipped
 
 
-def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, dict[str, int]]:
-    """The bag as a 3D dataset, its step times ``(T+1,)`` s and the skipped counts (detections by
-    reason, the catalogue sensors' messages by ``"<sensor>: <reason>"``)."""
+#: Range sigma (m) where a pair's is neither given nor fitted (fewer than 5 ranges).
+DEFAULT_RANGE_SIGMA = 0.1
+
+
+def ranges_3d(ranges: RangeData, topics: TopicMap, times: np.ndarray) -> tuple[Tags | None, WorldLandmarks | None,
+                                                                              "Observations | None", dict,
+                                                                              str | None]:
+    """The tags, landmarks and range observations of a 3D bag on the step grid ``times (T+1,)`` s, and
+    what it did with the ranges: per pair of ends the range nearest each step time (within half a
+    step), at the step; the rest counted (``range_outside_steps``, ``range_thinned``), and a note with
+    the median and largest time from a kept range to its step (None without ranges). A pair's
+    sigma is its ``[[range]] sigma`` or else fitted from all its ranges
+    (:func:`~swarmcal.sensors.range.fitted_sigma`)."""
+    from swarmcal.sensors import Observations
+    from swarmcal.sensors.range import fitted_sigma
+
+    index = {r.id: i for i, r in enumerate(topics.robots)}
+    tags = Tags(np.array([index[t.robot] for t in topics.tags], dtype=np.int64), [t.id for t in topics.tags],
+                np.array([t.position for t in topics.tags], dtype=float).reshape(-1, 3),
+                np.array([t.std for t in topics.tags], dtype=float),
+                np.array([t.offset_std or 0.0 for t in topics.tags], dtype=float)) if topics.tags else None
+    landmarks = WorldLandmarks([lm.id for lm in topics.landmarks],
+                               np.array([lm.position for lm in topics.landmarks], dtype=float).reshape(-1, 3),
+                               np.array([lm.std.max() for lm in topics.landmarks], dtype=float)) \
+        if topics.landmarks else None
+    if not topics.ranges:
+        return tags, landmarks, None, {}, None
+    slot = tags.slots(len(topics.robots))
+    tag_of = {tid: (int(r), int(k)) for tid, r, k in zip(tags.ids, tags.robot, slot)}
+    lm_of = {lid: j for j, lid in enumerate(landmarks.ids)} if landmarks is not None else {}
+    step = topics.step
+    k = np.rint((ranges.t - times[0]) / step)
+    inside = np.isfinite(k) & (k >= 0) & (k <= len(times) - 1)
+    k = np.where(inside, k, 0).astype(np.int64)
+    source, target = ranges.source.copy(), ranges.target.copy()
+    flip = np.array([a not in tag_of for a in source], dtype=bool)      # from a landmark: the tag observes
+    source[flip], target[flip] = ranges.target[flip], ranges.source[flip]
+    pairs, pair = np.unique(np.stack([source, target]).astype(str), axis=1, return_inverse=True)
+    pair = pair.ravel()
+    fit = fitted_sigma(ranges.t, ranges.range, pair)
+    sigma = np.where(np.isfinite(ranges.sigma), ranges.sigma, fit[pair])
+    sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, DEFAULT_RANGE_SIGMA)
+    dt = np.abs(ranges.t - times[k])
+    rows = np.flatnonzero(inside)
+    rows = rows[np.lexsort((dt[rows], k[rows], pair[rows]))]
+    key = pair[rows] * len(times) + k[rows]
+    rows = rows[np.r_[True, key[1:] != key[:-1]]]                      # the nearest of each (pair, step)
+    is_tag = np.array([g in tag_of for g in target[rows]], dtype=bool)
+    obs = Observations(k[rows], np.array([tag_of[s][0] for s in source[rows]], dtype=np.int64),
+                       np.array([tag_of[g][0] if ok else -1 for g, ok in zip(target[rows], is_tag)], dtype=np.int64),
+                       ranges.range[rows][:, None], sigma[rows][:, None],
+                       np.array([-1 if ok else lm_of[g] for g, ok in zip(target[rows], is_tag)], dtype=np.int64),
+                       np.array([tag_of[s][1] for s in source[rows]], dtype=np.int64),
+                       np.array([tag_of[g][1] if ok else -1 for g, ok in zip(target[rows], is_tag)], dtype=np.int64))
+    counts = {"range_outside_steps": int((~inside).sum()), "range_thinned": int(inside.sum() - len(rows))}
+    note = (f"{len(rows)} ranges kept, of each pair the nearest to each step, at the step: |dt| median "
+            f"{np.median(dt[rows]) if len(rows) else 0.0:.3f} s, max {dt[rows].max(initial=0.0):.3f} s")
+    return tags, landmarks, obs, counts, note
+
+
+def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, dict[str, int], list[str]]:
+    """The bag as a 3D dataset, its step times ``(T+1,)`` s, the counts of what was left out (detections
+    by reason, ranges, the catalogue sensors' messages by ``"<sensor>: <reason>"``) and notes on what
+    was done to the input."""
     times = step_times(data, topics)
     N, T = len(topics.robots), len(times) - 1
     index = {r.id: i for i, r in enumerate(topics.robots)}
@@ -413,8 +477,8 @@ def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, di
         else:
             prior[i] = _poses(r.start[:3], r.start[3:] / np.linalg.norm(r.start[3:]))
         det = data.detections(r)
-        sensor = next(iter(det.frame), None)
-        if sensor is not None and (f"{r.id}/base_link", sensor) in data.static:
+        sensor = next(iter(det.frame), f"{r.id}/sensor")   # no detections: the frame swarmcal writes
+        if (f"{r.id}/base_link", sensor) in data.static:
             T_BS[i] = data.static[(f"{r.id}/base_link", sensor)]
         if (f"{r.id}/base_link", f"{r.id}/marker") in data.static:
             t_BM[i] = SE3.translation(data.static[(f"{r.id}/base_link", f"{r.id}/marker")])
@@ -444,4 +508,7 @@ def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, di
         groundtruth=GroundTruth(poses=gt, T_BS=np.full((N, 4, 4), np.nan), t_BM=np.full((N, 3), np.nan))
         if np.isfinite(gt).all() else None)
     ds.observations, left = sensor_observations(data, topics, times)
-    return ds, times, skipped | left
+    ds.tags, ds.landmarks, ranges, counts, note = ranges_3d(data.ranges, topics, times)
+    if ranges is not None:
+        ds.observations["range"] = ranges
+    return ds, times, skipped | left | counts, [note] if note else []

@@ -92,7 +92,15 @@ def cmd_convert(a: argparse.Namespace) -> int:
         from swarmcal.io import read_dataset
         from swarmcal.ros.convert import dataset_to_bag
 
-        topics = dataset_to_bag(read_dataset(Path(a.source)), out, step=a.step, storage=a.storage)
+        from swarmcal import sensors
+
+        ds = read_dataset(Path(a.source))
+        unwritten = [n for n in ds.observations if n != "range" and sensors.get(n).topic is None]
+        if unwritten:
+            raise TopicsError(f"{a.source}: its {', '.join(unwritten)} observations have no ROS topic in TOPICS.toml; "
+                              "a bag can carry range-bearing detections, ranges and the sensors with a topic key "
+                              "(docs/sensors.md)")
+        topics = dataset_to_bag(ds, out, step=a.step, storage=a.storage)
     print(f"wrote {out} ({len(topics.robots)} robots) and {topics.source}")
     return 0
 
@@ -144,9 +152,11 @@ def bag_dataset(topics, data):
     if topics.dimension != 3:
         raise TopicsError(f"{topics.source}: dimension = 2: run 2D bags with 'swarmcal solve BAG --topics' "
                           "(the MR.CLAM model); 'swarmcal swarm' runs the 3D model")
-    ds, times, skipped = dataset_3d(data, topics)
+    ds, times, skipped, notes = dataset_3d(data, topics)
     if any(skipped.values()):
-        print(f"swarmcal: note: detections skipped: {skipped}", file=sys.stderr)
+        print(f"swarmcal: note: input left out: { {k: n for k, n in skipped.items() if n} }", file=sys.stderr)
+    for note in notes:
+        print(f"swarmcal: note: {note}", file=sys.stderr)
     return ds, times
 
 

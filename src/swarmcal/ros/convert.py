@@ -28,7 +28,9 @@ A 3D dataset (``dataset_to_bag``; steps ``step`` s apart from ``t0``): ``/<id>/o
 nav_msgs/Odometry (the odometry composed from the identity, frame ``<id>/odom``),
 ``/<id>/detections`` (from ``<id>/sensor`` to the target's id: the marker point of the range,
 azimuth and elevation), ``/<id>/groundtruth`` when the dataset has it, and ``/tf_static`` with the
-factory calibration; the observations of each catalogue sensor with a per-robot topic
+factory calibration; the dataset's tags and landmarks in TOPICS.toml and its UWB ranges
+(``ranges.csv``) as sensor_msgs/Range at their step times, one ``/uwb/<from>/<to>`` topic per pair of
+ends (its ``[[range]] sigma`` the pair's first); the observations of each catalogue sensor with a per-robot topic
 (:attr:`swarmcal.sensors.Sensor.topic`) on ``/<id>/<key>``, written by the sensor
 (:meth:`~swarmcal.sensors.Sensor.to_messages`). TOPICS.toml starts every robot at its prior mean and gives ``[noise]`` from
 the dataset's first sigmas (the format of TOPICS.toml has one sigma per kind, so a dataset whose
@@ -61,7 +63,7 @@ CAMERA_TAG_STD = 0.05
 
 def _frames(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start index and stop index of every run of equal times in sorted ``t``."""
-    first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
+    first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]]) if len(t) else np.zeros(0, dtype=np.int64)
     return first, np.r_[first[1:], len(t)]
 
 
@@ -177,6 +179,32 @@ def _write_ranges(bag: BagWriter, rid: str, t: np.ndarray, child: list[str], r: 
     return out
 
 
+def _write_uwb(bag: BagWriter, ds: Dataset, times: np.ndarray) -> tuple[list[Tag], list[Landmark], list[RangeTopic]]:
+    """The dataset's tags, landmarks and ranges (``ds.observations["range"]``) for TOPICS.toml, the
+    ranges written as sensor_msgs/Range topics."""
+    tags = [] if ds.tags is None else [
+        Tag(robot=ds.robots[r], id=tid, position=p, std=float(sd), offset_std=float(off) if off > 0 else None)
+        for r, tid, p, sd, off in zip(ds.tags.robot, ds.tags.ids, ds.tags.position, ds.tags.sigma, ds.tags.offset_sigma)]
+    landmarks = [] if ds.landmarks is None else [
+        Landmark(id=lid, position=p, std=np.full(len(p), float(sd)))
+        for lid, p, sd in zip(ds.landmarks.ids, ds.landmarks.position, ds.landmarks.sigma)]
+    obs = ds.observations.get("range")
+    if obs is None or not len(obs):
+        return tags, landmarks, []
+    name = {(int(r), int(k)): tid for r, k, tid in zip(ds.tags.robot, ds.tags.slots(len(ds.robots)), ds.tags.ids)}
+    ends = [(name[(int(o), int(ot))], name[(int(g), int(gt))] if g >= 0 else ds.landmarks.ids[lm])
+            for o, ot, g, gt, lm in zip(obs.observer, obs.observer_tag, obs.target, obs.target_tag, obs.landmark)]
+    ranges = []
+    for pair in dict.fromkeys(ends):
+        rows = [j for j, e in enumerate(ends) if e == pair]
+        topic = f"/uwb/{pair[0]}/{pair[1]}"
+        for j in rows:
+            stamp = float(times[obs.t[j]])
+            bag.write_raw(topic, RANGE, stamp, encode_range(stamp, pair[0], float(obs.z[j, 0])))
+        ranges.append(RangeTopic(topic=topic, source=pair[0], target=pair[1], sigma=float(obs.sigma[rows[0], 0])))
+    return tags, landmarks, ranges
+
+
 def _write_sensors(bag: BagWriter, ds: Dataset, i: int, times: np.ndarray) -> dict[str, str]:
     """Robot ``i``'s observations of every catalogue sensor with a topic, on ``/<id>/<key>``; key -> topic."""
     rid, out = ds.robots[i], {}
@@ -220,13 +248,14 @@ def dataset_to_bag(ds: Dataset, out: str | os.PathLike, step: float = 1.0, t0: f
                 for t, p in zip(times.tolist(), _pose7(ds.groundtruth.poses[i]).tolist()):
                     bag.write_raw(gt_topic, POSE, t, encode_pose_stamped(t, "map", p))
             start = _pose7(ds.prior[i][None])[0]
-            robots.append(Robot(id=rid, odometry=f"/{rid}/odom", detections=f"/{rid}/detections",
+            robots.append(Robot(id=rid, odometry=f"/{rid}/odom", detections=f"/{rid}/detections" if sel.any() else None,
                                 groundtruth=gt_topic, start=start, sensors=_write_sensors(bag, ds, i, times)))
+        tags, landmarks, ranges = _write_uwb(bag, ds, times)
     noise = Noise(range=float(ds.meas_sigma[0, 0]) if len(ds.meas_sigma) else None,
                   bearing=float(ds.meas_sigma[0, 1]) if len(ds.meas_sigma) else None,
                   odometry=(float(ds.odometry_sigma[0, 0, 0]), float(ds.odometry_sigma[0, 0, 1]))
                   if ds.steps else None)
-    topics = TopicMap(source=str(out / TOPICS_FILE), dimension=3, step=float(step), noise=noise, landmarks=[],
-                      robots=robots)
+    topics = TopicMap(source=str(out / TOPICS_FILE), dimension=3, step=float(step), noise=noise, landmarks=landmarks,
+                      robots=robots, tags=tags, ranges=ranges)
     (out / TOPICS_FILE).write_text(format_topics(topics), encoding="utf-8")
     return topics
