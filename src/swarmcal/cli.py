@@ -494,7 +494,8 @@ def cmd_swarm(a: argparse.Namespace) -> int:
         faults = [parse_fault(f) for f in a.fault or []]
         run = run_swarm(dataset, out, solver, extra, faults, timeout=a.timeout,
                         tls_dir=Path(a.tls) if a.tls else None, roster=Path(a.roster) if a.roster else None,
-                        team=a.team, duration=a.duration, plot=not a.no_plot)
+                        team=a.team, duration=a.duration, plot=not a.no_plot,
+                        launch_delays=_launch_delays(dataset, fmt, a.launch_jitter, a.launch_seed))
     stats = run.robots
     for r, spans in run.down.items():
         print(f"robot {r} down: " + ", ".join(f"{s['fault']} {s['from_s']:.1f} s -> "
@@ -515,6 +516,16 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     if ds.groundtruth is not None:
         _print_table(ds, est)
     return 0
+
+
+def _launch_delays(dataset: Path, fmt: str, jitter: float, seed: int) -> dict[str, float] | None:
+    """``--launch-jitter``: a delay in [0, jitter] s per robot, drawn with ``seed``."""
+    if not jitter:
+        return None
+    from swarmcal.deploy import source as source_io
+
+    robots = source_io.robot_ids(dataset, fmt)
+    return dict(zip(robots, np.random.default_rng(seed).uniform(0.0, jitter, len(robots)).tolist()))
 
 
 def cmd_keys(a: argparse.Namespace) -> int:
@@ -694,6 +705,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=["dataset", "mrclam"], help="the input's format (default: detected)")
     s.add_argument("--duration", type=positive_float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
     s.add_argument("--no-plot", action="store_true", help="MR.CLAM: do not write trajectories.png")
+    s.add_argument("--launch-jitter", type=nonnegative_float, default=0.0, metavar="S",
+                   help="inject: start each robot process after a random delay in [0, S] s, so in a random order "
+                        "(seeded by --launch-seed)")
+    s.add_argument("--launch-seed", type=number(int, 0), default=0, metavar="N", help="seed of --launch-jitter")
     _add_mrclam_model_args(s)
     s.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject (repeatable): kill:ID@T+D (SIGKILL at T s, restart after D s), "

@@ -141,7 +141,8 @@ def run_swarm(dataset: Path, out: Path, solver: SolverConfig | None = None, extr
               faults: list[Fault] | None = None, timeout: float = 600.0,
               per_robot: dict[str, list[str]] | None = None, tls_dir: Path | None = None,
               roster: Path | None = None, team: str = "default", state: bool = True,
-              duration: float | None = None, plot: bool = True) -> SwarmRun:
+              duration: float | None = None, plot: bool = True,
+              launch_delays: dict[str, float] | None = None) -> SwarmRun:
     """Start one ``swarmcal robot`` process per robot on loopback, inject ``faults``, gather their estimates.
 
     ``solver``: written to ``out/solver-config.json`` and read by every robot (``--solver-config``);
@@ -152,6 +153,8 @@ def run_swarm(dataset: Path, out: Path, solver: SolverConfig | None = None, extr
     robot keeps its state in ``out/state/<id>`` (emptied first: a launch starts from the logs).
     ``dataset``: a swarmcal dataset or a MR.CLAM folder (then ``duration`` s of it, all by
     default, and ``out`` gets what ``swarmcal mrclam`` writes, with the trajectory plot if ``plot``).
+    ``launch_delays``: seconds after the first launch at which each robot's process is started (the
+    others at 0), to test a team whose members come up in any order.
     """
     from swarmcal.deploy import security
 
@@ -204,7 +207,13 @@ def run_swarm(dataset: Path, out: Path, solver: SolverConfig | None = None, extr
         with open(logs / f"{r}.{k}.log", "wb") as log:
             return subprocess.Popen(cmds[r], stdout=log, stderr=subprocess.STDOUT, env=env)
 
-    procs = {r: start(r, 0) for r in robots}
+    delays = {r: float((launch_delays or {}).get(r, 0.0)) for r in robots}
+    launched = time.monotonic()
+    procs = {}
+    for r in sorted(robots, key=lambda r: delays[r]):
+        time.sleep(max(0.0, launched + delays[r] - time.monotonic()))
+        procs[r] = start(r, 0)
+    procs = {r: procs[r] for r in robots}
     deadline = time.monotonic() + timeout
     launches = {r: 1 for r in robots}
     # (time, action, robot, fault) in time order; restarts are added as kills happen
