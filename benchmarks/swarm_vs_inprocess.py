@@ -111,7 +111,9 @@ def rms_difference(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:
 def _ate(est: Path) -> tuple[float | None, float | None]:
     """ATE (m) of the written trajectory and of the filter; None without ground truth."""
     doc = json.loads((est / "metrics.json").read_text())
-    m, kind = doc.get("metrics", {}), doc.get("trajectory", "filter")
+    m, kind = doc.get("metrics"), doc.get("trajectory", "filter")
+    if not isinstance(m, dict):   # no ground truth: the metrics say why
+        return None, None
     out = [m.get("T_WB_ate_m" if kind == "filter" else f"{kind}_T_WB_ate_m"), m.get("T_WB_ate_m")]
     return tuple(None if v is None or not np.isfinite(v) else float(v) for v in out)
 
@@ -175,6 +177,9 @@ def main() -> None:
             work = Path(tmp) / f"{k}"
             work.mkdir()
             results.append(run_folder(folder, a.runs, a.duration, conditions, work))
+            if a.out:   # as it goes: a long benchmark keeps what it ran
+                a.out.parent.mkdir(parents=True, exist_ok=True)
+                a.out.write_text(json.dumps({"conditions": conditions, "results": results}, indent=1) + "\n")
     scored = [r for r in results if r["inprocess_ate_m"]]
     ref = next((r for r in results if r["folder"] == a.reference), scored[-1] if scored else None)
     reference_ate = ref["inprocess_ate_m"] if ref else None

@@ -192,3 +192,35 @@ def test_a_killed_robot_with_a_window_rejoins_the_lane_phases(team4, tmp_path):
         c = s["covariance"]   # (under load the final phase may fall back after a kill: then it says why)
         assert c["method"] == "pam" and c["lanes"] == "window" or c["method"] == "local" and c["phase"]["fallback"], c
     assert np.all(np.linalg.eigvalsh(run.estimate.pose_cov) > 0)
+
+
+def test_robots_launched_in_a_random_order_wait_for_the_team(tiny, tmp_path):
+    """``swarm --launch-jitter``: the processes start in a random order seconds apart; each fresh robot
+    waits for the whole roster before its first step (``assembled``), so the first one waited for the
+    last, and none started without a peer."""
+    pytest.importorskip("zenoh")
+    from swarmcal.cli import _launch_delays
+
+    ds, path = tiny
+    delays = _launch_delays(path, "dataset", 4.0, 1)
+    assert sorted(delays) == sorted(ds.robots) and max(delays.values()) - min(delays.values()) > 0.5
+    run = run_swarm(path, tmp_path / "out", None, ["--settle", "1"], timeout=120, launch_delays=delays)
+    first, last = min(delays, key=delays.get), max(delays, key=delays.get)
+    stats = {s["robot"]: s for s in run.robots}
+    assert all(s["assembled"]["missing"] == [] for s in stats.values())
+    assert stats[first]["assembled"]["waited_s"] > 0.5 * (delays[last] - delays[first])
+    assert all(s["steps_added"] == ds.steps + 1 for s in stats.values())
+
+
+def test_a_robot_whose_peer_never_comes_names_it_and_goes_on(tiny, tmp_path, capsys):
+    pytest.importorskip("zenoh")
+    from swarmcal.cli import main
+    from swarmcal.deploy.swarm import free_tcp_ports
+
+    ds, path = tiny
+    (port,) = free_tcp_ports(1)
+    assert main(["robot", str(path), "--id", ds.robots[0], "--out", str(tmp_path / "r"), "--assemble", "1",
+                 "--settle", "0.5", "--listen", f"tcp/127.0.0.1:{port}"]) == 0
+    assert f"starting without {ds.robots[1]} (not seen in 1 s)" in capsys.readouterr().err
+    stats = json.loads((tmp_path / "r" / "stats.json").read_text())
+    assert stats["assembled"]["missing"] == [ds.robots[1]] and stats["assembled"]["waited_s"] >= 1.0

@@ -410,6 +410,9 @@ def _add_deploy_args(p: argparse.ArgumentParser) -> None:
                    help="the wire's change threshold in the final iterations (0: every record every iteration; "
                         "default: the wire's own, 0.03)")
     g.add_argument("--period", type=nonnegative_float, default=0.002, help="pause between iterations, s")
+    g.add_argument("--assemble", type=nonnegative_float, default=30.0, metavar="S",
+                   help="seconds a robot starting afresh waits for every robot of the roster to be alive before its "
+                        "first step (0: it starts at once; one not seen by then is named on stderr)")
     g.add_argument("--drop", type=fraction, default=0.0, help="inject: probability a received batch is dropped")
     g.add_argument("--tls", metavar="DIR", help="mutual TLS on tls/ endpoints with the keys in DIR (swarmcal keys)")
     g.add_argument("--roster", metavar="FILE", help="team roster: batches from robots not on it are ignored")
@@ -457,7 +460,8 @@ def cmd_robot(a: argparse.Namespace) -> int:
                              partition_seconds=a.partition_seconds, control=Path(a.control) if a.control else None,
                              tls_dir=Path(a.tls) if a.tls else None, roster=Path(a.roster) if a.roster else None,
                              state_dir=Path(a.state) if a.state else None, state_every=a.state_every,
-                             format=fmt, steps=steps, final_threshold=a.final_threshold)
+                             format=fmt, steps=steps, final_threshold=a.final_threshold,
+                             assemble_seconds=a.assemble)
     for ep in cfg.connect + cfg.listen:
         host = ep.split("/", 1)[-1].rsplit(":", 1)[0]
         if ep.startswith("tcp/") and host not in ("127.0.0.1", "localhost", "[::1]"):
@@ -475,7 +479,8 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     from swarmcal.deploy.swarm import fault_report, parse_fault, run_swarm
 
     out = Path(a.out)
-    extra = ["--team", a.team, "--settle", str(a.settle), "--period", str(a.period), "--drop", str(a.drop)] + (
+    extra = ["--team", a.team, "--settle", str(a.settle), "--period", str(a.period), "--drop", str(a.drop),
+             "--assemble", str(a.assemble)] + (
         ["--rate", str(a.rate)] if a.rate is not None else []) + (
         ["--final-threshold", str(a.final_threshold)] if a.final_threshold is not None else [])
     dataset, times, ds = Path(a.dataset), None, None

@@ -10,7 +10,10 @@ Membership comes from Zenoh liveliness tokens (``swarmcal/<team>/alive/<id>``): 
 whose token vanishes has its inter-robot edges cut at once (its batches are dropped and
 none are sent to it; the last messages stand, as with a communication failure), and
 restored when it returns, when it is sent every record at once (it may have restarted
-from a state older than what it had received; the same when a partition heals). A peer never seen is not waited for.
+from a state older than what it had received; the same when a partition heals). A peer never seen is not waited for,
+except at a fresh start: before its first step a robot waits up to ``assemble_seconds`` for every
+robot of the roster to be alive (:func:`assemble`), so that no robot takes its first steps before its
+peers are linked (the in-process team starts them together); one still missing then is named on stderr.
 After its replay a robot iterates on (:class:`~swarmcal.deploy.node.FinalPhase`: blocks of
 its own iterations until the remaining move of its own poses is below ``SolverConfig.final_tol``,
 at most ``final_iters``), then it is done (``swarmcal/<team>/done/<id>``). It keeps iterating
@@ -76,7 +79,8 @@ class RobotProcessConfig:
     ``pam_timeout``: seconds the covariance phase waits for a member's batch before it gives up
     (:class:`~swarmcal.deploy.pam.PamPhase`); ``pam_attempts``: phases at most, when members leave
     during one; ``pam_regroup_seconds``: how long a robot whose phase was given up waits to see a
-    member go before it runs the phase again without it.
+    member go before it runs the phase again without it. ``assemble_seconds``: how long a fresh robot
+    waits for the roster's robots before its first step (0: not at all).
     """
 
     dataset: Path
@@ -98,6 +102,7 @@ class RobotProcessConfig:
     roster: Path | None = None
     state_dir: Path | None = None
     state_every: int = 1
+    assemble_seconds: float = 30.0
     format: str | None = None
     steps: int | None = None
     final_threshold: float | None = None
@@ -309,6 +314,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     link.watch("alive")
     link.watch("done")
     link.announce("alive")
+    assembled = assemble(node, link, members, cfg.assemble_seconds if not node.steps_added else 0.0, stop)
+    start, wall_start = time.monotonic(), time.time()   # the replay's clock starts with the team
     replay = Replay(node, cfg.steps_per_second, start,
                     None if node.lanes is None else lambda: lane_phase(node, link, members, cfg, stop))
     saver = StateSaver(node, cfg.state_dir, cfg.state_every)
@@ -400,7 +407,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "transport": link.stats.__dict__, "superseded_batches": superseded_batches,
             "replay": replay.report(), "final": None if final is None else {**final.report(), "wire_threshold": node.wire.threshold},
             "done_s": None if done_at is None else round(done_at - start, 3),
-            "membership": members.events, "cuts": cuts, "state": {**resumed, **saver.report()},
+            "membership": members.events, "assembled": assembled, "cuts": cuts,
+            "state": {**resumed, **saver.report()},
             "covariance": getattr(node, "covariance_cost", None),
             "lane_phases_given_up": node.lane_fallbacks[-MAX_SAMPLES:],
             "solver": dataclasses.asdict(solver), "start_time": wall_start,
@@ -410,6 +418,23 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
         (cfg.out / "stats.json").write_text(json.dumps(versioned(stats), indent=2, default=str) + "\n")
         link.close()
     return stats
+
+
+def assemble(node: RobotNode, link, members: Membership, seconds: float, stop: dict) -> dict:
+    """Wait up to ``seconds`` until every robot of the node's roster is alive (its liveliness token
+    seen); ``{"waited_s", "missing"}``, the robots not seen named on stderr."""
+    t0 = time.monotonic()
+    while seconds > 0 and not stop["now"]:
+        members.update(link.presence())
+        missing = node.roster - members.alive - {node.id}
+        if not missing or time.monotonic() >= t0 + seconds:
+            break
+        time.sleep(0.02)
+    missing = sorted(node.roster - members.alive - {node.id}) if seconds > 0 else []
+    if missing:
+        print(f"swarmcal robot {node.id}: starting without {', '.join(missing)} (not seen in {seconds:g} s)",
+              file=sys.stderr)
+    return {"waited_s": round(time.monotonic() - t0, 3), "missing": missing}
 
 
 def covariance_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfig, stop: dict) -> None:
