@@ -224,3 +224,27 @@ def test_a_robot_whose_peer_never_comes_names_it_and_goes_on(tiny, tmp_path, cap
     assert f"starting without {ds.robots[1]} (not seen in 1 s)" in capsys.readouterr().err
     stats = json.loads((tmp_path / "r" / "stats.json").read_text())
     assert stats["assembled"]["missing"] == [ds.robots[1]] and stats["assembled"]["waited_s"] >= 1.0
+
+
+def test_robots_close_their_steps_together(tmp_path):
+    """A robot slowed down (``--period 0.03``) holds its peers at its pace: each waits for it at every
+    step (pace batches) and their replays end with its, as the in-process team closes a step together;
+    with ``--pace 0`` they run ahead and end theirs well before it."""
+    pytest.importorskip("zenoh")
+    ds = simulate(SimConfig(robots=3, steps=10, seed=2))
+    write_dataset(ds, tmp_path / "ds")
+    slow, fast = ds.robots[1], ds.robots[0]
+    flags = ["--settle", "0.5", "--iters-per-step", "5", "--max-iters-per-step", "5", "--final-iters", "0"]
+    ends = {}
+    for pace in ("2", "0"):
+        run = run_swarm(tmp_path / "ds", tmp_path / pace, None, flags + ["--pace", pace], timeout=120,
+                        per_robot={slow: ["--period", "0.03"]})
+        stats = {s["robot"]: s for s in run.robots}
+        assert all(s["steps_added"] == ds.steps + 1 for s in stats.values())
+        ends[pace] = {r: s["replay_s"] for r, s in stats.items()}
+        if pace == "2":
+            assert stats[fast]["pace"]["steps_waited"] >= ds.steps // 2 and stats[fast]["pace"]["timeouts"] == 0
+        else:
+            assert stats[fast]["pace"] is None
+    gap = {pace: e[slow] - e[fast] for pace, e in ends.items()}   # how far the fast robot ran ahead
+    assert gap["2"] < 0.25 * gap["0"] and gap["0"] > 1.0

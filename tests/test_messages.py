@@ -68,6 +68,20 @@ def test_planar_round_trip_is_exact():
     assert decode_batch(encode([bent])).drop_reasons == {"not a rigid transform": 1}
 
 
+def test_pace_batches_round_trip_and_are_checked():
+    from swarmcal.deploy.messages import PaceBatch, encode_pace
+
+    raw = encode_pace("r001", "r000", 7, POS, 41)
+    b = decode_batch(raw, expected_receiver="r000")
+    assert isinstance(b, PaceBatch) and (b.sender, b.receiver, b.iteration, b.steps) == ("r001", "r000", 7, 41)
+    assert b.kind == MessageKind.PACE and np.allclose(b.position, POS)
+    for bad in (raw[:-1], raw + b"\x00"):
+        with pytest.raises(InvalidMessage, match="pace body is 4 bytes"):
+            decode_batch(bad)
+    with pytest.raises(ValueError, match="uint32"):
+        encode_pace("r001", "r000", 7, POS, -1)
+
+
 def test_one_kind_and_empty_batches():
     r3 = records(VarKind.R3, 3)
     batch = decode_batch(encode([r3, EdgeRecords.empty(VarKind.SE3)]))
@@ -180,7 +194,8 @@ def good() -> bytes:
     (lambda d: patched(d, 4, b"\x01"), "unsupported schema version 1"),   # the schema before SE(2)
     (lambda d: patched(d, 4, b"\x02"), "unsupported schema version 2"),   # float64 only, f8 position
     (lambda d: patched(d, 4, b"\x03"), "unsupported schema version 3"),   # no R^4, range-bearing's edge ids only
-    (lambda d: patched(d, 5, b"\x03"), "unknown batch kind 3"),
+    (lambda d: patched(d, 5, b"\x04"), "unknown batch kind 4"),
+    (lambda d: patched(d, 5, b"\x03"), "pace body is 4 bytes"),   # a data batch's body under the pace kind
     (lambda d: patched(d, 8, b"/"), "bad sender id"),
     (lambda d: patched(d, 6, b"\x00"), "bad sender id"),
     (lambda d: d[:-1], "truncated"),
@@ -193,7 +208,7 @@ def good() -> bytes:
     (lambda d: patched(d, header_offsets(d)["first"], b"\x07"), "unknown variable kind"),
     (lambda d: patched(d, header_offsets(d)["first"] + 1, struct.pack("<I", 2**32 - 1)), "truncated"),
     (lambda d: patched(d, header_offsets(d)["sections"], b"\x03"), "truncated"),
-], ids=["magic", "version", "version-2", "version-3", "kind", "sender-char", "sender-empty", "truncated-1", "truncated-header",
+], ids=["magic", "version", "version-2", "version-3", "kind", "kind-pace", "sender-char", "sender-empty", "truncated-1", "truncated-header",
         "empty", "trailing", "nan-position", "encoding", "not-compressed", "var-kind", "huge-K", "extra-section"])
 def test_header_errors_reject_the_batch(good, mutate, reason):
     with pytest.raises(InvalidMessage, match=reason):

@@ -413,6 +413,9 @@ def _add_deploy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--assemble", type=nonnegative_float, default=30.0, metavar="S",
                    help="seconds a robot starting afresh waits for every robot of the roster to be alive before its "
                         "first step (0: it starts at once; one not seen by then is named on stderr)")
+    g.add_argument("--pace", type=nonnegative_float, default=2.0, metavar="S",
+                   help="progress-driven replay: seconds a robot that has had a step's iterations waits for its peers "
+                        "to have had theirs before it closes the step (0: it does not wait)")
     g.add_argument("--drop", type=fraction, default=0.0, help="inject: probability a received batch is dropped")
     g.add_argument("--tls", metavar="DIR", help="mutual TLS on tls/ endpoints with the keys in DIR (swarmcal keys)")
     g.add_argument("--roster", metavar="FILE", help="team roster: batches from robots not on it are ignored")
@@ -461,7 +464,7 @@ def cmd_robot(a: argparse.Namespace) -> int:
                              tls_dir=Path(a.tls) if a.tls else None, roster=Path(a.roster) if a.roster else None,
                              state_dir=Path(a.state) if a.state else None, state_every=a.state_every,
                              format=fmt, steps=steps, final_threshold=a.final_threshold,
-                             assemble_seconds=a.assemble)
+                             assemble_seconds=a.assemble, pace_seconds=a.pace)
     for ep in cfg.connect + cfg.listen:
         host = ep.split("/", 1)[-1].rsplit(":", 1)[0]
         if ep.startswith("tcp/") and host not in ("127.0.0.1", "localhost", "[::1]"):
@@ -480,7 +483,7 @@ def cmd_swarm(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     extra = ["--team", a.team, "--settle", str(a.settle), "--period", str(a.period), "--drop", str(a.drop),
-             "--assemble", str(a.assemble)] + (
+             "--assemble", str(a.assemble), "--pace", str(a.pace)] + (
         ["--rate", str(a.rate)] if a.rate is not None else []) + (
         ["--final-threshold", str(a.final_threshold)] if a.final_threshold is not None else [])
     dataset, times, ds = Path(a.dataset), None, None

@@ -12,7 +12,8 @@ Layout, little-endian, no padding::
       4s   magic b"SWCL"
       u1   schema version (= 4; 3 had no R^4 and range-bearing's edge ids only, 2 float64 records only and
            an f8x3 position, 1 no SE(2) / R^2)
-      u1   kind: 1 = factor-to-variable batch, 2 = variable-to-factor batch
+      u1   kind: 1 = factor-to-variable batch, 2 = variable-to-factor batch, 3 = pace (the replay's
+           progress), 16-18 the covariance phase's
       u1   n, then n bytes: sender robot id (UTF-8, [A-Za-z0-9_.-]+, 1 <= n <= 64)
       u1   m, then m bytes: receiver robot id (same rules)
       u8   iteration stamp (monotonic per sender)
@@ -36,6 +37,9 @@ Layout, little-endian, no padding::
                                row-major (np.tril_indices(d))
              floats are f8 in F8 and f4 in F4
     nothing after the last section
+
+    pace body (kind 3; encoding F8, no zlib): u4 the steps the sender has finished iterating (its
+      replay's progress, :class:`PaceBatch`; robots close a step together, ``docs/deployment.md``)
 
     covariance-phase bodies (kinds 16 setup, 17 values, 18 sums; encoding F8, values F8 or F4; zlib allowed)
       u4   session (the phase's seed and settings), u2 K lanes (1..1024), u4 round (CG iteration),
@@ -103,11 +107,12 @@ COMPRESSED = 0x80
 
 
 class MessageKind(IntEnum):
-    """Direction of the messages of a batch (1, 2), or a batch of the covariance phase (16-18, see
-    :class:`PamBatch`)."""
+    """Direction of the messages of a batch (1, 2), a pace batch (3, :class:`PaceBatch`), or a batch of
+    the covariance phase (16-18, see :class:`PamBatch`)."""
 
     F2V = 1
     V2F = 2
+    PACE = 3
     PAM_SETUP = 16
     PAM_VALUES = 17
     PAM_SUMS = 18
@@ -411,7 +416,7 @@ def _inflate(data: bytes) -> bytes:
 
 
 def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
-                expected_sender: str | None = None) -> RawBatch | PamBatch:
+                expected_sender: str | None = None) -> RawBatch | PamBatch | PaceBatch:
     """The header and framing of one batch, checked; its records unchecked (:class:`RawBatch`), or a
     covariance-phase batch checked whole (:class:`PamBatch`). Raises :class:`InvalidMessage` only (the
     batch-level rejections of :func:`decode_batch`)."""
@@ -444,6 +449,10 @@ def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | N
         buf, at = _inflate(buf[at:]), 0
     if _KINDS[kind] in PAM_KINDS:
         return _parse_pam(_KINDS[kind], sender, receiver, iteration, (x, y, z), encoding, buf, at)
+    if _KINDS[kind] == MessageKind.PACE:
+        if len(buf) - at != _COUNT.size:
+            raise InvalidMessage(f"wrong length: a pace body is {_COUNT.size} bytes, not {len(buf) - at}")
+        return PaceBatch(sender, receiver, iteration, (x, y, z), _COUNT.unpack_from(buf, at)[0])
     if at >= len(buf):
         raise InvalidMessage(f"truncated: section count needs 1 byte at offset {at}, 0 left")
     n_sections, at = buf[at], at + 1
@@ -477,8 +486,9 @@ def parse_batch(data: bytes | bytearray | memoryview, expected_receiver: str | N
 
 def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | None = None,
                  known_edges: Collection[int] | np.ndarray | None = None,
-                 expected_sender: str | None = None) -> MessageBatch | PamBatch:
-    """Parse and validate one batch (a covariance-phase batch comes back as its :class:`PamBatch`);
+                 expected_sender: str | None = None) -> MessageBatch | PamBatch | PaceBatch:
+    """Parse and validate one batch (a covariance-phase batch comes back as its :class:`PamBatch`, a pace
+    batch as its :class:`PaceBatch`);
     raises :class:`InvalidMessage` only.
 
     ``expected_receiver`` / ``expected_sender`` (e.g. the robot's own id and the sender
@@ -486,7 +496,7 @@ def decode_batch(data: bytes | bytearray | memoryview, expected_receiver: str | 
     ``known_edges`` (edge ids, a set or a uint64 array) drops records of other edges.
     """
     b = parse_batch(data, expected_receiver, expected_sender)
-    if isinstance(b, PamBatch):
+    if isinstance(b, (PamBatch, PaceBatch)):
         return b
     known = None if known_edges is None else _as_ids(known_edges)
     reasons: dict[str, int] = {}
@@ -587,6 +597,25 @@ MAX_MASK_BYTES = 1024
 PAM_DIMS = frozenset({(6, 3), (3, 2)})
 _PAM_HEAD = struct.Struct("<IHIBBBH")   # session, lanes, round, which, pose dim, point dim, mask bytes
 _COUNT = struct.Struct("<I")
+
+
+@dataclass(frozen=True)
+class PaceBatch:
+    """A robot's replay progress (kind 3): ``steps`` it has finished iterating (converged, or closed)."""
+
+    sender: str
+    receiver: str
+    iteration: int
+    position: tuple[float, float, float]
+    steps: int
+    kind: MessageKind = MessageKind.PACE
+
+
+def encode_pace(sender: str, receiver: str, stamp: int, position: np.ndarray, steps: int) -> bytes:
+    """The wire bytes of one pace batch (:class:`PaceBatch`)."""
+    if not 0 <= int(steps) < 2**32:
+        raise ValueError(f"steps {steps} is outside uint32")
+    return batch_header(MessageKind.PACE, sender, receiver, stamp, position) + _COUNT.pack(int(steps))
 
 
 @dataclass(frozen=True, eq=False)

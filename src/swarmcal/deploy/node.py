@@ -39,9 +39,9 @@ import numpy as np
 
 from swarmcal.deploy import state as state_file
 from swarmcal.deploy.pam import DEFAULT_TIMEOUT_S, PamPhase, PhaseLanes
-from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, PamBatch, RawBatch, VarKind,
-                                      batch_body, cholesky, cholesky_solve, encode_batch, header_prefix, header_rest,
-                                      pack_records, parse_batch, unpack_records, var_kind)
+from swarmcal.deploy.messages import (EdgeRecords, Encoding, InvalidMessage, MessageKind, PaceBatch, PamBatch, RawBatch,
+                                      VarKind, batch_body, cholesky, cholesky_solve, encode_batch, encode_pace,
+                                      header_prefix, header_rest, pack_records, parse_batch, unpack_records, var_kind)
 from swarmcal.deploy.transport import InProcessNetwork, Transport
 from swarmcal.io import Dataset, Estimate
 from swarmcal.lie import SE3
@@ -284,6 +284,8 @@ class RobotNode:
         #: per roster robot, the newest step of an edge in the messages it sent (-1: none yet): it has reached
         #: that step at least (a robot sends messages of an edge once it has the step)
         self.peer_step = np.full(len(self.robots), -1, dtype=np.int64)
+        #: per roster robot, the steps it said it has finished iterating (its pace batches, 0: none yet)
+        self.peer_pace = np.zeros(len(self.robots), dtype=np.int64)
         #: the covariance phase (:class:`~swarmcal.deploy.pam.PamPhase`) once it has begun; its covariances,
         #: if it finished, are the estimate's
         self.pam = None
@@ -447,6 +449,10 @@ class RobotNode:
             st.stale_batches += 1
             return
         self.last_stamp[key] = batch.iteration
+        if isinstance(batch, PaceBatch):
+            i = self.robots.index(sender)
+            self.peer_pace[i] = max(self.peer_pace[i], batch.steps)
+            return
         if isinstance(batch, PamBatch):   # the covariance phase's, kept for it (:meth:`take_pam`)
             if self.config.covariance == "pam" and len(self._pam_early) < MAX_PAM_WAITING:
                 st.pam_batches += 1
@@ -457,6 +463,14 @@ class RobotNode:
         self._pending.append(batch)
         if len(self._pending) >= self.MAX_PENDING:
             self._flush()
+
+    def pace(self, steps: int, peers: Collection[str], stamp: int) -> list[tuple[str, bytes]]:
+        """Pace batches to ``peers``: this robot has finished iterating ``steps`` steps."""
+        return [(p, encode_pace(self.id, p, stamp, self.position(), steps)) for p in sorted(peers)]
+
+    def behind(self, steps: int, peers: Collection[str]) -> set[str]:
+        """The ``peers`` that have not said they finished iterating ``steps`` steps."""
+        return {p for p in peers if self.peer_pace[self.robots.index(p)] < steps}
 
     def take_pam(self) -> list[PamBatch]:
         """The covariance-phase batches received since the last call, in arrival order."""

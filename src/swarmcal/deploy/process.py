@@ -1,10 +1,12 @@
 """One robot as its own process: replay its log as if live, iterate, exchange messages over Zenoh.
 
-The replay is progress-driven by default: the robot takes its next step once it has done
-``SolverConfig.iters_per_step`` iterations since the last one (as the in-process protocol
-does), whatever its peers are doing; with ``steps_per_second`` it follows the wall clock
-instead, as a robot in the field does, and says so when it falls behind (a step due
-before the previous one had its iterations).
+The replay is progress-driven by default: the robot closes a step once it has had its iterations
+(``SolverConfig.iters_per_step``, then until it converges, :meth:`RobotNode.step_finished`) and its
+peers have had theirs (:class:`Pacer`: each says so in a pace batch; one not heard from within
+``pace_seconds`` is not waited for), and takes the next, as the in-process team closes a step once
+the whole team has converged on it; with ``steps_per_second`` it follows the wall clock instead, as
+a robot in the field does, and says so when it falls behind (a step due before the previous one had
+its iterations).
 
 Membership comes from Zenoh liveliness tokens (``swarmcal/<team>/alive/<id>``): a peer
 whose token vanishes has its inter-robot edges cut at once (its batches are dropped and
@@ -37,6 +39,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import math
 import os
 import signal
 import sys
@@ -80,7 +83,9 @@ class RobotProcessConfig:
     (:class:`~swarmcal.deploy.pam.PamPhase`); ``pam_attempts``: phases at most, when members leave
     during one; ``pam_regroup_seconds``: how long a robot whose phase was given up waits to see a
     member go before it runs the phase again without it. ``assemble_seconds``: how long a fresh robot
-    waits for the roster's robots before its first step (0: not at all).
+    waits for the roster's robots before its first step (0: not at all). ``pace_seconds``: how long
+    a robot that has had a step's iterations waits for its peers to have had theirs (:class:`Pacer`;
+    0: it does not wait).
     """
 
     dataset: Path
@@ -103,6 +108,7 @@ class RobotProcessConfig:
     state_dir: Path | None = None
     state_every: int = 1
     assemble_seconds: float = 30.0
+    pace_seconds: float = 2.0
     format: str | None = None
     steps: int | None = None
     final_threshold: float | None = None
@@ -316,14 +322,16 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     link.announce("alive")
     assembled = assemble(node, link, members, cfg.assemble_seconds if not node.steps_added else 0.0, stop)
     start, wall_start = time.monotonic(), time.time()   # the replay's clock starts with the team
+    pacer = Pacer(node, link, members, cfg.pace_seconds) if cfg.steps_per_second is None and cfg.pace_seconds > 0 \
+        else None
     replay = Replay(node, cfg.steps_per_second, start,
-                    None if node.lanes is None else lambda: lane_phase(node, link, members, cfg, stop))
+                    None if node.lanes is None else lambda: lane_phase(node, link, members, cfg, stop), pacer)
     saver = StateSaver(node, cfg.state_dir, cfg.state_every)
     partitioned = set(cfg.partition)
     control = Control(cfg.control)
     up = False
     cut_at = None  # without --control, the partition lasts partition_seconds from the first drop
-    done_at = news = final = None
+    done_at = news = final = replayed_at = None
     round_times, superseded_batches, cuts = collections.deque(maxlen=MAX_SAMPLES), 0, []
     samples = Samples(start)
     try:
@@ -343,6 +351,7 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             node.blocked = blocked
             replay.advance(now, saver)
             if final is None and replay.finished():   # the replay is over: the final iterations
+                replayed_at = now
                 saver.save()
                 final = FinalPhase(node)
                 if cfg.final_threshold is not None:
@@ -405,7 +414,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
             "bytes_per_iteration_restructured": node.stats.bytes_sent / max(node.stats.iterations, 1),
             "bytes_per_iteration_four_variable": four_variable_bytes(node),
             "transport": link.stats.__dict__, "superseded_batches": superseded_batches,
-            "replay": replay.report(), "final": None if final is None else {**final.report(), "wire_threshold": node.wire.threshold},
+            "replay": replay.report(), "pace": None if pacer is None else pacer.report(), "final": None if final is None else {**final.report(), "wire_threshold": node.wire.threshold},
+            "replay_s": None if replayed_at is None else round(replayed_at - start, 3),
             "done_s": None if done_at is None else round(done_at - start, 3),
             "membership": members.events, "assembled": assembled, "cuts": cuts,
             "state": {**resumed, **saver.report()},
@@ -524,13 +534,59 @@ def run_phase(node: RobotNode, link, members: Membership, cfg: RobotProcessConfi
     return phase
 
 
+class Pacer:
+    """Closes each step with the team (the progress-driven replay): a robot that has had a step's
+    iterations says so to its peers (a pace batch, again every :data:`PACE_RESEND_S` while it waits) and
+    closes the step once every peer alive, not cut, has said the same of it, or ``seconds`` after it was
+    ready (a peer that fell behind, restarted, or whose batches are lost: it is not waited for then)."""
+
+    def __init__(self, node: RobotNode, link, members: Membership, seconds: float) -> None:
+        self.node, self.link, self.members, self.seconds = node, link, members, seconds
+        self.step, self.since, self.sent_at = -1, 0.0, -math.inf
+        self.waited_s, self.steps_waited, self.timeouts = 0.0, 0, 0
+
+    def ready(self, steps: int, now: float) -> bool:
+        """Whether the team has finished iterating ``steps`` steps (this robot has)."""
+        node = self.node
+        peers = (self.members.alive - self.members.left - node.blocked) & node.roster - {node.id}
+        if steps != self.step:
+            self.step, self.since, self.sent_at = steps, now, -math.inf
+        if now >= self.sent_at + PACE_RESEND_S:
+            for receiver, payload in node.pace(steps, peers, time.time_ns()):
+                self.link.send(receiver, payload)
+                node.stats.batches_sent += 1
+                node.stats.bytes_sent += len(payload)
+            self.sent_at = now
+        behind = node.behind(steps, peers)
+        timed_out = bool(behind) and now >= self.since + self.seconds
+        if behind and not timed_out:
+            return False
+        self.timeouts += timed_out
+        if now > self.since:
+            self.waited_s += now - self.since
+            self.steps_waited += 1
+        return True
+
+    def report(self) -> dict:
+        """For ``stats.json``: the seconds spent waiting for peers, the steps that waited, the steps that
+        gave up on one."""
+        return {"seconds": self.seconds, "waited_s": round(self.waited_s, 3), "steps_waited": self.steps_waited,
+                "timeouts": self.timeouts}
+
+
+#: how often a robot waiting for its peers to finish a step says again that it has (a pace batch lost)
+PACE_RESEND_S = 0.25
+
+
 class Replay:
-    """When the node takes its next step: after its iterations (progress-driven) or on the wall clock;
-    ``before_done``: run as each step ends, before the node records it (the window lanes' phase)."""
+    """When the node takes its next step: after its iterations (progress-driven; with a ``pacer``, once
+    its peers have had theirs too) or on the wall clock; ``before_done``: run as each step ends, before
+    the node records it (the window lanes' phase)."""
 
     def __init__(self, node: RobotNode, steps_per_second: float | None, start: float,
-                 before_done: Callable[[], None] | None = None) -> None:
+                 before_done: Callable[[], None] | None = None, pacer: Pacer | None = None) -> None:
         self.node, self.rate, self.start, self.before_done = node, steps_per_second, start, before_done
+        self.pacer = pacer
         self.first = node.steps_added                  # a resumed robot goes on from here
         self.open: int | None = None                   # the step taking its iterations now
         self.iterations_at_step = node.stats.iterations
@@ -551,6 +607,8 @@ class Replay:
             if self.rate is None or node.steps_added == node.steps:
                 if self.open is not None and not node.step_finished(self._iterations()) and (
                         self.rate is None or not self._due(now)):
+                    return
+                if self.open is not None and self.pacer is not None and not self.pacer.ready(self.open + 1, now):
                     return
             elif not self._due(now):
                 return
