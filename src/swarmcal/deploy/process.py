@@ -276,7 +276,8 @@ def _resume(node: RobotNode, directory: Path, robot: str) -> dict:
 def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
     """One robot's process: replay its log, iterate continuously, exchange messages over Zenoh.
 
-    Never waits for a peer during the replay. Writes its estimate (spec format, its own rows)
+    Waits for its peers only at a fresh start (:func:`assemble`) and to close a step with them
+    (:class:`Pacer`, bounded). Writes its estimate (spec format, its own rows)
     and ``stats.json`` into ``cfg.out`` when the replay and settling end, on SIGINT/SIGTERM,
     and answers the Zenoh query ``swarmcal/<team>/<id>/estimate`` with its current estimate (JSON).
     """
