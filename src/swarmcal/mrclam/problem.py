@@ -359,7 +359,9 @@ def landmark_start(log: MrclamLog, times: np.ndarray, T_BS0: np.ndarray, horizon
     ``min_separation`` apart (the map has clusters of landmarks 0.1-0.3 m apart, useless for
     the heading; at most ``max_pairs``), scored by the truncated quadratic
     ``sum min(e^2, inlier^2)``; the best is refined by least squares on its inliers (three
-    rounds). A fit needs three inliers spanning ``min_separation``. The horizon doubles, up
+    rounds; the pairs drawn, where there are more, from a generator of the robot's own, so that a robot
+    fits its start in its own process as the whole team's solve does). A fit needs three inliers
+    spanning ``min_separation``. The horizon doubles, up
     to ``max_horizon``, until one is found (short horizons keep the dead-reckoning drift
     small); a robot without one starts at the landmarks' centroid facing +x (``"origin"``).
     """
@@ -367,8 +369,8 @@ def landmark_start(log: MrclamLog, times: np.ndarray, T_BS0: np.ndarray, horizon
     lm = log.landmarks
     lm_index = {int(s): j for j, s in enumerate(lm.subject)}
     out, sources = np.zeros((len(robots), 3)), []
-    rng = np.random.default_rng(0)
     for i, s in enumerate(robots):
+        rng = np.random.default_rng((0, int(s)))   # each robot its own draws: its fit is the same in its process
         if s not in log.robots:
             sources.append("not read")
             continue
