@@ -351,6 +351,8 @@ def run_robot(cfg: RobotProcessConfig, solver: SolverConfig) -> dict:
                 node.resend(node.blocked - blocked)   # (it may have restarted from an older state)
             node.blocked = blocked
             replay.advance(now, saver)
+            if pacer is not None and replay.finished():
+                pacer.replayed(now)
             if final is None and replay.finished():   # the replay is over: the final iterations
                 replayed_at = now
                 saver.save()
@@ -546,19 +548,25 @@ class Pacer:
         self.step, self.since, self.sent_at = -1, 0.0, -math.inf
         self.waited_s, self.steps_waited, self.timeouts = 0.0, 0, 0
 
+    def _peers(self) -> set[str]:
+        node = self.node
+        return (self.members.alive - self.members.left - node.blocked) & node.roster - {node.id}
+
+    def _say(self, steps: int, now: float) -> None:
+        for receiver, payload in self.node.pace(steps, self._peers(), time.time_ns()):
+            self.link.send(receiver, payload)
+            self.node.stats.batches_sent += 1
+            self.node.stats.bytes_sent += len(payload)
+        self.sent_at = now
+
     def ready(self, steps: int, now: float) -> bool:
         """Whether the team has finished iterating ``steps`` steps (this robot has)."""
         node = self.node
-        peers = (self.members.alive - self.members.left - node.blocked) & node.roster - {node.id}
         if steps != self.step:
             self.step, self.since, self.sent_at = steps, now, -math.inf
         if now >= self.sent_at + PACE_RESEND_S:
-            for receiver, payload in node.pace(steps, peers, time.time_ns()):
-                self.link.send(receiver, payload)
-                node.stats.batches_sent += 1
-                node.stats.bytes_sent += len(payload)
-            self.sent_at = now
-        behind = node.behind(steps, peers)
+            self._say(steps, now)
+        behind = node.behind(steps, self._peers())
         timed_out = bool(behind) and now >= self.since + self.seconds
         if behind and not timed_out:
             return False
@@ -567,6 +575,14 @@ class Pacer:
             self.waited_s += now - self.since
             self.steps_waited += 1
         return True
+
+    def replayed(self, now: float) -> None:
+        """The replay is over: say so now and then (every :data:`PACE_DONE_RESEND_S`), so that a peer
+        still replaying (one restarted from an older state) does not wait for this robot."""
+        if self.step != self.node.steps:
+            self.step, self.sent_at = self.node.steps, -math.inf
+        if now >= self.sent_at + PACE_DONE_RESEND_S:
+            self._say(self.node.steps, now)
 
     def report(self) -> dict:
         """For ``stats.json``: the seconds spent waiting for peers, the steps that waited, the steps that
@@ -577,6 +593,8 @@ class Pacer:
 
 #: how often a robot waiting for its peers to finish a step says again that it has (a pace batch lost)
 PACE_RESEND_S = 0.25
+#: how often a robot whose replay is over says so (to peers still replaying)
+PACE_DONE_RESEND_S = 1.0
 
 
 class Replay:
