@@ -469,6 +469,22 @@ def test_3d_bag_reads_back_as_the_dataset(sim_bag, tmp_path, storage):
     np.testing.assert_allclose(back.groundtruth.poses, ds.groundtruth.poses, atol=1e-9)
 
 
+def test_duration_cuts_a_3d_bag(sim_bag, tmp_path):
+    """``--duration S`` on a 3D bag: the steps of its first S seconds (2 s at 0.5 s: steps 0-4)."""
+    from swarmcal.ros.bag import dataset_3d, read_bag
+    from swarmcal.ros.topics import read_topics
+
+    ds, root = sim_bag
+    topics = read_topics(root / "bag" / "TOPICS.toml")
+    cut, times, _, _ = dataset_3d(read_bag(root / "bag", topics), topics, duration=2.0)
+    assert cut.steps == 4 and len(times) == 5 and cut.odometry.shape[1] == 4
+    assert cut.meas_t.max(initial=0) <= 4
+    np.testing.assert_allclose(cut.odometry, ds.odometry[:, :4], atol=1e-9)
+    assert main(["solve", str(root / "bag"), "--topics", str(root / "bag" / "TOPICS.toml"), "--out",
+                 str(tmp_path / "est"), "--quiet", "--duration", "2"]) == 0
+    assert len(np.loadtxt(tmp_path / "est" / f"{ds.robots[0]}.tum")) == 5
+
+
 def test_3d_bag_solves_like_the_dataset(sim_bag, tmp_path):
     from swarmcal.io import read_estimate, write_dataset
 

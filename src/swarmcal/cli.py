@@ -493,7 +493,8 @@ def cmd_swarm(a: argparse.Namespace) -> int:
     if getattr(a, "topics", None):  # a 3D ROS 2 bag: its dataset goes to EST/input/
         from swarmcal.ros.commands import swarm_input
 
-        ds, times, dataset = swarm_input(a.dataset, a.topics, out / "input")
+        ds, times, dataset = swarm_input(a.dataset, a.topics, out / "input", a.duration)
+        a.duration = None   # the bag's first --duration s are the robots' dataset
     elif fmt == "dataset":
         ds = read_dataset(dataset)
     solver = _planar_config(a) if fmt == "mrclam" else _solver_config(a)
@@ -654,7 +655,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "gs / sor (block Gauss-Seidel / SOR per robot); --batch K sets their iterations")
     _add_solver_args(s)
     s.add_argument("--duration", type=positive_float, metavar="S",
-                   help="a 2D bag (--topics): only its first S seconds, as 'swarmcal mrclam --duration'")
+                   help="a bag (--topics): only its first S seconds (2D as 'swarmcal mrclam --duration')")
     s.add_argument("--quiet", action="store_true", help="no progress bar or table")
     add_ros_args(s)
     _add_clock_args(s)
@@ -711,7 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="estimate folder (robots/<id>/ holds each process's output)")
     s.add_argument("--timeout", type=positive_float, default=600.0, help="seconds before the processes are killed")
     s.add_argument("--format", choices=["dataset", "mrclam"], help="the input's format (default: detected)")
-    s.add_argument("--duration", type=positive_float, metavar="S", help="MR.CLAM: only the first S seconds of the log")
+    s.add_argument("--duration", type=positive_float, metavar="S",
+                   help="MR.CLAM or a bag (--topics): only the first S seconds of the log")
     s.add_argument("--no-plot", action="store_true", help="MR.CLAM: do not write trajectories.png")
     s.add_argument("--launch-jitter", type=nonnegative_float, default=0.0, metavar="S",
                    help="inject: start each robot process after a random delay in [0, S] s, so in a random order "

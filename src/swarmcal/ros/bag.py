@@ -354,12 +354,15 @@ def _reported(d: TopicData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t, T, np.concatenate([xi, np.zeros((1, 6))])
 
 
-def step_times(data: BagData, topics: TopicMap) -> np.ndarray:
-    """The step grid ``(K,)`` s of a bag: :func:`~swarmcal.mrclam.subsample_times` over the odometry."""
+def step_times(data: BagData, topics: TopicMap, duration: float | None = None) -> np.ndarray:
+    """The step grid ``(K,)`` s of a bag: :func:`~swarmcal.mrclam.subsample_times` over the odometry
+    (``duration``: its first ``duration`` s only)."""
     start = max(data.topics[r.odometry].t[0] for r in topics.robots)
     end = min(data.topics[r.odometry].t[-1] for r in topics.robots)
     if end < start:
         raise TopicsError(f"{data.path}: the robots' odometry spans do not overlap")
+    if duration is not None:
+        end = min(end, start + duration)
     return start + topics.step * np.arange(int(math.floor((end - start) / topics.step + 1e-9)) + 1)
 
 
@@ -441,11 +444,12 @@ def ranges_3d(ranges: RangeData, topics: TopicMap, times: np.ndarray) -> tuple[T
     return tags, landmarks, obs, counts, note
 
 
-def dataset_3d(data: BagData, topics: TopicMap) -> tuple[Dataset, np.ndarray, dict[str, int], list[str]]:
-    """The bag as a 3D dataset, its step times ``(T+1,)`` s, the counts of what was left out (detections
-    by reason, ranges, the catalogue sensors' messages by ``"<sensor>: <reason>"``) and notes on what
-    was done to the input."""
-    times = step_times(data, topics)
+def dataset_3d(data: BagData, topics: TopicMap,
+               duration: float | None = None) -> tuple[Dataset, np.ndarray, dict[str, int], list[str]]:
+    """The bag as a 3D dataset (``duration``: of its first ``duration`` s), its step times ``(T+1,)`` s,
+    the counts of what was left out (detections by reason, ranges, the catalogue sensors' messages by
+    ``"<sensor>: <reason>"``) and notes on what was done to the input."""
+    times = step_times(data, topics, duration)
     N, T = len(topics.robots), len(times) - 1
     index = {r.id: i for i, r in enumerate(topics.robots)}
     noise = topics.noise

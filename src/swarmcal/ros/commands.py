@@ -145,14 +145,14 @@ def load_bag(bag: str, topics_path: str):
     return topics, data
 
 
-def bag_dataset(topics, data):
-    """A read 3D bag as (Dataset, step times); 2D raises TopicsError."""
+def bag_dataset(topics, data, duration: float | None = None):
+    """A read 3D bag (its first ``duration`` s) as (Dataset, step times); 2D raises TopicsError."""
     from swarmcal.ros.bag import dataset_3d
 
     if topics.dimension != 3:
         raise TopicsError(f"{topics.source}: dimension = 2: run 2D bags with 'swarmcal solve BAG --topics' "
                           "(the MR.CLAM model); 'swarmcal swarm' runs the 3D model")
-    ds, times, skipped, notes = dataset_3d(data, topics)
+    ds, times, skipped, notes = dataset_3d(data, topics, duration)
     if any(skipped.values()):
         print(f"swarmcal: note: input left out: { {k: n for k, n in skipped.items() if n} }", file=sys.stderr)
     for note in notes:
@@ -160,15 +160,15 @@ def bag_dataset(topics, data):
     return ds, times
 
 
-def swarm_input(bag: str, topics_path: str, path: Path):
-    """(Dataset, step times, ``path``) of a 3D bag for ``swarmcal swarm``: the dataset is written to
+def swarm_input(bag: str, topics_path: str, path: Path, duration: float | None = None):
+    """(Dataset, step times, ``path``) of a 3D bag (its first ``duration`` s) for ``swarmcal swarm``: the dataset is written to
     ``path`` for the robot processes without its ground truth (a bag has no true calibration; the
     returned dataset keeps the ground-truth poses for the report)."""
     from dataclasses import replace
 
     from swarmcal.io import write_dataset
 
-    ds, times = bag_dataset(*load_bag(bag, topics_path))
+    ds, times = bag_dataset(*load_bag(bag, topics_path), duration)
     write_dataset(replace(ds, groundtruth=None), path)
     return ds, times, path
 
@@ -184,9 +184,7 @@ def solve_bag(a: argparse.Namespace, solve_3d, solver_2d) -> int:
     topics, data = load_bag(a.dataset, a.topics)
     out = Path(a.out)
     if topics.dimension == 3:
-        if getattr(a, "duration", None) is not None:
-            raise TopicsError("--duration: only for 2D bags; a 3D bag is solved whole")
-        return solve_3d(*bag_dataset(topics, data), out)
+        return solve_3d(*bag_dataset(topics, data, getattr(a, "duration", None)), out)
     from swarmcal.mrclam.output import write_mrclam_estimate, summary
     from swarmcal.ros.bag import planar_log
     from swarmcal.ros.solve import planar_config, solve_planar
