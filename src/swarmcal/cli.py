@@ -403,7 +403,7 @@ def _add_deploy_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--team", default="default", help="team name: the Zenoh key prefix swarmcal/<team>/")
     g.add_argument("--rate", type=positive_float, default=None,
                    help="replay the log on the wall clock at this many steps per second (default: progress-driven, "
-                        "the next step once the current one had its --iters-per-step iterations)")
+                        "the next step once the current one had its iterations, and its peers theirs: --pace)")
     g.add_argument("--settle", type=nonnegative_float, default=3.0,
                    help="seconds to keep iterating after the team is done (its replays and final iterations)")
     g.add_argument("--final-threshold", type=nonnegative_float, default=None, metavar="X",
