@@ -241,3 +241,20 @@ def test_estimate_mcap_has_a_frame_per_antenna(tmp_path) -> None:
     for k, (robot, tag) in enumerate(zip(ds.tags.robot, ds.tags.ids)):
         p = frames[(f"{ds.robots[robot]}/base_link", f"{ds.robots[robot]}/{tag}")]
         np.testing.assert_allclose([p.x, p.y, p.z], est.tags[k, :3], atol=1e-12)
+
+
+def test_step_grid_and_concat():
+    """``StepGrid.step_at``: the step at or before a stamp (the last one covers a step's length after it),
+    -1 outside the grid or not finite;
+    ``Observations.concat``: the rows of several tables as one, sorted by step."""
+    from swarmcal.sensors import Observations, StepGrid
+
+    grid = StepGrid(np.array([10.0, 10.5, 11.0]), 0.5)
+    assert grid.step_at(np.array([9.99, 10.0, 10.49, 10.5, 11.0, 11.2, 11.6, np.nan])).tolist() == [
+        -1, 0, 0, 1, 2, 2, -1, -1]
+    a = Observations(np.array([2, 0]), np.array([0, 0]), np.array([-1, -1]), np.array([[1.0], [2.0]]),
+                     np.ones((2, 1)))
+    b = Observations(np.array([1]), np.array([1]), np.array([-1]), np.array([[3.0]]), np.ones((1, 1)))
+    both = Observations.concat([a, b])
+    assert both.t.tolist() == [0, 1, 2] and both.observer.tolist() == [0, 1, 0]
+    assert both.z[:, 0].tolist() == [2.0, 3.0, 1.0] and both.shift is None and both.landmark.tolist() == [-1] * 3

@@ -95,7 +95,8 @@ class StepGrid:
     step: float
 
     def step_at(self, t: np.ndarray) -> np.ndarray:
-        """``(n,)`` the step at or before each stamp ``t (n,)`` s; -1 outside the grid."""
+        """``(n,)`` the step at or before each stamp ``t (n,)`` s (the last step's stretch is ``step`` s
+        long, as the others'); -1 before the grid, after it or not finite."""
         k = np.floor((np.asarray(t, dtype=float) - self.times[0]) / self.step + 1e-9)
         ok = np.isfinite(k) & (k >= 0) & (k <= len(self.times) - 1)
         return np.where(ok, np.nan_to_num(k), -1).astype(np.int64)
