@@ -13,24 +13,16 @@ import dataclasses
 import numpy as np
 
 from swarmcal import io
-from swarmcal.factors import Factor, _pose_group, _range_bearing, _to_local
-from swarmcal.lie import Group, Rn, wrap_angle
+from swarmcal.factors import RangeBearing, _pose_group, _range_bearing, _to_local
+from swarmcal.lie import wrap_angle
 from swarmcal.sensors.base import Observations, Sensor, register
 
 
 @dataclasses.dataclass(frozen=True)
-class Bearing(Factor):
-    """Bearing from a sensor to a marker, ``dim`` in {2, 3}: slots ``(T_WS: SE(dim), t_WM: R^dim)``;
-    measurement ``(B, dim - 1)``: azimuth (and elevation) in rad."""
-
-    dim: int
-
-    def __post_init__(self) -> None:
-        _pose_group(self.dim)
-
-    @property
-    def variable_groups(self) -> tuple[Group, ...]:
-        return (_pose_group(self.dim), Rn(self.dim))
+class Bearing(RangeBearing):
+    """Bearing from a sensor to a marker, ``dim`` in {2, 3}: :class:`~swarmcal.factors.RangeBearing`'s
+    slots ``(T_WS: SE(dim), t_WM: R^dim)`` and model without the range row; measurement ``(B, dim - 1)``:
+    azimuth (and elevation) in rad."""
 
     @property
     def residual_dim(self) -> int:
@@ -39,6 +31,9 @@ class Bearing(Factor):
     @property
     def measurement_shape(self) -> tuple[int, ...]:
         return (self.dim - 1,)
+
+    def compiled_linearisation(self) -> None:
+        return None   # range-bearing's kernels have the range row
 
     def _evaluate(self, values, measurement, jacobians):
         T_WS, t_WM = values
